@@ -1,0 +1,2 @@
+"""One script per paper table or figure, plus benchmarks."""
+from fsjax import _platform  # noqa: F401

@@ -1,0 +1,89 @@
+"""The one place that lists every config key. Variants override fields of `base_config()`.
+
+Units: images are RGB uint8 in the dataset; `model.rgb_scale` and `model.depth_scale` turn them
+into network input (`rgb * rgb_scale`, `depth_m * depth_scale`). Targets are SI (m, N, rad).
+"""
+import ml_collections
+
+# ViT variants, decoded in one place: name -> (width, depth, mlp_dim, heads).
+VIT_VARIANTS = {
+    "Ti": (192, 12, 768, 3),
+    "S": (384, 12, 1536, 6),
+    "B": (768, 12, 3072, 12),
+    "L": (1024, 24, 4096, 16),
+    # A CPU-sized backbone for tests and the embedded default.
+    "Mu": (96, 3, 384, 3),
+}
+
+
+def base_config() -> ml_collections.ConfigDict:
+  c = ml_collections.ConfigDict()
+  c.seed = 0
+
+  c.model = m = ml_collections.ConfigDict()
+  m.variant = "L/16"               # '<Ti|S|B|L|Mu>/<patch>'
+  m.image_size = 224
+  m.use_depth = True               # False: RGB-only ablation ("w/o depth")
+  m.text_conditioning = True       # False: no cross-attention ("w/o text cond.")
+  m.context_dim = 768              # text tokens are projected to this width (original: T5 d_model)
+  m.cross_attn_heads = 8
+  m.cross_attn_head_dim = 64
+  m.decoder_channels = (512, 256, 128)  # ConvT widths before the final 1-channel ConvT
+  m.head_hidden = 256
+  m.num_primitives = 4             # timestep / primitive-index classes
+  m.channel_order = "rgb"          # 'bgr' for converted original checkpoints
+  m.rgb_scale = 1.0 / 255.0
+  m.depth_scale = 1.0              # network depth input = metres * depth_scale
+  m.dtype = "float32"              # compute dtype: 'float32' or 'bfloat16' (params stay fp32)
+  m.attention_impl = "xla"         # 'xla' or 'cudnn' (jax.nn.dot_product_attention)
+  m.scan_blocks = False
+  m.remat = False
+  m.pretrained_npz = ""            # AugReg .npz path; '' = random init ("w/o pre-training")
+
+  c.text = t = ml_collections.ConfigDict()
+  t.encoder = "minilm"             # 'minilm' (offline default) or 't5' (local HF folder)
+  t.path = ""                      # T5 folder; '' for minilm = the installed package
+  t.max_length = 32
+
+  c.loss = lo = ml_collections.ConfigDict()
+  # The original's weights, re-expressed for SI targets (see fsjax/losses.py for the conversion).
+  lo.affordance = 1.0
+  lo.depth = 50000.0 / 6.5535      # original: 50000 on ray distance in (1e-4 m * 65535) units
+  lo.applied_force = 0.2
+  lo.grip_force = 0.2
+  lo.primitive = 0.1
+  lo.width = 0.2
+  lo.yaw = 0.2
+  lo.affordance_pos_weight = 100.0
+  lo.affordance_radius_px = 10.0   # at 640x480, scaled to the model size
+  lo.focal_alpha = 0.25
+  lo.focal_gamma = 2.0
+
+  c.data = d = ml_collections.ConfigDict()
+  d.name = "forcesight_sim"
+  d.data_dir = ""                  # '' = the default simulated dataset (generated on first use)
+  d.train_split = "train"
+  d.eval_split = "test"
+  d.batch_size = 8
+  d.shuffle = True
+  d.num_threads = 4
+  d.prefetch = 2
+  d.augment = True                 # colour jitter on RGB ("w/o augmentation" = False)
+  d.jitter_brightness = 0.5
+  d.jitter_contrast = 0.5
+  d.jitter_saturation = 0.5
+  d.jitter_hue = 0.25
+
+  c.train = tr = ml_collections.ConfigDict()
+  tr.learning_rate = 5e-5
+  tr.num_steps = 500_000
+  tr.log_every = 100
+  tr.eval_every = 5000
+  tr.checkpoint_every = 5000
+  tr.eval_batches = 0              # 0 = the whole eval split
+  tr.max_to_keep = 1
+
+  c.eval = ev = ml_collections.ConfigDict()
+  ev.rollouts_per_task = 10
+  ev.num_envs = 100
+  return c

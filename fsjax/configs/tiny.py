@@ -1,0 +1,28 @@
+"""The embedded default: a CPU-sized ForceSight at 96x96 on the small simulated dataset.
+
+Command: python train.py            (this config, the default sim dataset, CPU)
+Runtime: a few minutes on 2 CPU cores, data generation included.
+Expected: held-out average fingertip distance under half of the predict-the-training-mean baseline.
+"""
+from fsjax.configs import common
+
+
+def get_config():
+  c = common.base_config()
+  c.model.variant = "Mu/16"
+  c.model.image_size = 96
+  c.model.context_dim = 96
+  c.model.cross_attn_heads = 2
+  c.model.cross_attn_head_dim = 32
+  c.model.decoder_channels = (48, 24, 12)
+  c.model.head_hidden = 64
+  c.data.batch_size = 32
+  c.data.num_threads = 2
+  c.train.learning_rate = 1e-3
+  c.train.num_steps = 1500
+  c.train.log_every = 50
+  c.train.eval_every = 500
+  c.train.checkpoint_every = 500
+  c.eval.rollouts_per_task = 2
+  c.eval.num_envs = 20
+  return c
