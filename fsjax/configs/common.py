@@ -34,6 +34,7 @@ def base_config() -> ml_collections.ConfigDict:
   m.channel_order = "rgb"          # 'bgr' for converted original checkpoints
   m.rgb_scale = 1.0 / 255.0
   m.depth_scale = 1.0              # network depth input = metres * depth_scale
+  m.depth_output_scale = 1.0       # depth head output = ray distance in m * this (original: 1/6.5535)
   m.dtype = "float32"              # compute dtype: 'float32' or 'bfloat16' (params stay fp32)
   m.attention_impl = "xla"         # 'xla' or 'cudnn' (jax.nn.dot_product_attention)
   m.scan_blocks = False
