@@ -1,0 +1,70 @@
+"""Text conditioning: the multi-query cross-attention after every ViT block and the text projection.
+
+Follows classifier-free-guidance-pytorch 0.2.2 as the original uses it:
+  x + W_o Attn(q = W_q LN(x), k, v = W_kv LN_ctx(text))
+with `heads` query heads, ONE key/value head shared by all of them (multi-query), one learned null
+key/value prepended to the text (never masked, so no row is ever fully masked), no biases, scale
+head_dim^-0.5 and LayerNorm eps 1e-5 (PyTorch's default). Parameter names follow the original
+(`norm`, `context_norm`, `to_q`, `to_kv`, `to_out`, `null_kv`) for checkpoint conversion; `to_kv`
+holds [key | value] along its output axis, as the original's `chunk(2)`.
+"""
+from typing import Any, Optional
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+LN_EPS = 1e-5
+
+
+class CrossAttention(nn.Module):
+  """Residual multi-query cross-attention from image tokens (B, T, D) to text (B, L, C)."""
+  num_heads: int
+  head_dim: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x, context, context_mask: Optional[jax.Array] = None):
+    b, _, width = x.shape
+    if context.ndim != 3 or context.shape[0] != b:
+      raise ValueError(f"context must be (B={b}, L, C), got {context.shape}")
+    if context_mask is None:
+      context_mask = jnp.ones(context.shape[:2], bool)
+    if context_mask.shape != context.shape[:2]:
+      raise ValueError(f"context_mask {context_mask.shape} does not match context {context.shape}")
+
+    h = nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype, name="norm")(x)
+    ctx = nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype, name="context_norm")(context)
+    q = nn.DenseGeneral((self.num_heads, self.head_dim), use_bias=False, dtype=self.dtype,
+                        name="to_q")(h)                                   # (B, T, H, d)
+    kv = nn.Dense(2 * self.head_dim, use_bias=False, dtype=self.dtype, name="to_kv")(ctx)
+    k, v = jnp.split(kv, 2, axis=-1)                                      # (B, L, d) each
+
+    null_kv = self.param("null_kv", nn.initializers.normal(stddev=1.0), (2, 1, self.head_dim))
+    null_k, null_v = (jnp.broadcast_to(n.astype(k.dtype), (b, 1, self.head_dim)) for n in null_kv)
+    k = jnp.concatenate([null_k, k], axis=1)                              # (B, 1 + L, d)
+    v = jnp.concatenate([null_v, v], axis=1)
+    mask = jnp.concatenate([jnp.ones((b, 1), bool), context_mask.astype(bool)], axis=1)
+
+    logits = jnp.einsum("bqhd,bkd->bhqk", q * self.head_dim ** -0.5, k).astype(jnp.float32)
+    logits = jnp.where(mask[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
+    weights = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    out = jnp.einsum("bhqk,bkd->bqhd", weights, v)
+    out = nn.DenseGeneral(width, axis=(-2, -1), use_bias=False, dtype=self.dtype, name="to_out")(out)
+    return x + out.astype(x.dtype)
+
+
+class TextProjection(nn.Module):
+  """Zero padded rows, Dense(encoder_dim -> features, bias), zero padded rows again (as the original)."""
+  features: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, tokens, mask):
+    if tokens.ndim != 3 or mask.shape != tokens.shape[:2]:
+      raise ValueError(f"text tokens must be (B, L, D) with a (B, L) mask, got {tokens.shape} and "
+                       f"{mask.shape}")
+    keep = mask.astype(bool)[..., None]
+    x = jnp.where(keep, tokens, 0).astype(self.dtype)
+    x = nn.Dense(self.features, dtype=self.dtype, name="Dense_0")(x)
+    return jnp.where(keep, x, 0)

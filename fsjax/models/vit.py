@@ -1,0 +1,226 @@
+"""Vision Transformer (big_vision style) with an RGB-D patch embedding and per-block cross-attention.
+
+Parameter names mirror the Google AugReg `.npz` checkpoints (`embedding`, `cls`,
+`Transformer/posembed_input/pos_embedding`, `Transformer/encoderblock_{i}/...`,
+`Transformer/encoder_norm`), so a loader maps them almost 1:1. The text cross-attention of each
+block lives beside the ViT layers as `encoderblock_{i}/CrossAttention_0`, which the `.npz` does not
+have and leaves at its initial value.
+
+With `scan=True` the blocks are one `nn.scan` over `Transformer/encoderblock` whose params carry a
+leading `depth` axis; `stack_block_params` / `unstack_block_params` convert between the layouts.
+"""
+from typing import Any, Optional
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from fsjax.configs import common
+from fsjax.models import cross_attention
+
+LN_EPS = 1e-6
+ATTENTION_IMPLS = ("xla", "cudnn")
+_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+def parse_variant(variant: str) -> dict:
+  """'L/16' -> dict(width, depth, mlp_dim, num_heads, patch_size) from `common.VIT_VARIANTS`."""
+  try:
+    name, patch = variant.split("/")
+    width, depth, mlp_dim, num_heads = common.VIT_VARIANTS[name]
+    patch_size = int(patch)
+  except (ValueError, KeyError) as e:
+    raise ValueError(f"Unknown ViT variant {variant!r}; expected '<name>/<patch>' with name in "
+                     f"{sorted(common.VIT_VARIANTS)}") from e
+  return dict(width=width, depth=depth, mlp_dim=mlp_dim, num_heads=num_heads, patch_size=patch_size)
+
+
+def compute_dtype(name: str):
+  if name not in _DTYPES:
+    raise ValueError(f"model.dtype must be one of {sorted(_DTYPES)}, got {name!r}")
+  return _DTYPES[name]
+
+
+def rgbd_kernel_init(base_init=nn.initializers.lecun_normal()):
+  """Patch-embedding init whose 4th (depth) input channel is the mean of the three RGB kernels.
+
+  This is how the original seeds the depth channel from a pretrained RGB kernel; doing the same at
+  random init keeps the two starts alike.
+  """
+
+  def init(key, shape, dtype=jnp.float32):
+    if shape[-2] != 4:
+      return base_init(key, shape, dtype)
+    rgb = base_init(key, shape[:-2] + (3, shape[-1]), dtype)
+    return jnp.concatenate([rgb, rgb.mean(axis=-2, keepdims=True)], axis=-2)
+
+  return init
+
+
+def dot_product_attention(q, k, v, impl: str = "xla"):
+  """Softmax attention over (B, T, H, D) tensors; 'xla' is a plain einsum with an fp32 softmax."""
+  if impl == "xla":
+    scale = q.shape[-1] ** -0.5
+    logits = jnp.einsum("bqhd,bkhd->bhqk", q * scale, k)
+    weights = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
+    return jnp.einsum("bhqk,bkhd->bqhd", weights, v)
+  if impl == "cudnn":
+    return jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
+  raise ValueError(f"model.attention_impl must be one of {ATTENTION_IMPLS}, got {impl!r}")
+
+
+class MultiHeadDotProductAttention(nn.Module):
+  """Self-attention with biased q/k/v/out projections, laid out as (D, heads, head_dim)."""
+  num_heads: int
+  dtype: Any = jnp.float32
+  attention_impl: str = "xla"
+
+  @nn.compact
+  def __call__(self, x):
+    width = x.shape[-1]
+    if width % self.num_heads:
+      raise ValueError(f"width {width} is not divisible by {self.num_heads} heads")
+    dense = lambda name: nn.DenseGeneral((self.num_heads, width // self.num_heads), dtype=self.dtype,
+                                         name=name)
+    q, k, v = dense("query")(x), dense("key")(x), dense("value")(x)
+    out = dot_product_attention(q, k, v, self.attention_impl)
+    return nn.DenseGeneral(width, axis=(-2, -1), dtype=self.dtype, name="out")(out)
+
+
+class MlpBlock(nn.Module):
+  mlp_dim: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    width = x.shape[-1]
+    x = nn.Dense(self.mlp_dim, dtype=self.dtype, name="Dense_0")(x)
+    x = nn.gelu(x, approximate=False)  # exact erf GELU, as timm / PyTorch nn.GELU
+    return nn.Dense(width, dtype=self.dtype, name="Dense_1")(x)
+
+
+class Encoder1DBlock(nn.Module):
+  """Pre-LN transformer block, then (optionally) text cross-attention.
+
+  Returns `(x, None)` so that the same class serves as an `nn.scan` body.
+  """
+  mlp_dim: int
+  num_heads: int
+  dtype: Any = jnp.float32
+  attention_impl: str = "xla"
+  cross_attn_heads: int = 0  # 0: no cross-attention
+  cross_attn_head_dim: int = 64
+
+  @nn.compact
+  def __call__(self, x, context=None, context_mask=None):
+    y = nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype, name="LayerNorm_0")(x)
+    y = MultiHeadDotProductAttention(self.num_heads, self.dtype, self.attention_impl,
+                                     name="MultiHeadDotProductAttention_0")(y)
+    x = x + y
+    y = nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype, name="LayerNorm_2")(x)
+    x = x + MlpBlock(self.mlp_dim, self.dtype, name="MlpBlock_0")(y)
+    if self.cross_attn_heads and context is not None:
+      x = cross_attention.CrossAttention(self.cross_attn_heads, self.cross_attn_head_dim,
+                                         dtype=self.dtype, name="CrossAttention_0")(
+                                             x, context, context_mask)
+    return x, None
+
+
+class AddPositionEmbs(nn.Module):
+  @nn.compact
+  def __call__(self, x):
+    pos = self.param("pos_embedding", nn.initializers.normal(stddev=0.02), (1,) + x.shape[1:])
+    return x + pos.astype(x.dtype)
+
+
+class Encoder(nn.Module):
+  """Position embedding, `depth` blocks and the final LayerNorm."""
+  depth: int
+  mlp_dim: int
+  num_heads: int
+  dtype: Any = jnp.float32
+  attention_impl: str = "xla"
+  cross_attn_heads: int = 0
+  cross_attn_head_dim: int = 64
+  scan: bool = False
+  remat: bool = False
+
+  @nn.compact
+  def __call__(self, x, context=None, context_mask=None):
+    x = AddPositionEmbs(name="posembed_input")(x)
+    block_kwargs = dict(mlp_dim=self.mlp_dim, num_heads=self.num_heads, dtype=self.dtype,
+                        attention_impl=self.attention_impl, cross_attn_heads=self.cross_attn_heads,
+                        cross_attn_head_dim=self.cross_attn_head_dim)
+    block = Encoder1DBlock
+    if self.remat:
+      # Inside scan the loop already stops CSE from undoing the rematerialisation.
+      block = nn.remat(block, prevent_cse=not self.scan)
+    if self.scan:
+      scanned = nn.scan(block, variable_axes={"params": 0}, split_rngs={"params": True},
+                        in_axes=(nn.broadcast, nn.broadcast), length=self.depth)
+      x, _ = scanned(name="encoderblock", **block_kwargs)(x, context, context_mask)
+    else:
+      for i in range(self.depth):
+        x, _ = block(name=f"encoderblock_{i}", **block_kwargs)(x, context, context_mask)
+    return nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype, name="encoder_norm")(x)
+
+
+class ViT(nn.Module):
+  """Patch embedding (no bias), CLS token, encoder. Returns normalised tokens (B, 1 + N, width)."""
+  width: int
+  depth: int
+  mlp_dim: int
+  num_heads: int
+  patch_size: int
+  dtype: Any = jnp.float32
+  attention_impl: str = "xla"
+  cross_attn_heads: int = 0
+  cross_attn_head_dim: int = 64
+  scan: bool = False
+  remat: bool = False
+
+  @nn.compact
+  def __call__(self, image, context=None, context_mask=None):
+    p = self.patch_size
+    if image.shape[1] % p or image.shape[2] % p:
+      raise ValueError(f"image size {image.shape[1:3]} is not a multiple of the patch size {p}")
+    x = nn.Conv(self.width, (p, p), strides=(p, p), padding="VALID", use_bias=False,
+                kernel_init=rgbd_kernel_init(), dtype=self.dtype, name="embedding")(
+                    image.astype(self.dtype))
+    b, gh, gw, c = x.shape
+    x = x.reshape(b, gh * gw, c)  # row-major patch order, as timm's flatten(2)
+    cls = self.param("cls", nn.initializers.zeros, (1, 1, c))
+    x = jnp.concatenate([jnp.broadcast_to(cls.astype(x.dtype), (b, 1, c)), x], axis=1)
+    return Encoder(self.depth, self.mlp_dim, self.num_heads, self.dtype, self.attention_impl,
+                   self.cross_attn_heads, self.cross_attn_head_dim, self.scan, self.remat,
+                   name="Transformer")(x, context, context_mask)
+
+
+def stack_block_params(params: dict, depth: int) -> dict:
+  """Plain layout (`Transformer/encoderblock_{i}`) -> scanned layout (`Transformer/encoderblock`)."""
+  transformer = dict(params["Transformer"])
+  blocks = [transformer.pop(f"encoderblock_{i}") for i in range(depth)]
+  transformer["encoderblock"] = jax.tree.map(lambda *xs: jnp.stack(xs), *blocks)
+  return {**params, "Transformer": transformer}
+
+
+def unstack_block_params(params: dict, depth: int) -> dict:
+  """Scanned layout -> plain layout; the inverse of `stack_block_params`."""
+  transformer = dict(params["Transformer"])
+  stacked = transformer.pop("encoderblock")
+  for i in range(depth):
+    transformer[f"encoderblock_{i}"] = jax.tree.map(lambda x, i=i: x[i], stacked)
+  return {**params, "Transformer": transformer}
+
+
+def vit_from_config(model_config, cross_attention_enabled: Optional[bool] = None, **overrides) -> ViT:
+  """The ViT described by a `model` ConfigDict (variant, dtype, attention, scan/remat, text)."""
+  m = model_config
+  enabled = m.text_conditioning if cross_attention_enabled is None else cross_attention_enabled
+  kwargs = dict(parse_variant(m.variant), dtype=compute_dtype(m.dtype),
+                attention_impl=m.attention_impl, cross_attn_heads=m.cross_attn_heads if enabled else 0,
+                cross_attn_head_dim=m.cross_attn_head_dim, scan=m.scan_blocks, remat=m.remat)
+  if m.attention_impl not in ATTENTION_IMPLS:
+    raise ValueError(f"model.attention_impl must be one of {ATTENTION_IMPLS}, got {m.attention_impl!r}")
+  kwargs.update(overrides)
+  return ViT(**kwargs)
