@@ -1,26 +1,14 @@
 """fsjax.goals: geometry round trips, projection, the affordance label and decoding."""
-import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from fsjax import goals
+from fsjax.models.forcesight import ForceSightOutputs as Outputs
 
 D405_224 = np.array([431.125 * 224 / 640, 430.667 * 224 / 480, 311.508 * 224 / 640,
                      237.872 * 224 / 480], np.float32)
-
-
-@flax.struct.dataclass
-class Outputs:
-  """Same fields as fsjax.models.forcesight.ForceSightOutputs."""
-  affordance_logits: jax.Array
-  depth: jax.Array
-  applied_force: jax.Array
-  grip_force: jax.Array
-  width: jax.Array
-  yaw: jax.Array
-  primitive_logits: jax.Array
 
 
 def make_outputs(batch=2, size=16, num_primitives=4, seed=0):

@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 import torch
 
+from experiments import torch_reference
 from fsjax import goals, losses
 from fsjax.configs import common
-from test_goals import Outputs
+from fsjax.models.forcesight import ForceSightOutputs as Outputs
 
 SIZE = 32
 ORIGINAL_DEPTH_SCALE = 1 / 6.5535
@@ -156,3 +157,20 @@ def test_loss_gradients_finite_and_jit():
   # bfloat16 outputs are promoted, not rejected.
   bf16 = jax.tree_util.tree_map(lambda x: x.astype(jnp.bfloat16), out)
   assert np.isfinite(losses.loss_fn(bf16, tg, config)[0])
+
+
+def test_si_loss_equals_original_torch_loss():
+  """fsjax's SI loss equals the original's loss (torch reference) on original-unit tensors."""
+  config, batch, out = make_config(), make_batch(), make_outputs()
+  tg = losses.compute_targets(batch, config)
+  total, _ = losses.loss_fn(out, tg, config)
+  pred = dict(affordance=t(out.affordance_logits), depth=t(out.depth) * ORIGINAL_DEPTH_SCALE,
+              force=t(out.applied_force), grip_force=t(out.grip_force)[:, None],
+              timestep=t(out.primitive_logits), width=t(out.width)[:, None],
+              yaw=t(out.yaw)[:, None])
+  target = dict(affordance=t(tg.affordance), depth=t(tg.depth) * ORIGINAL_DEPTH_SCALE,
+                force=t(tg.applied_force), grip_force=t(tg.grip_force)[:, None],
+                timestep=torch.tensor(batch["primitive_index"]), width=t(tg.width)[:, None],
+                yaw=t(tg.yaw)[:, None])
+  total_original, _ = torch_reference.original_loss(pred, target)
+  np.testing.assert_allclose(total, total_original.item(), rtol=2e-5)
