@@ -1,0 +1,251 @@
+"""Eye-in-hand RGB-D camera: a pure-JAX ray caster over `mjx.Data`.
+
+Every pixel casts one ray through the D405 pinhole model (intrinsics scaled to the render size, in
+the OpenCV convention: pixel column u sits at x = (u - cx) / fx). Rays are built with optical z = 1,
+so the hit parameter of a ray is its z-depth directly, as in a RealSense depth image.
+
+`mjx.ray` covers plane, sphere, capsule, ellipsoid, box and mesh but skips cylinders silently, so a
+cylinder intersector runs beside it and the nearer hit wins. The whole image is one `vmap` over
+rays; the cost is rays x geoms (each ray is transformed into every geom's frame and tested), plus
+rays x triangles for meshes, so keep meshes coarse and hide geoms the camera never needs with
+`geomgroup`. Everything is traced from the `mjx.Model` passed to `render`, so per-env overrides of
+`geom_size` / `geom_rgba` show up in the image, and the whole call vmaps over envs.
+
+Frames: MuJoCo cameras look down their -z with +y up; the optical frame is x right, y down,
+z forward, so R_world_from_optical = cam_xmat @ diag(1, -1, -1).
+"""
+from typing import Optional, Sequence, Tuple
+
+import jax
+import jax.numpy as jp
+import mujoco
+from mujoco import mjx
+import numpy as np
+
+# RealSense D405 colour intrinsics at 640x480 (fx, fy, cx, cy), from the original system.
+D405_INTRINSICS_640x480 = (431.125, 430.667, 311.508, 237.872)
+D405_SIZE = (480, 640)  # (height, width)
+
+_OPTICAL_FROM_MUJOCO_CAM = np.diag([1.0, -1.0, -1.0]).astype(np.float32)
+_MESH_TYPE = int(mujoco.mjtGeom.mjGEOM_MESH)
+_CYLINDER_TYPE = int(mujoco.mjtGeom.mjGEOM_CYLINDER)
+
+
+def scaled_intrinsics(height: int, width: int) -> np.ndarray:
+  """The D405 640x480 intrinsics scaled to a (height, width) render, as (fx, fy, cx, cy)."""
+  fx, fy, cx, cy = D405_INTRINSICS_640x480
+  sx, sy = width / D405_SIZE[1], height / D405_SIZE[0]
+  return np.array([fx * sx, fy * sy, cx * sx, cy * sy], np.float32)
+
+
+def pixel_rays(intrinsics: np.ndarray, height: int, width: int) -> np.ndarray:
+  """(H*W, 3) optical-frame ray directions with z = 1, row-major from the top-left pixel."""
+  fx, fy, cx, cy = intrinsics
+  v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+  rays = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1)
+  return rays.reshape(-1, 3).astype(np.float32)
+
+
+def _ray_cylinders(size, pnt, vec):
+  """Ray parameters of the first hit on a batch of cylinders, in their local frames (inf = miss).
+
+  size: (G, 2) radius and half-height; pnt, vec: (G, 3) ray origin and direction per cylinder.
+  """
+  r, h = size[:, 0], size[:, 1]
+  a = vec[:, 0] ** 2 + vec[:, 1] ** 2
+  b = pnt[:, 0] * vec[:, 0] + pnt[:, 1] * vec[:, 1]
+  c = pnt[:, 0] ** 2 + pnt[:, 1] ** 2 - r * r
+  disc = b * b - a * c
+  safe_a = jp.where(a > mujoco.mjMINVAL, a, 1.0)
+  sq = jp.sqrt(jp.maximum(disc, 0.0))
+  side_ok = (disc >= 0) & (a > mujoco.mjMINVAL)
+
+  def on_side(t):
+    ok = side_ok & (t >= 0) & (jp.abs(pnt[:, 2] + t * vec[:, 2]) <= h)
+    return jp.where(ok, t, jp.inf)
+
+  side = jp.minimum(on_side((-b - sq) / safe_a), on_side((-b + sq) / safe_a))
+  vz_ok = jp.abs(vec[:, 2]) > mujoco.mjMINVAL
+  safe_vz = jp.where(vz_ok, vec[:, 2], 1.0)
+
+  def on_cap(z):
+    t = (z - pnt[:, 2]) / safe_vz
+    px, py = pnt[:, 0] + t * vec[:, 0], pnt[:, 1] + t * vec[:, 1]
+    ok = vz_ok & (t >= 0) & (px * px + py * py <= r * r)
+    return jp.where(ok, t, jp.inf)
+
+  return jp.minimum(side, jp.minimum(on_cap(h), on_cap(-h)))
+
+
+def _local_normals(geom_type, size, p):
+  """Outward normals at local hit points p (N, 3) of geoms with the given types and sizes."""
+  eps = 1e-9
+  unit = lambda x: x / (jp.linalg.norm(x, axis=-1, keepdims=True) + eps)
+  plane = jp.broadcast_to(jp.array([0.0, 0.0, 1.0]), p.shape)
+  sphere = unit(p)
+  axial = jp.clip(p[:, 2], -size[:, 1], size[:, 1])
+  capsule = unit(p - jp.stack([jp.zeros_like(axial), jp.zeros_like(axial), axial], -1))
+  ellipsoid = unit(p / jp.maximum(size, eps) ** 2)
+  on_cap = jp.abs(p[:, 2]) / jp.maximum(size[:, 1], eps) > (
+      jp.linalg.norm(p[:, :2], axis=-1) / jp.maximum(size[:, 0], eps))
+  cylinder = jp.where(on_cap[:, None], jp.sign(p) * jp.array([0.0, 0.0, 1.0]),
+                      unit(p * jp.array([1.0, 1.0, 0.0])))
+  face = jp.argmax(jp.abs(p) / jp.maximum(size, eps), axis=-1)
+  box = jax.nn.one_hot(face, 3) * jp.sign(p)
+  t = geom_type[:, None]
+  g = mujoco.mjtGeom
+  return jp.select(
+      [t == int(g.mjGEOM_PLANE), t == int(g.mjGEOM_SPHERE), t == int(g.mjGEOM_CAPSULE),
+       t == int(g.mjGEOM_ELLIPSOID), t == int(g.mjGEOM_CYLINDER), t == int(g.mjGEOM_BOX)],
+      [plane, sphere, capsule, ellipsoid, cylinder, box], plane)
+
+
+class RayCamera:
+  """An RGB-D pinhole camera on a named MuJoCo camera, rendered by ray casting in JAX.
+
+  Build it once from the `mujoco.MjModel` (names, geom types and groups are static), then call
+  `render(mjx_model, mjx_data)` inside jit/vmap. Depth is z-depth in metres, 0 where no surface lies
+  within [near, far]. The camera's own body is always excluded (the lens sits inside its housing);
+  `exclude_bodies` names more. `geomgroup` is a 6-flag visibility mask as in `mjx.ray`
+  (empty = every group).
+  """
+
+  def __init__(self, mj_model: mujoco.MjModel, camera: str, height: int, width: int, *,
+               intrinsics: Optional[Sequence[float]] = None, near: float = 0.01,
+               far: float = 3.0, exclude_bodies: Sequence[str] = (),
+               geomgroup: Sequence[int] = (), ambient: float = 0.35,
+               sky_rgb: Sequence[float] = (0.62, 0.74, 0.86),
+               ground_rgb: Sequence[float] = (0.42, 0.40, 0.38)):
+    if height <= 0 or width <= 0:
+      raise ValueError(f"image size must be positive, got {height}x{width}")
+    if not 0.0 <= near < far:
+      raise ValueError(f"need 0 <= near < far, got near={near}, far={far}")
+    self.camera_id = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    if self.camera_id < 0:
+      names = [mj_model.camera(i).name for i in range(mj_model.ncam)]
+      raise ValueError(f"no camera named {camera!r} in the model (cameras: {names})")
+    if geomgroup and len(geomgroup) != mujoco.mjNGROUP:
+      raise ValueError(f"geomgroup needs {mujoco.mjNGROUP} flags, got {len(geomgroup)}")
+    self.height, self.width = int(height), int(width)
+    self.near, self.far = float(near), float(far)
+    self.ambient = float(ambient)
+    self.intrinsics = (np.asarray(intrinsics, np.float32) if intrinsics is not None
+                       else scaled_intrinsics(height, width))
+    if self.intrinsics.shape != (4,):
+      raise ValueError(f"intrinsics must be (fx, fy, cx, cy), got shape {self.intrinsics.shape}")
+    self._rays = pixel_rays(self.intrinsics, self.height, self.width)
+    self._sky = np.asarray(sky_rgb, np.float32)
+    self._ground = np.asarray(ground_rgb, np.float32)
+
+    excluded = {int(mj_model.cam_bodyid[self.camera_id])}
+    for name in exclude_bodies:
+      body_id = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, name)
+      if body_id < 0:
+        raise ValueError(f"no body named {name!r} to exclude from the camera")
+      excluded.add(body_id)
+    self._exclude = sorted(excluded)
+    self._geomgroup = tuple(int(g) for g in geomgroup)
+
+    visible = ~np.isin(mj_model.geom_bodyid, self._exclude)
+    if self._geomgroup:
+      visible &= np.asarray(self._geomgroup, bool)[np.clip(mj_model.geom_group, 0, 5)]
+    self._cylinders = np.nonzero(visible & (mj_model.geom_type == _CYLINDER_TYPE))[0]
+    self._geom_type = np.asarray(mj_model.geom_type, np.int32)
+    self._geom_matid = np.asarray(mj_model.geom_matid, np.int32)
+
+  # ----------------------------------------------------------------------------------- pose --
+  def camera_pose(self, data) -> Tuple[jax.Array, jax.Array]:
+    """World position (3,) and R_world_from_optical (3, 3) of the camera."""
+    pos = jp.asarray(data.cam_xpos)[self.camera_id]
+    xmat = jp.asarray(data.cam_xmat).reshape(-1, 3, 3)[self.camera_id]
+    return pos, xmat @ _OPTICAL_FROM_MUJOCO_CAM
+
+  def to_camera_frame(self, points_world: jax.Array, data) -> jax.Array:
+    """World points (..., 3) into the camera's optical frame (x right, y down, z forward)."""
+    pos, rot = self.camera_pose(data)
+    return (jp.asarray(points_world) - pos) @ rot
+
+  def project(self, points_camera: jax.Array) -> jax.Array:
+    """Optical-frame points (..., 3) to pixel coordinates (..., 2) as (u, v)."""
+    fx, fy, cx, cy = self.intrinsics
+    z = points_camera[..., 2]
+    safe_z = jp.where(jp.abs(z) > 1e-9, z, 1e-9)
+    return jp.stack([fx * points_camera[..., 0] / safe_z + cx,
+                     fy * points_camera[..., 1] / safe_z + cy], -1)
+
+  # --------------------------------------------------------------------------------- render --
+  def _cast(self, m: mjx.Model, d: mjx.Data, origin, dirs):
+    """Nearest hit (t, geom id) per world ray; t = inf and id = -1 on a miss."""
+    # mjx.ray handles every type but cylinders; its -1 miss becomes inf.
+    dist, geom = jax.vmap(lambda v: mjx.ray(m, d, origin, v, self._geomgroup, True,
+                                            self._exclude))(dirs)
+    dist = jp.where(geom >= 0, dist, jp.inf)
+    if self._cylinders.size:
+      ids = self._cylinders
+      rot = d.geom_xmat[ids]                      # (C, 3, 3)
+      local_origin = jp.einsum("cji,cj->ci", rot, origin - d.geom_xpos[ids])
+      local_dirs = jp.einsum("cji,rj->rci", rot, dirs)  # (R, C, 3)
+      alpha_ok = self._alpha(m)[ids] > 0
+      t = jax.vmap(lambda v: _ray_cylinders(m.geom_size[ids], local_origin, v))(local_dirs)
+      t = jp.where(alpha_ok[None], t, jp.inf)
+      best = jp.argmin(t, axis=1)
+      t_cyl = jp.take_along_axis(t, best[:, None], 1)[:, 0]
+      closer = t_cyl < dist
+      dist = jp.where(closer, t_cyl, dist)
+      geom = jp.where(closer, jp.asarray(ids)[best], geom)
+    return dist, geom
+
+  def _rgba(self, m: mjx.Model) -> jax.Array:
+    """(ngeom, 4) colours: the material's where a geom has one (as MuJoCo draws it)."""
+    matid = self._geom_matid
+    if m.mat_rgba.shape[0] == 0:
+      return jp.asarray(m.geom_rgba)
+    mat = jp.asarray(m.mat_rgba)[np.maximum(matid, 0)]
+    return jp.where((matid >= 0)[:, None], mat, jp.asarray(m.geom_rgba))
+
+  def _alpha(self, m: mjx.Model) -> jax.Array:
+    return self._rgba(m)[:, 3]
+
+  def render(self, m: mjx.Model, d: mjx.Data) -> Tuple[jax.Array, jax.Array]:
+    """RGB uint8 (H, W, 3) and z-depth float32 (H, W) in metres (0 = no return)."""
+    origin, rot = self.camera_pose(d)
+    rays_optical = jp.asarray(self._rays)
+    dirs = rays_optical @ rot.T                   # world directions, optical z = 1
+    t, geom = self._cast(m, d, origin, dirs)
+    hit = (geom >= 0) & (t >= self.near) & (t <= self.far)
+    depth = jp.where(hit, t, 0.0)
+
+    # Lambert shading under a headlight at the camera, from analytic normals at the hit points.
+    safe_geom = jp.maximum(geom, 0)
+    gmat = d.geom_xmat[safe_geom]
+    p_local = jp.einsum("nji,nj->ni", gmat, origin + jp.where(hit, t, 0.0)[:, None] * dirs
+                        - d.geom_xpos[safe_geom])
+    n_local = _local_normals(jp.asarray(self._geom_type)[safe_geom], m.geom_size[safe_geom],
+                             p_local)
+    n_world = jp.einsum("nij,nj->ni", gmat, n_local)
+    view = dirs / jp.linalg.norm(dirs, axis=-1, keepdims=True)
+    lambert = jp.abs(jp.sum(n_world * view, -1))
+    is_mesh = jp.asarray(self._geom_type)[safe_geom] == _MESH_TYPE
+    lambert = jp.where(is_mesh, self._mesh_lambert(depth), lambert)
+    shade = self.ambient + (1.0 - self.ambient) * lambert
+    colour = self._rgba(m)[safe_geom, :3] * shade[:, None]
+
+    # No return: a soft sky-to-ground gradient over the world-up component of the ray.
+    up = jp.clip(0.5 + 0.5 * view[:, 2], 0.0, 1.0)[:, None]
+    background = up * self._sky + (1.0 - up) * self._ground
+    rgb = jp.where(hit[:, None], colour, background)
+    rgb = jp.round(jp.clip(rgb, 0.0, 1.0) * 255.0).astype(jp.uint8)
+    return (rgb.reshape(self.height, self.width, 3),
+            depth.reshape(self.height, self.width).astype(jp.float32))
+
+  def _mesh_lambert(self, depth_flat: jax.Array) -> jax.Array:
+    """|cos| between view rays and normals taken from the depth image (meshes have no analytic
+    normal here)."""
+    z = depth_flat.reshape(self.height, self.width)
+    rays = self._rays.reshape(self.height, self.width, 3)
+    pts = rays * z[..., None]
+    du, dv = jp.gradient(pts, axis=1), jp.gradient(pts, axis=0)
+    n = jp.cross(du, dv)
+    n = n / (jp.linalg.norm(n, axis=-1, keepdims=True) + 1e-12)
+    view = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+    return jp.abs(jp.sum(n * view, -1)).reshape(-1)
