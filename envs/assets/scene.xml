@@ -1,0 +1,142 @@
+<!--
+  One scene for all ten tasks: the Stretch 3, a table, six graspable objects (free bodies) and four
+  fixtures (mocap bodies: trash can, human hand, light switch panel, drawer cabinet). A task moves
+  its target in front of the robot and parks or scatters the rest, so every task shares this model.
+
+  The table's collision surface is an infinite plane at the table height (cheap, and it also
+  carries the parked objects far away); the visible table is a box without collision.
+  Collision bits and geom groups are documented in stretch3.xml.
+  Objects without a collision-friendly shape (bottle, cup) collide as a box of their footprint
+  (group 3, never rendered) and are drawn as cylinders (group 2, no collision).
+-->
+<mujoco model="stretch3_scene">
+  <include file="stretch3.xml"/>
+
+  <visual>
+    <headlight ambient="0.4 0.4 0.4" diffuse="0.6 0.6 0.6"/>
+  </visual>
+
+  <default>
+    <default class="object">
+      <geom group="2" contype="2" conaffinity="9" condim="3" friction="0.8 0.01 0.001"
+            solref="0.01 1"/>
+      <default class="object_collider">
+        <geom group="3" type="box" rgba="0 0 0 0"/>
+      </default>
+      <default class="object_visual">
+        <geom contype="0" conaffinity="0" density="0"/>
+      </default>
+    </default>
+    <default class="fixture">
+      <geom group="0" contype="0" conaffinity="0" density="0"/>
+      <default class="receptacle">
+        <geom type="box" contype="8" rgba="0.25 0.45 0.3 1"/>
+      </default>
+      <default class="finger_fixture">
+        <geom type="box" contype="16" condim="3" friction="0.9 0.01 0.001"/>
+      </default>
+      <default class="support">
+        <geom type="box" contype="1" condim="3" friction="0.9 0.01 0.001"/>
+      </default>
+    </default>
+  </default>
+
+  <worldbody>
+    <light name="top" pos="0 0 3" dir="0 0 -1" directional="true"/>
+    <geom name="floor" type="plane" size="0 0 0.05" group="0" contype="0" conaffinity="0"
+          rgba="0.45 0.45 0.47 1"/>
+    <geom name="table_top" type="box" size="0.55 0.45 0.02" pos="0 0 0.72" group="0"
+          contype="0" conaffinity="0" rgba="0.62 0.48 0.33 1"/>
+    <geom name="table_plane" type="plane" size="0 0 0.05" pos="0 0 0.74" group="3" contype="1"
+          conaffinity="0" condim="3" friction="0.6 0.01 0.001" rgba="0 0 0 0"/>
+
+    <!-- Graspable objects; poses are set at reset (parked far away on the plane by default). -->
+    <body name="apple" pos="4.0 4.0 0.8" childclass="object">
+      <freejoint name="apple"/>
+      <geom name="apple" type="sphere" size="0.04" mass="0.18" rgba="0.8 0.1 0.1 1"/>
+    </body>
+    <body name="medicine_bottle" pos="4.3 4.0 0.8" childclass="object">
+      <freejoint name="medicine_bottle"/>
+      <geom name="medicine_bottle" class="object_collider" size="0.022 0.022 0.045" mass="0.12"/>
+      <geom name="medicine_bottle_body" class="object_visual" type="cylinder" size="0.022 0.045"
+            rgba="0.85 0.5 0.1 1"/>
+    </body>
+    <body name="keys" pos="4.6 4.0 0.8" childclass="object">
+      <freejoint name="keys"/>
+      <geom name="keys" type="box" size="0.028 0.012 0.003" mass="0.04"
+            rgba="0.75 0.72 0.5 1"/>
+    </body>
+    <body name="paperclip" pos="4.9 4.0 0.8" childclass="object">
+      <freejoint name="paperclip"/>
+      <geom name="paperclip" type="box" size="0.017 0.005 0.0012" mass="0.005"
+            rgba="0.75 0.75 0.8 1"/>
+    </body>
+    <body name="hand_sanitizer" pos="5.2 4.0 0.8" childclass="object">
+      <freejoint name="hand_sanitizer"/>
+      <geom name="hand_sanitizer" type="box" size="0.03 0.02 0.06" mass="0.35"
+            rgba="0.3 0.6 0.9 1"/>
+    </body>
+    <body name="cup" pos="5.5 4.0 0.8" childclass="object">
+      <freejoint name="cup"/>
+      <geom name="cup" class="object_collider" size="0.035 0.035 0.045" mass="0.15"/>
+      <geom name="cup_body" class="object_visual" type="cylinder" size="0.035 0.045"
+            rgba="0.9 0.9 0.85 1"/>
+    </body>
+
+    <!-- Fixtures: mocap bodies. Local frame: origin on the table surface, +y faces the robot. -->
+    <body name="trash_can" mocap="true" pos="-4 4 0.74" childclass="fixture">
+      <geom name="trash_can_wall_front" class="receptacle" size="0.11 0.005 0.08" pos="0 0.105 0.08"/>
+      <geom name="trash_can_wall_back" class="receptacle" size="0.11 0.005 0.08" pos="0 -0.105 0.08"/>
+      <geom name="trash_can_wall_left" class="receptacle" size="0.005 0.1 0.08" pos="-0.105 0 0.08"/>
+      <geom name="trash_can_wall_right" class="receptacle" size="0.005 0.1 0.08" pos="0.105 0 0.08"/>
+      <geom name="trash_can_bottom" type="box" size="0.1 0.1 0.002" pos="0 0 0.002"
+            rgba="0.2 0.35 0.25 1"/>
+    </body>
+    <body name="human_hand" mocap="true" pos="-4 5 0.9" childclass="fixture">
+      <geom name="palm" class="support" size="0.045 0.05 0.012" rgba="0.87 0.7 0.58 1"/>
+      <geom name="hand_finger_0" type="capsule" size="0.009 0.03" pos="-0.033 -0.08 0.006"
+            quat="0.707107 0.707107 0 0" rgba="0.87 0.7 0.58 1"/>
+      <geom name="hand_finger_1" type="capsule" size="0.009 0.034" pos="-0.011 -0.085 0.006"
+            quat="0.707107 0.707107 0 0" rgba="0.87 0.7 0.58 1"/>
+      <geom name="hand_finger_2" type="capsule" size="0.009 0.032" pos="0.011 -0.084 0.006"
+            quat="0.707107 0.707107 0 0" rgba="0.87 0.7 0.58 1"/>
+      <geom name="hand_finger_3" type="capsule" size="0.008 0.026" pos="0.033 -0.078 0.006"
+            quat="0.707107 0.707107 0 0" rgba="0.87 0.7 0.58 1"/>
+      <geom name="hand_thumb" type="capsule" size="0.01 0.025" pos="0.065 -0.005 0.006"
+            quat="0.653281 0.270598 0.653281 0.270598" rgba="0.87 0.7 0.58 1"/>
+      <geom name="forearm" type="capsule" size="0.03 0.15" pos="0 0.2 -0.01"
+            quat="0.707107 0.707107 0 0" rgba="0.3 0.35 0.5 1"/>
+    </body>
+    <body name="switch_panel" mocap="true" pos="-4 6 0.74" childclass="fixture">
+      <geom name="switch_stand" type="box" size="0.1 0.01 0.15" pos="0 -0.02 0.15"
+            rgba="0.85 0.85 0.8 1"/>
+      <geom name="switch_plate" class="finger_fixture" size="0.045 0.006 0.065" pos="0 -0.004 0.2"
+            rgba="0.95 0.95 0.95 1"/>
+      <!-- A rocker held by friction: pressing its upper half with more than ~3 N flips it. -->
+      <body name="light_switch" pos="0 0.008 0.2">
+        <joint name="light_switch" type="hinge" axis="1 0 0" range="-0.3 0.3" damping="0.005"
+               frictionloss="0.08" armature="0.001"/>
+        <geom name="light_switch_rocker" class="finger_fixture" size="0.016 0.007 0.03"
+              pos="0 0.003 0" mass="0.02" rgba="0.9 0.9 0.9 1"/>
+      </body>
+    </body>
+    <body name="drawer_cabinet" mocap="true" pos="-4 7 0.74" childclass="fixture">
+      <geom name="cabinet_shell" type="box" size="0.16 0.15 0.09" pos="0 0 0.09"
+            rgba="0.55 0.55 0.6 1"/>
+      <!-- Friction on the slide: a grip that only closes to the handle's width slips off. -->
+      <body name="drawer" pos="0 0 0.09">
+        <joint name="drawer" type="slide" axis="0 1 0" range="0 0.25" damping="8"
+               frictionloss="6" armature="0.05"/>
+        <inertial pos="0 0 0" mass="1" diaginertia="0.01 0.01 0.01"/>
+        <geom name="drawer_front" class="finger_fixture" size="0.14 0.008 0.07" pos="0 0.158 0"
+              rgba="0.7 0.7 0.75 1"/>
+        <geom name="drawer_handle" class="finger_fixture" size="0.006 0.006 0.035"
+              pos="0 0.192 0" rgba="0.1 0.1 0.1 1"/>
+        <geom name="drawer_handle_mount" type="box" size="0.004 0.013 0.004" pos="0 0.176 0.03"
+              rgba="0.1 0.1 0.1 1"/>
+        <geom name="drawer_handle_mount_low" type="box" size="0.004 0.013 0.004"
+              pos="0 0.176 -0.03" rgba="0.1 0.1 0.1 1"/>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>

@@ -1,0 +1,90 @@
+"""The one MuJoCo model shared by all ten tasks, and the static indices into it.
+
+Every task uses the same model (robot, table, six objects, four fixtures); what differs per env
+is data: object poses, mocap poses of the fixtures and per-instance overrides of a few model
+fields (geom sizes, colours, masses). So a batch can mix tasks under one `jax.vmap`.
+"""
+import dataclasses
+from typing import Dict, Tuple
+
+import mujoco
+import numpy as np
+
+from envs import stretch_constants as sc
+
+
+def load_mj_model(timestep: float = 0.005, solver_iterations: int = 6) -> mujoco.MjModel:
+  """Loads envs/assets/scene.xml with the given physics step and solver iterations."""
+  if timestep <= 0.0 or not np.isfinite(timestep):
+    raise ValueError(f"timestep must be a positive number of seconds, got {timestep!r}")
+  if not 1 <= solver_iterations <= 50:
+    raise ValueError(f"solver_iterations must be in [1, 50], got {solver_iterations!r}")
+  model = mujoco.MjModel.from_xml_path(str(sc.SCENE_XML))
+  model.opt.timestep = timestep
+  model.opt.iterations = solver_iterations
+  model.opt.ls_iterations = solver_iterations
+  return model
+
+
+def _id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
+  index = mujoco.mj_name2id(model, kind, name)
+  if index < 0:
+    raise KeyError(f"{kind.name[5:].lower()} {name!r} is not in model {model.names[:16]!r}")
+  return index
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneIndex:
+  """Static addresses into the model (plain ints and tuples, so jit treats them as constants)."""
+  qpos: Dict[str, int]              # joint name -> first qpos address
+  dof: Dict[str, int]               # joint name -> first dof address
+  actuator: Dict[str, int]          # actuator name -> id
+  object_body: Tuple[int, ...]      # in sc.OBJECTS order
+  object_geom: Tuple[int, ...]      # main collision geom of each object
+  object_visual_geoms: Tuple[Tuple[int, ...], ...]  # extra drawn geoms of each object
+  object_qpos: Tuple[int, ...]      # freejoint qpos address (7 values: pos, quat)
+  object_dof: Tuple[int, ...]       # freejoint dof address (6 values)
+  fixture_body: Tuple[int, ...]     # in sc.FIXTURES order
+  fixture_mocap: Tuple[int, ...]    # mocap index of each fixture
+  site: Dict[str, int]
+  sensor_adr: Dict[str, int]        # sensor name -> sensordata address
+  camera: int
+  palm_geom: int
+  gripper_tendon: int
+
+
+def scene_index(model: mujoco.MjModel) -> SceneIndex:
+  """Collects the ids that env, camera and sensors code needs, failing loudly on a missing name."""
+  obj = mujoco.mjtObj
+  joints = sc.BASE_POSE_JOINTS + sc.ARM_JOINTS + sc.FINGER_JOINTS + (sc.SWITCH_JOINT,
+                                                                    sc.DRAWER_JOINT)
+  joint_ids = {name: _id(model, obj.mjOBJ_JOINT, name) for name in joints}
+  object_joint = [_id(model, obj.mjOBJ_JOINT, name) for name in sc.OBJECTS]
+  fixture_body = tuple(_id(model, obj.mjOBJ_BODY, name) for name in sc.FIXTURES)
+  sites = sc.FINGERTIP_SITES + sc.PAD_TOUCH_SITES + (sc.WRIST_FT_SITE, sc.GRASP_CENTER_SITE)
+  sensors = (sc.SENSOR_WRIST_FORCE, sc.SENSOR_WRIST_TORQUE) + sc.SENSOR_PAD_TOUCH
+  return SceneIndex(
+      qpos={n: int(model.jnt_qposadr[j]) for n, j in joint_ids.items()},
+      dof={n: int(model.jnt_dofadr[j]) for n, j in joint_ids.items()},
+      actuator={n: _id(model, obj.mjOBJ_ACTUATOR, n) for n in sc.ACTUATORS},
+      object_body=tuple(_id(model, obj.mjOBJ_BODY, n) for n in sc.OBJECTS),
+      object_geom=tuple(_id(model, obj.mjOBJ_GEOM, n) for n in sc.OBJECTS),
+      object_visual_geoms=tuple(
+          tuple(_id(model, obj.mjOBJ_GEOM, g) for g in sc.OBJECT_VISUAL_GEOMS.get(n, ()))
+          for n in sc.OBJECTS),
+      object_qpos=tuple(int(model.jnt_qposadr[j]) for j in object_joint),
+      object_dof=tuple(int(model.jnt_dofadr[j]) for j in object_joint),
+      fixture_body=fixture_body,
+      fixture_mocap=tuple(int(model.body_mocapid[b]) for b in fixture_body),
+      site={n: _id(model, obj.mjOBJ_SITE, n) for n in sites},
+      sensor_adr={n: int(model.sensor_adr[_id(model, obj.mjOBJ_SENSOR, n)]) for n in sensors},
+      camera=_id(model, obj.mjOBJ_CAMERA, sc.CAMERA),
+      palm_geom=_id(model, obj.mjOBJ_GEOM, sc.PALM_GEOM),
+      gripper_tendon=_id(model, obj.mjOBJ_TENDON, sc.GRIPPER_TENDON),
+  )
+
+
+def collision_pairs(model: mujoco.MjModel) -> int:
+  """Number of candidate geom pairs MJX checks every step (its cost grows with this)."""
+  from mujoco.mjx._src import collision_driver  # pylint: disable=g-import-not-at-top
+  return sum(1 for _ in collision_driver.geom_pairs(model))

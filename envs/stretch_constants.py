@@ -1,0 +1,56 @@
+"""Names and fixed numbers of the simulated Stretch 3 and its scene (envs/assets/*.xml)."""
+import pathlib
+
+ASSETS_DIR = pathlib.Path(__file__).parent / "assets"
+ROBOT_XML = ASSETS_DIR / "stretch3.xml"
+SCENE_XML = ASSETS_DIR / "scene.xml"
+
+# Base pose joints, randomised at reset (not actuated).
+BASE_POSE_JOINTS = ("base_x", "base_y", "base_yaw")
+ARM_JOINTS = ("base_translate", "lift", "arm", "wrist_yaw", "wrist_pitch", "wrist_roll")
+FINGER_JOINTS = ("left_finger", "right_finger")
+# Position actuators in actuator-id order; `gripper` drives the aperture (m) between the pads.
+ACTUATORS = ("base_translate", "lift", "arm", "wrist_yaw", "wrist_pitch", "wrist_roll", "gripper")
+GRIPPER_TENDON = "gripper_aperture"
+
+CAMERA = "d405"
+# Bodies whose geoms the wrist camera must not see (its own housing).
+CAMERA_EXCLUDE_BODIES = ("d405",)
+WRIST_FT_SITE = "wrist_ft"
+FINGERTIP_SITES = ("left_fingertip", "right_fingertip")
+PAD_TOUCH_SITES = ("left_pad_touch", "right_pad_touch")
+GRASP_CENTER_SITE = "grasp_center"
+SENSOR_WRIST_FORCE = "wrist_force"
+SENSOR_WRIST_TORQUE = "wrist_torque"
+SENSOR_PAD_TOUCH = ("left_pad_touch", "right_pad_touch")
+
+# Geom groups: 0 world/fixtures, 1 robot, 2 objects, 3 collision-only proxies (never rendered).
+RENDER_GEOM_GROUPS = (1, 1, 1, 0, 0, 0)  # mjx.ray geomgroup mask over groups 0..5
+COLLISION_ONLY_GROUP = 3
+# Collision bits (contype): objects collide with supports, receptacles and pads; pads with
+# supports, objects and finger fixtures; nothing else collides.
+BIT_SUPPORT, BIT_OBJECT, BIT_PAD, BIT_RECEPTACLE, BIT_FINGER_FIXTURE = 1, 2, 4, 8, 16
+
+TABLE_HEIGHT = 0.74  # m, the collision plane `table_plane`
+TABLE_HALF_EXTENT = (0.55, 0.45)  # m, the visible table top around the world origin
+
+# Graspable free bodies; each has a freejoint and a main (collision) geom of the same name.
+OBJECTS = ("apple", "medicine_bottle", "keys", "paperclip", "hand_sanitizer", "cup")
+# Extra geoms drawn with an object (no collision), scaled with its instance.
+OBJECT_VISUAL_GEOMS = {"medicine_bottle": ("medicine_bottle_body",), "cup": ("cup_body",)}
+# Mocap fixtures. Local frame: origin on the table surface, +y faces the robot.
+FIXTURES = ("trash_can", "human_hand", "switch_panel", "drawer_cabinet")
+SWITCH_JOINT = "light_switch"
+DRAWER_JOINT = "drawer"
+PALM_GEOM = "palm"
+PALM_HEIGHT_RANGE = (0.12, 0.22)  # m above the table, where the human hand is held
+TRASH_CAN_INNER_HALF = 0.1  # m, inner half width of the can
+TRASH_CAN_HEIGHT = 0.16  # m, rim above the table
+
+# Switch states (rad on `light_switch`): starts on (upper half sticking out), off past +0.1.
+SWITCH_ON_ANGLE = -0.25
+SWITCH_OFF_THRESHOLD = 0.1
+DRAWER_OPEN_DISTANCE = 0.10  # m of slide travel counted as opened
+
+# D405 colour intrinsics at 640x480 (fx, fy, cx, cy).
+D405_INTRINSICS_640x480 = (431.125, 430.667, 311.508, 237.872)
