@@ -271,3 +271,34 @@ def original_loss(pred: dict, target: dict, pos_weight: float = 100.0):
       yaw=F.mse_loss(pred["yaw"], target["yaw"]))
   total = sum(LOSS_WEIGHTS[k] * v for k, v in parts.items())
   return total, parts
+
+
+# -------------------------------------------------------------------------- AugReg .npz (timm way)
+@torch.no_grad()
+def load_augreg_npz(vit: VisionTransformer, npz: dict) -> None:
+  """Loads a vision_transformer-layout `.npz` as timm's `_load_weights` does, then widens the
+  patch kernel to RGB-D as the original does (channel 3 = mean of RGB, RGB bias dropped)."""
+  t = lambda a: torch.as_tensor(a, dtype=torch.float32)
+  kernel = t(npz["embedding/kernel"]).permute(3, 2, 0, 1)  # HWIO -> OIHW
+  vit.patch_embed.proj.weight.copy_(torch.cat([kernel, kernel.mean(1, keepdim=True)], 1)
+                                    if vit.patch_embed.proj.weight.shape[1] == 4 else kernel)
+  vit.cls_token.copy_(t(npz["cls"]))
+  vit.pos_embed.copy_(t(npz["Transformer/posembed_input/pos_embedding"]))
+  vit.norm.weight.copy_(t(npz["Transformer/encoder_norm/scale"]))
+  vit.norm.bias.copy_(t(npz["Transformer/encoder_norm/bias"]))
+  for i, block in enumerate(vit.blocks):
+    p = f"Transformer/encoderblock_{i}/"
+    mha = p + "MultiHeadDotProductAttention_1/"
+    block.norm1.weight.copy_(t(npz[p + "LayerNorm_0/scale"]))
+    block.norm1.bias.copy_(t(npz[p + "LayerNorm_0/bias"]))
+    block.attn.qkv.weight.copy_(torch.cat(
+        [t(npz[f"{mha}{n}/kernel"]).flatten(1).T for n in ("query", "key", "value")]))
+    block.attn.qkv.bias.copy_(torch.cat(
+        [t(npz[f"{mha}{n}/bias"]).reshape(-1) for n in ("query", "key", "value")]))
+    block.attn.proj.weight.copy_(t(npz[mha + "out/kernel"]).permute(2, 0, 1).flatten(1))
+    block.attn.proj.bias.copy_(t(npz[mha + "out/bias"]))
+    block.norm2.weight.copy_(t(npz[p + "LayerNorm_2/scale"]))
+    block.norm2.bias.copy_(t(npz[p + "LayerNorm_2/bias"]))
+    for r, fc in enumerate((block.mlp.fc1, block.mlp.fc2)):
+      fc.weight.copy_(t(npz[f"{p}MlpBlock_3/Dense_{r}/kernel"]).T)
+      fc.bias.copy_(t(npz[f"{p}MlpBlock_3/Dense_{r}/bias"]))
