@@ -19,7 +19,7 @@
     <geom name="block" contype="0" conaffinity="0" type="box" size="0.02 0.02 0.02" pos="0 0.12 0.72" euler="0 0 0.5" rgba="0.8 0.3 0.8 1"/>
     <geom name="wedge" contype="0" conaffinity="0" type="mesh" mesh="wedge" pos="-0.02 -0.16 0.7" rgba="0.2 0.8 0.8 1"/>
     <!-- A post that stands between the pads, to be squeezed. -->
-    <geom name="post" type="box" size="0.015 0.01 0.08" pos="0 0 0.78" rgba="0.9 0.5 0.1 1"/>
+    <geom name="post" type="box" size="0.015 0.01 0.09" pos="0 0 0.79" rgba="0.9 0.5 0.1 1"/>
 
     <body name="wrist" pos="0 0 1.0">
       <geom name="wrist_link" type="box" size="0.02 0.02 0.03" pos="0 0 0.03" rgba="0.2 0.2 0.2 1" mass="0.2"/>

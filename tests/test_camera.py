@@ -1,0 +1,127 @@
+"""The ray-cast RGB-D camera: intrinsics, frames, depth against MuJoCo's OpenGL renderer, vmap."""
+import os
+import pathlib
+
+import jax
+import jax.numpy as jp
+import mujoco
+from mujoco import mjx
+import numpy as np
+import pytest
+
+from envs import camera as camera_lib
+
+SCENE = pathlib.Path(__file__).parent / "assets" / "camera_sensor_scene.xml"
+HEIGHT, WIDTH = 48, 64
+
+
+@pytest.fixture(scope="module")
+def scene():
+  mj_model = mujoco.MjModel.from_xml_path(str(SCENE))
+  mj_data = mujoco.MjData(mj_model)
+  mujoco.mj_forward(mj_model, mj_data)
+  cam = camera_lib.RayCamera(mj_model, "d405", HEIGHT, WIDTH)
+  render = jax.jit(cam.render)
+  mx, dx = mjx.put_model(mj_model), mjx.put_data(mj_model, mj_data)
+  rgb, depth = render(mx, dx)
+  return dict(mj_model=mj_model, mj_data=mj_data, cam=cam, render=render, mx=mx, dx=dx,
+              rgb=np.asarray(rgb), depth=np.asarray(depth))
+
+
+def test_intrinsics_are_d405_scaled_to_render_size(scene):
+  full = camera_lib.RayCamera(scene["mj_model"], "d405", 480, 640)
+  np.testing.assert_allclose(full.intrinsics, [431.125, 430.667, 311.508, 237.872], rtol=1e-6)
+  np.testing.assert_allclose(scene["cam"].intrinsics,
+                             [431.125 * 64 / 640, 430.667 * 48 / 480, 311.508 * 64 / 640,
+                              237.872 * 48 / 480], rtol=1e-6)
+
+
+def test_bad_arguments_raise(scene):
+  with pytest.raises(ValueError, match="no camera named"):
+    camera_lib.RayCamera(scene["mj_model"], "nope", 8, 8)
+  with pytest.raises(ValueError, match="no body named"):
+    camera_lib.RayCamera(scene["mj_model"], "d405", 8, 8, exclude_bodies=("nope",))
+  with pytest.raises(ValueError, match="near < far"):
+    camera_lib.RayCamera(scene["mj_model"], "d405", 8, 8, near=2.0, far=1.0)
+
+
+def test_render_shapes_and_values(scene):
+  rgb, depth = scene["rgb"], scene["depth"]
+  assert rgb.shape == (HEIGHT, WIDTH, 3) and rgb.dtype == np.uint8
+  assert depth.shape == (HEIGHT, WIDTH) and depth.dtype == np.float32
+  assert np.isfinite(depth).all() and (depth >= 0).all()
+  hit = depth > 0
+  # The table fills the view; the nearest surfaces are the finger roots, about 5 cm away.
+  assert hit.mean() > 0.95
+  assert depth[hit].min() > 0.03 and depth[hit].max() < 0.5
+  assert len(np.unique(rgb.reshape(-1, 3), axis=0)) > 20  # shaded, several colours
+
+
+def test_camera_frame_is_opencv_optical(scene):
+  """The table lies ahead (+z); world +x is image right; points project back onto their pixels."""
+  cam, dx = scene["cam"], scene["dx"]
+  pos, rot = cam.camera_pose(dx)
+  np.testing.assert_allclose(np.asarray(rot.T @ rot), np.eye(3), atol=1e-6)
+  table_point = np.array([0.0, 0.05, 0.7])
+  p_cam = np.asarray(cam.to_camera_frame(table_point, dx))
+  assert p_cam[2] > 0
+  right = np.asarray(cam.to_camera_frame(table_point + [0.05, 0, 0], dx))
+  assert right[0] > p_cam[0]
+  u, v = np.asarray(cam.project(p_cam))
+  # The depth at that pixel is the point's z-depth (the table is flat there).
+  assert scene["depth"][int(round(v)), int(round(u))] == pytest.approx(p_cam[2], abs=3e-3)
+
+
+def test_cylinder_is_seen(scene):
+  """mjx.ray skips cylinders; the camera's own intersector must find the can's top cap."""
+  m, d, cam = scene["mj_model"], scene["mj_data"], scene["cam"]
+  can = m.geom("can").id
+  top = d.geom_xpos[can] + d.geom_xmat[can].reshape(3, 3)[:, 2] * m.geom_size[can][1]
+  p_cam = np.asarray(cam.to_camera_frame(top, scene["dx"]))
+  u, v = np.asarray(cam.project(p_cam))
+  assert scene["depth"][int(round(v)), int(round(u))] == pytest.approx(p_cam[2], abs=3e-3)
+  can_green = scene["rgb"][int(round(v)), int(round(u))]
+  assert can_green[1] > can_green[0] and can_green[1] > can_green[2]
+
+
+def _gl_depth(mj_model, mj_data, intrinsics):
+  from envs import video
+  try:
+    gl = video.GLCamera(mj_model, "d405", HEIGHT, WIDTH, intrinsics=intrinsics)
+  except Exception as e:  # noqa: BLE001 - any GL context failure means no backend here
+    pytest.skip(f"no OpenGL backend (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {e}")
+  with gl:
+    return gl.depth(mj_data)
+
+
+def test_depth_matches_opengl_renderer(scene):
+  gl_depth = _gl_depth(scene["mj_model"], scene["mj_data"], scene["cam"].intrinsics)
+  depth = scene["depth"]
+  both = (depth > 0) & (gl_depth > 0)
+  assert both.mean() > 0.95
+  err = np.abs(depth - gl_depth)[both]
+  assert np.median(err) < 1e-3, f"median |ray - GL| = {np.median(err):.2e} m"
+  # Disagreements live only on silhouette edges.
+  assert np.mean(err > 5e-3) < 0.05
+
+
+def test_vmap_over_envs_with_instance_overrides(scene):
+  """Per-env geom sizes and colours (as tasks override them) change each env's image."""
+  mx, dx, render, m = scene["mx"], scene["dx"], scene["render"], scene["mj_model"]
+  ball = m.geom("ball").id
+  sizes = jp.stack([mx.geom_size, mx.geom_size.at[ball, 0].set(0.05)])
+  rgbas = jp.stack([mx.geom_rgba, mx.geom_rgba.at[ball].set(jp.array([0.1, 0.1, 0.9, 1.0]))])
+
+  def render_one(size, rgba, d):
+    return scene["cam"].render(mx.replace(geom_size=size, geom_rgba=rgba), d)
+
+  batch_d = jax.tree_util.tree_map(lambda x: jp.stack([x, x]), dx)
+  rgb, depth = jax.jit(jax.vmap(render_one))(sizes, rgbas, batch_d)
+  assert rgb.shape == (2, HEIGHT, WIDTH, 3) and depth.shape == (2, HEIGHT, WIDTH)
+  np.testing.assert_allclose(np.asarray(depth[0]), scene["depth"], atol=1e-6)
+  np.testing.assert_array_equal(np.asarray(rgb[0]), scene["rgb"])
+  grown = np.asarray(depth[1]) != scene["depth"]
+  assert grown.sum() > 5  # the bigger ball covers more pixels, nearer the camera
+  assert (np.asarray(depth[1])[grown] <= scene["depth"][grown] + 1e-6).all()
+  blue = np.asarray(rgb[1])[grown]
+  assert (blue[:, 2] > blue[:, 0]).all()
