@@ -1,0 +1,402 @@
+"""The pieces of the trainer: train state, jitted train/eval steps, checkpoints and metric writers.
+
+train.py reads top to bottom and calls into this file; fsjax/evaluate.py reuses the eval pieces.
+
+Checkpoints (Orbax) live under `<workdir>/checkpoints/{latest,best}`. Each step folder holds three
+items: `state` (TrainState), `data` (the train iterator's position, JSON) and `config` (the resolved
+config, JSON), so a checkpoint describes itself. `<workdir>/config.json` holds the same config.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from typing import Any, Callable, Dict, Iterable, Mapping, Optional, Tuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from jax.sharding import NamedSharding, PartitionSpec
+
+from fsjax import goals, losses, metrics
+from fsjax.data import augment
+from fsjax.models import forcesight
+
+DATA_AXIS = "data"
+PyTree = Any
+
+
+@flax.struct.dataclass
+class TrainState:
+  step: jax.Array       # () int32, number of updates applied
+  params: PyTree        # fp32, whatever the compute dtype
+  opt_state: PyTree
+  rng: jax.Array        # key data, split once per step (colour jitter)
+
+
+class NonFiniteLossError(RuntimeError):
+  """Training produced a NaN/Inf loss; the message names the first bad step."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Config, optimizer, state.
+
+
+def config_to_json(config: ml_collections.ConfigDict) -> Dict[str, Any]:
+  """A resolved config as plain JSON-able python (tuples become lists)."""
+  return json.loads(config.to_json_best_effort())
+
+
+def config_from_json(data: Mapping[str, Any]) -> ml_collections.ConfigDict:
+  """Inverse of config_to_json: lists go back to tuples, as config files write them."""
+  def fix(x):
+    if isinstance(x, dict):
+      return {k: fix(v) for k, v in x.items()}
+    if isinstance(x, list):
+      return tuple(fix(v) for v in x)
+    return x
+  return ml_collections.ConfigDict(fix(dict(data)))
+
+
+def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
+  """Adam at a constant rate, no weight decay and no clipping, as the original."""
+  lr = config.train.learning_rate
+  if not (isinstance(lr, (int, float)) and lr > 0 and math.isfinite(lr)):
+    raise ValueError(f"config.train.learning_rate must be a positive number, got {lr!r}")
+  return optax.adam(lr)
+
+
+def create_state(config: ml_collections.ConfigDict,
+                 optimizer: optax.GradientTransformation) -> TrainState:
+  """A fresh TrainState from config.seed (run under jit / eval_shape)."""
+  init_rng, state_rng = jax.random.split(jax.random.PRNGKey(config.seed))
+  params = forcesight.init_params(config, init_rng)
+  return TrainState(step=jnp.zeros((), jnp.int32), params=params,
+                    opt_state=optimizer.init(params), rng=state_rng)
+
+
+def tree_norm(tree: PyTree) -> jax.Array:
+  return optax.global_norm(jax.tree.map(lambda x: x.astype(jnp.float32), tree))
+
+
+# ---------------------------------------------------------------------------------------------
+# Devices, mesh and shardings: data parallel over every local device.
+
+
+def make_mesh() -> jax.sharding.Mesh:
+  return jax.make_mesh((jax.local_device_count(),), (DATA_AXIS,),
+                       axis_types=(jax.sharding.AxisType.Auto,))
+
+
+def replicated(mesh) -> NamedSharding:
+  return NamedSharding(mesh, PartitionSpec())
+
+
+def batch_sharding(mesh) -> NamedSharding:
+  return NamedSharding(mesh, PartitionSpec(DATA_AXIS))
+
+
+def check_batch_size(batch_size: int, mesh) -> None:
+  devices = mesh.devices.size
+  if batch_size % devices:
+    raise ValueError(f"config.data.batch_size={batch_size} must be a multiple of the number of "
+                     f"devices ({devices})")
+
+
+def device_batch(batch: Mapping[str, np.ndarray], sharding: NamedSharding) -> Dict[str, jax.Array]:
+  """The numeric fields of a host batch, placed with the batch axis split over the mesh."""
+  numeric = {k: v for k, v in batch.items()
+             if isinstance(v, np.ndarray) and v.dtype.kind in "biuf"}
+  return jax.device_put(numeric, sharding)
+
+
+# ---------------------------------------------------------------------------------------------
+# The forward pass shared by the train and eval steps.
+
+
+def _forward(model, params, batch, config, text_tokens, text_mask, rgb, train):
+  rgbd = forcesight.preprocess(rgb, batch["depth"], config.model)
+  prompt = batch["prompt_id"]
+  return model.apply({"params": params}, rgbd, text_tokens[prompt], text_mask[prompt],
+                     train=train)
+
+
+def make_train_step(model, optimizer, config, text_tokens, text_mask) -> Callable:
+  """(state, batch) -> (state, metrics); metrics are scalars, still on device."""
+  text_tokens, text_mask = jnp.asarray(text_tokens), jnp.asarray(text_mask)
+
+  def train_step(state: TrainState, batch):
+    rng, jitter_rng = jax.random.split(state.rng)
+    rgb = augment.augment_batch(jitter_rng, batch["rgb"], config.data)  # jitters if data.augment
+    targets = losses.compute_targets(batch, config)
+
+    def loss_of(params):
+      outputs = _forward(model, params, batch, config, text_tokens, text_mask, rgb, train=True)
+      return losses.loss_fn(outputs, targets, config)
+
+    (loss, parts), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state, rng=rng)
+    step_metrics = {f"train/{k}": v for k, v in parts.items()}
+    step_metrics["train/loss"] = loss
+    step_metrics["train/grad_norm"] = tree_norm(grads)
+    step_metrics["train/param_norm"] = tree_norm(params)
+    return new_state, step_metrics
+
+  return train_step
+
+
+def make_eval_step(model, config, text_tokens, text_mask) -> Callable:
+  """(params, batch) -> (loss parts summed over valid examples, per-example metrics, affordance).
+
+  Loss parts are batch means times the batch's valid count, so that summing over batches and
+  dividing by the total count gives an example-weighted mean.
+  """
+  text_tokens, text_mask = jnp.asarray(text_tokens), jnp.asarray(text_mask)
+
+  def eval_step(params, batch):
+    outputs = _forward(model, params, batch, config, text_tokens, text_mask, batch["rgb"],
+                       train=False)
+    targets = losses.compute_targets(batch, config)
+    _, parts = losses.loss_fn(outputs, targets, config)
+    count = jnp.sum(batch["valid"].astype(jnp.float32))
+    goal = goals.decode(outputs, batch["intrinsics"],
+                        depth_output_scale=config.model.depth_output_scale)
+    per_example = metrics.per_example(goal, batch)
+    affordance = jax.nn.softmax(
+        outputs.affordance_logits.astype(jnp.float32).reshape(outputs.affordance_logits.shape[0],
+                                                              -1), axis=-1)
+    return ({k: v * count for k, v in parts.items()} | {"count": count}, per_example,
+            affordance.reshape(outputs.affordance_logits.shape))
+
+  return eval_step
+
+
+TARGET_FIELDS = ("goal_fingertips", "goal_applied_force", "goal_grip_force", "primitive_index")
+
+
+@flax.struct.dataclass
+class EvalResult:
+  """One pass over an evaluation split; arrays hold the valid examples only, in order."""
+  loss: Dict[str, float]             # example-weighted mean of each loss part and 'total'
+  per_example: Dict[str, np.ndarray]  # fsjax.metrics.per_example values, (N,)
+  task_ids: np.ndarray               # (N,) int32, index into DatasetInfo.tasks
+  targets: Dict[str, np.ndarray]     # TARGET_FIELDS of the examples (for the baseline)
+  images: Optional[Tuple[np.ndarray, np.ndarray]]  # a few (rgb, affordance map) for overlays
+
+
+def evaluate(eval_step: Callable, params, batches: Iterable, sharding, max_batches: int = 0,
+             num_images: int = 0) -> EvalResult:
+  """Runs `eval_step` over `batches` (at most `max_batches` when > 0); only valid rows count."""
+  sums: Dict[str, float] = {}
+  rows: Dict[str, list] = {}
+  images = None
+  for i, batch in enumerate(batches):
+    if max_batches and i >= max_batches:
+      break
+    parts, values, affordance = eval_step(params, device_batch(batch, sharding))
+    parts, values = jax.device_get((parts, values))
+    for k, v in parts.items():
+      sums[k] = sums.get(k, 0.0) + float(v)
+    valid = np.asarray(batch["valid"], bool)
+    host = dict(values, task_id=batch["task_id"], **{k: batch[k] for k in TARGET_FIELDS})
+    for k, v in host.items():
+      rows.setdefault(k, []).append(np.asarray(v)[valid])
+    if images is None and num_images:
+      images = (np.asarray(batch["rgb"])[valid][:num_images],
+                np.asarray(jax.device_get(affordance))[valid][:num_images])
+  count = sums.pop("count", 0.0)
+  if count == 0:
+    raise ValueError("the evaluation split produced no valid examples")
+  merged = {k: np.concatenate(v) for k, v in rows.items()}
+  return EvalResult(
+      loss={k: v / count for k, v in sums.items()},
+      per_example={k: merged[k] for k in values},
+      task_ids=merged["task_id"],
+      targets={k: merged[k] for k in TARGET_FIELDS},
+      images=images)
+
+
+def affordance_overlay(rgb: np.ndarray, affordance: np.ndarray) -> np.ndarray:
+  """(N,H,W,3) uint8 and (N,H,W) softmax maps -> (N,H,W,3) float in [0,1], the map in red."""
+  heat = affordance / np.maximum(affordance.max(axis=(1, 2), keepdims=True), 1e-12)
+  image = rgb.astype(np.float32) / 255.0
+  image = 0.5 * image
+  image[..., 0] = np.clip(image[..., 0] + heat, 0.0, 1.0)
+  return image
+
+
+# ---------------------------------------------------------------------------------------------
+# Non-finite losses: checked on the host at log points, before anything is saved.
+
+
+def first_non_finite(history: list) -> Optional[Tuple[int, float]]:
+  """(step, loss) of the first NaN/Inf loss in [(step, metrics)], or None."""
+  for step, values in history:
+    loss = float(values["train/loss"])
+    if not math.isfinite(loss):
+      return step, loss
+  return None
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoints.
+
+
+class Checkpoints:
+  """The latest checkpoint (every checkpoint_every steps) and the best one by validation loss."""
+
+  ITEMS = ("state", "data", "config")
+
+  def __init__(self, workdir: str, config: ml_collections.ConfigDict, read_only: bool = False):
+    root = os.path.abspath(os.path.join(workdir, "checkpoints"))
+    self.config_json = config_to_json(config)
+
+    def manager(name, **kw):
+      options = ocp.CheckpointManagerOptions(max_to_keep=max(1, config.train.max_to_keep),
+                                             create=not read_only, read_only=read_only, **kw)
+      return ocp.CheckpointManager(os.path.join(root, name), options=options,
+                                   item_names=self.ITEMS)
+
+    self.latest = manager("latest")
+    self.best = manager("best", best_fn=lambda m: m["val_loss"], best_mode="min")
+    if not read_only:
+      with open(os.path.join(workdir, "config.json"), "w") as f:
+        json.dump(self.config_json, f, indent=2, sort_keys=True)
+
+  def _args(self, state, data_position):
+    return ocp.args.Composite(state=ocp.args.StandardSave(state),
+                              data=ocp.args.JsonSave(data_position),
+                              config=ocp.args.JsonSave(self.config_json))
+
+  def save_latest(self, step: int, state: TrainState, data_position) -> None:
+    if self.latest.latest_step() != step:
+      self.latest.save(step, args=self._args(state, data_position))
+
+  def best_val_loss(self) -> float:
+    step = self.best.best_step()
+    if step is None:
+      return math.inf
+    for info in self.best._checkpoints:  # pylint: disable=protected-access
+      if info.step == step and info.metrics:
+        return float(info.metrics["val_loss"])
+    return math.inf
+
+  def save_best(self, step: int, state: TrainState, data_position, val_loss: float) -> bool:
+    """Saves only when `val_loss` beats the best so far; returns whether it did."""
+    if not val_loss < self.best_val_loss():
+      return False
+    self.best.save(step, args=self._args(state, data_position), metrics={"val_loss": val_loss},
+                   force=True)
+    return True
+
+  def restore_latest(self, abstract_state: TrainState):
+    """-> (state, data position) of the latest checkpoint, or None when there is none."""
+    step = self.latest.latest_step()
+    if step is None:
+      return None
+    restored = self.latest.restore(step, args=ocp.args.Composite(
+        state=ocp.args.StandardRestore(abstract_state), data=ocp.args.JsonRestore()))
+    return restored.state, restored.data
+
+  def wait(self) -> None:
+    self.latest.wait_until_finished()
+    self.best.wait_until_finished()
+
+  def close(self) -> None:
+    self.latest.close()
+    self.best.close()
+
+
+def _checkpoint_step_dir(workdir: str, which: str) -> Tuple[ocp.CheckpointManager, int]:
+  path = os.path.abspath(os.path.join(workdir, "checkpoints", which))
+  if not os.path.isdir(path):
+    raise FileNotFoundError(f"no {which} checkpoint under {workdir} (expected {path})")
+  manager = ocp.CheckpointManager(path, options=ocp.CheckpointManagerOptions(read_only=True),
+                                  item_names=Checkpoints.ITEMS)
+  step = manager.best_step() if which == "best" else manager.latest_step()
+  if step is None:
+    step = manager.latest_step()
+  if step is None:
+    raise FileNotFoundError(f"{path} holds no finished checkpoint")
+  return manager, step
+
+
+def load_checkpoint_config(workdir: str, which: str = "best") -> ml_collections.ConfigDict:
+  manager, step = _checkpoint_step_dir(workdir, which)
+  data = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore())).config
+  return config_from_json(data)
+
+
+def load_params(workdir: str, config: ml_collections.ConfigDict, which: str = "best"):
+  """Params of the `which` ('best' or 'latest') checkpoint, restored to `config`'s model shapes.
+
+  Raises ValueError when the checkpoint's model does not match `config.model`.
+  """
+  manager, step = _checkpoint_step_dir(workdir, which)
+  saved = config_from_json(manager.restore(
+      step, args=ocp.args.Composite(config=ocp.args.JsonRestore())).config)
+  mismatch = model_config_mismatch(saved.model, config.model)
+  if mismatch:
+    raise ValueError(f"the checkpoint in {workdir} was trained with a different model: {mismatch}")
+  abstract = jax.eval_shape(lambda: create_state(config, make_optimizer(config)))
+  state = manager.restore(step, args=ocp.args.Composite(
+      state=ocp.args.StandardRestore(abstract))).state
+  return state.params, step
+
+
+def model_config_mismatch(saved: ml_collections.ConfigDict,
+                          requested: ml_collections.ConfigDict) -> str:
+  """'' when equal, else 'key: saved vs requested' for each differing model key."""
+  a, b = config_to_json(saved), config_to_json(requested)
+  diffs = [f"model.{k}: checkpoint {a.get(k)!r} vs requested {b.get(k)!r}"
+           for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+  return "; ".join(diffs)
+
+
+# ---------------------------------------------------------------------------------------------
+# Metric writers: TensorBoard scalars and images, plus a JSON-lines file of every logged value.
+
+
+class MetricWriter:
+
+  def __init__(self, workdir: str):
+    from tensorboardX import SummaryWriter  # Imported here: it is slow and only the trainer needs it.
+    self.tb = SummaryWriter(os.path.join(workdir, "tensorboard"))
+    self.jsonl = open(os.path.join(workdir, "metrics.jsonl"), "a")
+
+  def scalars(self, step: int, values: Mapping[str, float]) -> None:
+    values = {k: float(v) for k, v in values.items()}
+    for k, v in values.items():
+      self.tb.add_scalar(k, v, step)
+    self.jsonl.write(json.dumps({"step": int(step), **values}) + "\n")
+    self.jsonl.flush()
+
+  def images(self, step: int, tag: str, images: np.ndarray) -> None:
+    self.tb.add_images(tag, images, step, dataformats="NHWC")
+
+  def close(self) -> None:
+    self.tb.close()
+    self.jsonl.close()
+
+
+class Throughput:
+  """Images per second between calls."""
+
+  def __init__(self, batch_size: int):
+    self.batch_size, self.time, self.steps = batch_size, time.perf_counter(), 0
+
+  def tick(self) -> None:
+    self.steps += 1
+
+  def rate(self) -> float:
+    now = time.perf_counter()
+    rate = self.steps * self.batch_size / max(now - self.time, 1e-9)
+    self.time, self.steps = now, 0
+    return rate

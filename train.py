@@ -1,0 +1,216 @@
+"""Trains ForceSight, evaluates it offline and prints a summary next to the train-mean baseline.
+
+Command (the embedded default: the tiny config on the default simulated dataset, CPU):
+  python train.py
+Other configs and overrides:
+  python train.py --config=fsjax/configs/small.py --workdir=runs/small \
+      --config.data.data_dir=DATA --config.train.num_steps=20000
+
+A run resumes from `<workdir>/checkpoints/latest` when there is one, with the same data order, so a
+killed run restarted with the same flags continues exactly where it left off. TensorBoard logs go
+to `<workdir>/tensorboard`, every logged scalar also to `<workdir>/metrics.jsonl`.
+"""
+import os
+import sys
+
+from fsjax import _platform  # noqa: F401  (XLA flags, before jax is imported)
+
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", "fsjax/configs/tiny.py", "Config file; override fields with --config.a.b=value.",
+    lock_config=True)
+_WORKDIR = flags.DEFINE_string("workdir", "runs/tiny", "Checkpoints, logs and the saved config.")
+DEFAULT_DATA_DIR = "data"
+
+
+def closed_loop_summary(config, params, workdir):
+  """Closed-loop success per task from batched MJX rollouts; skipped while envs/rollout.py is absent.
+
+  The hook point for `envs.rollout.closed_loop_summary(config, params, workdir) -> {task: rate}`.
+  """
+  try:
+    from envs import rollout
+  except ImportError:
+    print("Closed-loop evaluation skipped: envs/rollout.py is not available yet.")
+    return None
+  if not hasattr(rollout, "closed_loop_summary"):
+    print("Closed-loop evaluation skipped: envs.rollout has no closed_loop_summary().")
+    return None
+  return rollout.closed_loop_summary(config, params, workdir)
+
+
+def resolve_data_dir(config) -> None:
+  """An empty config.data.data_dir means the default simulated dataset, generated on first use."""
+  if config.data.data_dir:
+    return
+  try:
+    from envs import generate
+  except ImportError:
+    raise SystemExit("train.py: error: config.data.data_dir is empty and envs/generate.py (the "
+                     "simulated dataset generator) is not available yet; pass "
+                     "--config.data.data_dir=DIR") from None
+  with config.unlocked():
+    config.data.data_dir = os.fspath(generate.ensure_default_dataset(DEFAULT_DATA_DIR))
+
+
+def train_and_evaluate(config, workdir: str) -> dict:
+  """The whole run; returns the offline report (see fsjax.evaluate.offline_report)."""
+  import jax
+  import numpy as np
+  from tqdm import tqdm
+
+  from fsjax import evaluate, train_lib
+  from fsjax.data import pipeline
+  from fsjax.models import forcesight, text
+
+  # ----------------------------------------------------------------------------- config
+  os.makedirs(workdir, exist_ok=True)
+  resolve_data_dir(config)
+  tc = config.train
+
+  # ----------------------------------------------------------------------------- devices / mesh
+  mesh = train_lib.make_mesh()
+  train_lib.check_batch_size(config.data.batch_size, mesh)
+  data_sharding = train_lib.batch_sharding(mesh)
+  repl = train_lib.replicated(mesh)
+  print(f"Devices: {jax.local_device_count()} x {jax.devices()[0].platform}")
+
+  # ----------------------------------------------------------------------------- data
+  train_data, info = pipeline.load_split(config, config.data.train_split)
+  eval_data, _ = pipeline.load_split(config, config.data.eval_split)
+  print(f"Data: {info.data_dir} ({info.num_examples}), {len(info.prompts)} prompts")
+
+  # ----------------------------------------------------------------------------- model + text table
+  model = forcesight.build_model(config)
+  table = text.PromptTable(text.build_text_encoder(config.text), info.prompts)
+  if table.prompts != list(info.prompts):
+    raise ValueError("the dataset's prompt vocabulary has duplicates")
+
+  # ----------------------------------------------------------------------------- optimizer
+  optimizer = train_lib.make_optimizer(config)
+
+  # ----------------------------------------------------------------------------- state (shapes first)
+  abstract_state = jax.eval_shape(lambda: train_lib.create_state(config, optimizer))
+  state_sharding = jax.tree.map(lambda _: repl, abstract_state)
+  abstract_state = jax.tree.map(
+      lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract_state,
+      state_sharding)
+
+  # ----------------------------------------------------------------------------- checkpoint / resume
+  checkpoints = train_lib.Checkpoints(workdir, config)
+  restored = checkpoints.restore_latest(abstract_state)
+  if restored is None:
+    state = jax.jit(lambda: train_lib.create_state(config, optimizer),
+                    out_shardings=state_sharding)()
+    start_step = 0
+  else:
+    state, position = restored
+    start_step = int(position["batches_consumed"])
+    print(f"Resumed from step {start_step} ({workdir}).")
+
+  # ----------------------------------------------------------------------------- step functions
+  train_step = jax.jit(
+      train_lib.make_train_step(model, optimizer, config, table.tokens, table.mask),
+      in_shardings=(state_sharding, data_sharding), out_shardings=(state_sharding, repl),
+      donate_argnums=0)
+  eval_step = jax.jit(train_lib.make_eval_step(model, config, table.tokens, table.mask),
+                      in_shardings=(repl, data_sharding), out_shardings=repl)
+
+  def run_eval(params, num_images=0):
+    return train_lib.evaluate(eval_step, params, pipeline.iterate(eval_data, config),
+                              data_sharding, tc.eval_batches, num_images)
+
+  # ----------------------------------------------------------------------------- loop
+  writer = train_lib.MetricWriter(workdir)
+  throughput = train_lib.Throughput(config.data.batch_size)
+  batches = pipeline.iterate(train_data, config, start_step)
+  history = []  # (step, device metrics) since the last host check
+  progress = tqdm(total=tc.num_steps, initial=start_step, desc="train", dynamic_ncols=True)
+  try:
+    for step in range(start_step + 1, tc.num_steps + 1):
+      state, step_metrics = train_step(state, train_lib.device_batch(next(batches),
+                                                                      data_sharding))
+      history.append((step, step_metrics))
+      throughput.tick()
+      progress.update()
+      last = step == tc.num_steps
+      do_eval = last or step % tc.eval_every == 0
+      do_checkpoint = last or step % tc.checkpoint_every == 0
+      if not (last or do_eval or do_checkpoint or step % tc.log_every == 0):
+        continue
+      # One host sync per log point: every step since the last one is checked before any save.
+      history = jax.device_get(history)
+      bad = train_lib.first_non_finite(history)
+      if bad:
+        raise train_lib.NonFiniteLossError(
+            f"non-finite loss ({bad[1]}) at step {bad[0]}; stopping. The last good checkpoint is "
+            f"step {checkpoints.latest.latest_step()} in {workdir}/checkpoints/latest")
+      logged = {k: float(np.mean([m[k] for _, m in history])) for k in history[-1][1]}
+      logged |= {"train/img_per_s": throughput.rate(), "train/learning_rate": tc.learning_rate}
+      writer.scalars(step, logged)
+      progress.set_postfix(loss=f"{logged['train/loss']:.4g}")
+      history = []
+      if do_eval:
+        result = run_eval(state.params, num_images=4)
+        summary = evaluate.summarise(result.per_example, result.task_ids, info.tasks)["all"]
+        writer.scalars(step, {f"eval/{k}": v for k, v in result.loss.items()}
+                       | {f"eval/{k}": v for k, v in summary.items() if k != "count"})
+        writer.images(step, "eval/affordance", train_lib.affordance_overlay(*result.images))
+        checkpoints.save_best(step, state, {"batches_consumed": step}, result.loss["total"])
+      if do_checkpoint:
+        checkpoints.save_latest(step, state, {"batches_consumed": step})
+  finally:
+    progress.close()
+    checkpoints.wait()
+    writer.close()
+
+  # ----------------------------------------------------------------------------- final eval + summary
+  checkpoints.close()
+  params, best_step = train_lib.load_params(workdir, config, "best")
+  params = jax.device_put(params, repl)
+  report = evaluate.offline_report(config, run_eval(params), info)
+  print(f"\nOffline evaluation of the best checkpoint (step {best_step}) on "
+        f"'{config.data.eval_split}':")
+  print(evaluate.format_report(report))
+  closed_loop = closed_loop_summary(config, params, workdir)
+  if closed_loop is not None:
+    report["closed_loop"] = closed_loop
+    print("\nClosed-loop success rate per task:")
+    for task, rate in closed_loop.items():
+      print(f"  {task:40s} {rate:6.1%}")
+  return report
+
+
+def _parse_flags(argv):
+  """absl flag parsing, with every bad flag or config key reported in one line."""
+  try:
+    return flags.FLAGS(argv)
+  except flags.Error as e:
+    message = str(e)
+  except (AttributeError, KeyError) as e:  # ml_collections: an override of a key that is not there
+    keys = [a.split("=")[0] for a in argv[1:] if a.startswith("--config.")]
+    message = f"unknown config key in {' '.join(keys) or argv[1:]} ({e})"
+  except (OSError, ImportError, SyntaxError) as e:  # the config file itself
+    message = str(e).splitlines()[0] if str(e) else repr(e)
+  print(f"{os.path.basename(argv[0])}: error: {message}", file=sys.stderr)
+  sys.exit(2)
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  from fsjax import train_lib
+  if not flags.FLAGS["verbosity"].present:
+    logging.set_verbosity(logging.WARNING)  # Orbax and tfds are chatty at INFO.
+  try:
+    train_and_evaluate(_CONFIG.value, _WORKDIR.value)
+  except (train_lib.NonFiniteLossError, ValueError, FileNotFoundError) as e:
+    logging.debug("Traceback of the error below", exc_info=True)
+    print(f"train.py: error: {e}", file=sys.stderr)
+    sys.exit(1)
+
+
+if __name__ == "__main__":
+  app.run(main, flags_parser=_parse_flags)
