@@ -154,3 +154,18 @@ def test_wrist_targets_and_vmap():
   np.testing.assert_allclose(cmd.wrist_pitch, -0.3)
   np.testing.assert_allclose(cmd.wrist_yaw, 0.0)
   assert new.errors.shape == (batch, 4, 8)
+
+
+def test_nominal_rotation_matches_the_robot_model():
+  import mujoco  # pylint: disable=g-import-not-at-top
+  from envs import stretch_constants as sc  # pylint: disable=g-import-not-at-top
+  model = mujoco.MjModel.from_xml_path(str(sc.ROBOT_XML))
+  data = mujoco.MjData(model)
+  data.qpos[model.jnt_qposadr[model.joint("base_yaw").id]] = 0.8  # any base heading
+  data.qpos[model.jnt_qposadr[model.joint("wrist_pitch").id]] = -0.3
+  mujoco.mj_forward(model, data)
+  world_from_base = data.xmat[model.body("base").id].reshape(3, 3)
+  world_from_optical = data.cam_xmat[model.camera(sc.CAMERA).id].reshape(3, 3) @ np.diag(
+      [1.0, -1.0, -1.0])
+  np.testing.assert_allclose(ctl.base_from_camera(world_from_base, world_from_optical),
+                             ctl.NOMINAL_BASE_FROM_CAMERA, atol=1e-4)
