@@ -114,6 +114,12 @@ def affordance_label(centroid_px: jax.Array, image_size: int, radius_px: float) 
   dx = (coords - centre[..., 0, None]) / radius_x        # (..., S) over columns
   dy = (coords - centre[..., 1, None]) / radius_y        # (..., S) over rows
   inside = dy[..., :, None] ** 2 + dx[..., None, :] ** 2 <= 1.0
+  # The pixel nearest the centre is always marked, so that images too small for the ellipse to
+  # cover a pixel centre (radii < 0.5 px, below ~S=32) still get a positive at the goal.
+  nearest = jnp.round(centre)
+  at_x = coords == nearest[..., 0, None]
+  at_y = coords == nearest[..., 1, None]
+  inside = inside | (at_y[..., :, None] & at_x[..., None, :])
   return inside.astype(jnp.float32)
 
 

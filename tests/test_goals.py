@@ -100,6 +100,11 @@ def test_affordance_label_matches_original_resize_roughly():
   assert (ours * resized).sum() >= 0.7 * resized.sum()
 
 
+def test_affordance_label_marks_nearest_pixel_when_tiny():
+  label = np.asarray(goals.affordance_label(jnp.array([7.31, 5.18]), 16, 10.0))
+  assert label.sum() == 1 and label[5, 7] == 1
+
+
 def test_affordance_label_clips_centre_and_batches():
   label = np.asarray(goals.affordance_label(jnp.array([[-50.0, 5.0], [5.0, 500.0]]), 32, 10.0))
   assert label.shape == (2, 32, 32)

@@ -21,6 +21,8 @@ m. Both are resized from 640x480 to the configured size (rgb bilinear, depth nea
 intrinsics scaled in the pixel-centre convention (`pipeline.resize_example`); lens distortion is
 ignored.
 
+Command: python -m fsjax.data.original --train=RAW/train --test=RAW/test --out_dir=DATA
+
 Grip force: the original estimates it with a small learned MLP (gripper position, effort, fingertip
 distance). Pass `grip_force_fn(status, fingertips) -> N` to use such a model; without one the grip
 forces are 0 and the dataset's metadata says so.
@@ -363,3 +365,24 @@ def build(splits: Mapping[str, str | Sequence[str]], out_dir, image_size: int = 
   return writer.write_dataset(out_dir, NAME, {s: stream(s) for s in transitions}, image_size,
                               description=__doc__.splitlines()[0], metadata=metadata,
                               overwrite=overwrite)
+
+
+def main(argv):
+  del argv
+  from absl import flags  # pylint: disable=g-import-not-at-top
+  f = flags.FLAGS
+  splits = {name: roots for name, roots in (("train", f.train), ("test", f.test)) if roots}
+  if not splits:
+    raise SystemExit("give --train and/or --test: folders holding transition folders")
+  print(build(splits, f.out_dir, image_size=f.image_size, overwrite=f.overwrite))
+
+
+if __name__ == "__main__":
+  from absl import app, flags  # pylint: disable=g-import-not-at-top
+  flags.DEFINE_list("train", [], "Root folder(s) of the training transitions.")
+  flags.DEFINE_list("test", [], "Root folder(s) of the test transitions.")
+  flags.DEFINE_string("out_dir", "", "Where to write forcesight_original/<version>.")
+  flags.DEFINE_integer("image_size", 224, "Stored (square) image size.")
+  flags.DEFINE_bool("overwrite", False, "Replace an existing dataset of this version.")
+  flags.mark_flag_as_required("out_dir")
+  app.run(main)
