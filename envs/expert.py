@@ -1,0 +1,251 @@
+"""The scripted expert: privileged visual-force keyframes, executed through the servo controller.
+
+For every task kind and primitive the expert states the goal keyframe in the world from the true
+scene (object pose and size, fixture pose): fingertip centroid, width, applied force and grip
+force. Each control step it expresses that keyframe in the current camera frame and hands it to
+`envs.controller.control`, the same law that executes the learned model's goals, so every
+demonstration is one the controller can execute. The controller reports the primitive done; the
+env's primitive index then advances (a per-env state machine in `EnvState`).
+
+Forces are what make the contact-critical primitives work (see envs/assets/scene.xml):
+- thin objects (keys, paperclip): the pads are driven below the table contact with a press goal,
+  so they slide under the object; a position-only goal stops up to 1.5 cm short, above it;
+- every grasp squeezes to a grip-force goal; closing only to the object's width cannot lift it;
+- the hand-over presses the object onto the palm before the release;
+- the switch is pushed with a force beyond its toggle threshold, the drawer is pulled with a
+  squeeze that its slide friction cannot break.
+
+Applied forces follow envs/sensors.py: the force the environment applies to the gripper (pressing
+down reads +z world; holding an object of mass m reads -m g z).
+"""
+import dataclasses
+
+import jax
+import jax.numpy as jp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from envs import controller as ctl
+from envs import env as env_lib
+from envs import sensors
+from envs import stretch_constants as sc
+from envs import tasks
+
+GRAVITY = 9.81
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertConfig:
+  press_force: float = 3.0      # N, pads on the table (thin objects) or object on the palm
+  grip_force: float = 8.0       # N, squeeze of a picked or held object
+  drawer_grip_force: float = 10.0
+  switch_force: float = 5.0     # N, beyond the rocker's ~3 N toggle threshold
+  drawer_force: float = 6.0     # N, the slide's friction felt while pulling
+  pad_clearance: float = 0.018  # m, pad centre above its lowest point at the held wrist pitch
+  press_depth: float = 0.004    # m, the thin-object target below the pad's table contact
+  thin: float = 0.006           # m, objects with a smaller half height are "thin"
+  open_margin: float = 0.04     # m, aperture beyond the object's width before grasping
+  lift_height: float = 0.12     # m
+  place_height: float = 0.05    # m, the held object's bottom above the trash can's rim
+  pull_distance: float = 0.15   # m, beyond the 0.10 m counted as opened
+  pad_reach: float = 0.02       # m, pad tip ahead of the pad centre along the approach
+  switch_depth: float = 0.012   # m, push target behind the rocker's face
+
+
+@struct.dataclass
+class WorldGoal:
+  centroid: jax.Array       # (3,) world
+  width: jax.Array          # ()
+  applied_force: jax.Array  # (3,) world
+  grip_force: jax.Array     # ()
+
+
+@struct.dataclass
+class StepRecord:
+  """What one control step leaves behind, before the command is applied."""
+  qpos: jax.Array              # (nq,) enough to re-render the frame (mocap is fixed per episode)
+  fingertips_world: jax.Array  # (2, 3)
+  camera_pos: jax.Array        # (3,)
+  camera_rot: jax.Array        # (3, 3) R_world_from_optical
+  applied_force: jax.Array     # (3,) camera frame
+  grip_force: jax.Array        # ()
+  primitive_index: jax.Array   # () int32
+  primitive_done: jax.Array    # () bool: this frame is the primitive's keyframe
+  active: jax.Array            # () bool: a primitive was running (not finished, not diverged)
+
+
+def _box_extent(axis, rot, half_size, is_sphere):
+  """Half extent of a box (or sphere) along a world axis."""
+  box = jp.sum(jp.abs(axis @ rot) * half_size)
+  return jp.where(is_sphere, half_size[0], box)
+
+
+class Expert:
+  """Privileged keyframes and the expert's control step for a `StretchEnv`."""
+
+  def __init__(self, env: env_lib.StretchEnv, controller: ctl.ControllerConfig = ctl.ControllerConfig(),
+               config: ExpertConfig = ExpertConfig()):
+    self.env, self.controller, self.config = env, controller, config
+    m, idx = env.mj_model, env.index
+    self._base_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "base")
+    self._drawer_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "drawer")
+    handle = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "drawer_handle")
+    self._handle_local = np.asarray(m.geom_pos[handle], np.float32)
+    self._tips = np.array([idx.site[s] for s in sc.FINGERTIP_SITES])
+    self._obj_body = np.array(idx.object_body)
+    self._obj_geom = np.array(idx.object_geom)
+    self._is_sphere = np.array([m.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE
+                                for g in idx.object_geom])
+    self._fixture_mocap = np.array(idx.fixture_mocap)
+    self._num_primitives = jp.asarray(env.num_primitives)
+
+  # ------------------------------------------------------------------------------ keyframes --
+  def world_goal(self, state: env_lib.EnvState) -> WorldGoal:
+    """The current primitive's keyframe in the world frame."""
+    c, d, p = self.config, state.data, state.task
+    ez = jp.array([0.0, 0.0, 1.0])
+    _, cam_rot = self.env.camera.camera_pose(d)
+    axis = cam_rot[:, 0] * jp.array([1.0, 1.0, 0.0])  # the fingers open along image right
+    axis = axis / jp.maximum(jp.linalg.norm(axis), 1e-6)
+
+    obj = jp.maximum(p.target_object, 0)
+    body = jp.asarray(self._obj_body)[obj]
+    obj_rot = d.xmat[body]
+    half_size = p.geom_size[jp.asarray(self._obj_geom)[obj]]
+    sphere = jp.asarray(self._is_sphere)[obj]
+    half_width = _box_extent(axis, obj_rot, half_size, sphere)
+    half_height = _box_extent(ez, obj_rot, half_size, sphere)
+    weight = p.body_mass[body] * GRAVITY
+    obj_pos, start = d.xpos[body], p.object_start[obj]
+    thin = half_height < c.thin
+    table_grip = sc.TABLE_HEIGHT + c.pad_clearance - jp.where(thin, c.press_depth, 0.0)
+    prim = state.primitive_index
+
+    # Pick: pads around the object (pressed onto the table if it is thin), squeeze, lift.
+    grasp = jp.concatenate([obj_pos[:2], jp.maximum(obj_pos[2], table_grip)[None]])
+    lift = jp.concatenate([start[:2], (jp.maximum(start[2], table_grip) + c.lift_height)[None]])
+    press = jp.where(thin, c.press_force, 0.0) * ez
+    pick = (jp.where(prim >= 2, lift, grasp),
+            2 * half_width + jp.where(prim == 0, c.open_margin, 0.0),
+            jp.where(prim >= 2, -weight * ez, press),
+            jp.where(prim == 0, 0.0, c.grip_force))
+
+    # Place: the held object over the can (or on the palm, pressed), then open.
+    fixture = jp.maximum(p.target_fixture, 0)
+    to_hand = p.target_fixture == sc.FIXTURES.index("human_hand")
+    above = jp.where(to_hand, half_height, half_height + c.place_height)
+    place_force = jp.where(to_hand, c.press_force * ez, -weight * ez)
+    place = (p.target_point + above * ez,
+             2 * half_width + jp.where(prim >= 1, c.open_margin + 0.01, 0.0),
+             jp.where(prim >= 1, 0.0, 1.0) * place_force,
+             jp.where(prim >= 1, 0.0, c.grip_force))
+
+    # Fixture frame: +y faces the robot.
+    quat = d.mocap_quat[jp.asarray(self._fixture_mocap)[fixture]]
+    yaw = 2 * jp.arctan2(quat[3], quat[0])
+    toward = jp.stack([-jp.sin(yaw), jp.cos(yaw), 0.0])
+
+    # Switch: closed fingers in front of the rocker's upper half, then push through its face.
+    reach = c.pad_reach * jp.cos(self.controller.wrist_pitch)
+    push_at = p.target_point + (reach - c.switch_depth) * toward
+    push = (jp.where(prim == 0, p.target_point + (reach + 0.04) * toward, push_at),
+            jp.float32(0.01), jp.where(prim == 0, 0.0, c.switch_force) * toward, jp.float32(0.0))
+
+    # Drawer: open around the handle, squeeze, pull towards the robot, release.
+    handle = d.xpos[self._drawer_body] + d.xmat[self._drawer_body] @ self._handle_local
+    holding = (prim == 1) | (prim == 2)
+    pull = (jp.where(prim == 2, p.target_point + c.pull_distance * toward, handle),
+            jp.where(holding, 0.012, 0.06),
+            jp.where(prim == 2, -c.drawer_force, 0.0) * toward,
+            jp.where(holding, c.drawer_grip_force, 0.0))
+
+    kind = p.kind
+    fields = [jp.select([kind == tasks.PICK, kind == tasks.PLACE, kind == tasks.PUSH],
+                        [jp.asarray(a, jp.float32), jp.asarray(b, jp.float32),
+                         jp.asarray(e, jp.float32)], jp.asarray(f, jp.float32))
+              for a, b, e, f in zip(pick, place, push, pull)]
+    return WorldGoal(*fields)
+
+  def goal(self, state: env_lib.EnvState) -> ctl.Goal:
+    """The current primitive's keyframe in the current camera frame (controller units)."""
+    w = self.world_goal(state)
+    pos, rot = self.env.camera.camera_pose(state.data)
+    _, cam_rot = pos, rot
+    axis = cam_rot[:, 0] * jp.array([1.0, 1.0, 0.0])
+    axis = axis / jp.maximum(jp.linalg.norm(axis), 1e-6)
+    tips_world = jp.stack([w.centroid - axis * w.width / 2, w.centroid + axis * w.width / 2])
+    return ctl.Goal(fingertips=(tips_world - pos) @ rot, applied_force=w.applied_force @ rot,
+                    grip_force=w.grip_force)
+
+  # ------------------------------------------------------------------------------- stepping --
+  def observe_state(self, state: env_lib.EnvState):
+    """The controller's inputs without rendering (fingertips and forces, camera frame)."""
+    m, d = self.env.model, state.data
+    return env_lib.Observation(
+        rgb=jp.zeros((0, 0, 3), jp.uint8), depth=jp.zeros((0, 0), jp.float32),
+        intrinsics=jp.asarray(self.env.camera.intrinsics, jp.float32),
+        fingertips=sensors.fingertips(m, d),
+        applied_force=sensors.applied_force(m, d, state.rest_wrist),
+        grip_force=sensors.grip_force(m, d))
+
+  def step(self, state: env_lib.EnvState) -> tuple[env_lib.EnvState, StepRecord]:
+    """One expert control step: goal, servo command, env step, primitive bookkeeping."""
+    d = state.data
+    obs = self.observe_state(state)
+    pos, rot = self.env.camera.camera_pose(d)
+    base_from_cam = ctl.base_from_camera(d.xmat[self._base_body], rot)
+    command, ctrl_state, done = ctl.control(state.controller, obs, self.goal(state),
+                                            self.controller, base_from_cam)
+    active = (state.primitive_index < self._num_primitives[state.task.task_id]) & ~state.diverged
+    hold = env_lib.Command.hold(state)
+    command = jax.tree_util.tree_map(lambda a, b: jp.where(active, a, b), command, hold)
+    done = done & active
+    record = StepRecord(
+        qpos=d.qpos, fingertips_world=d.site_xpos[self._tips], camera_pos=pos, camera_rot=rot,
+        applied_force=obs.applied_force, grip_force=obs.grip_force,
+        primitive_index=state.primitive_index, primitive_done=done, active=active)
+    state = self.env.step(state.replace(controller=ctrl_state), command)
+    return self.env.advance_primitive(state, done), record
+
+  def rollout(self, rng: jax.Array, task_id, split_id, num_steps: int):
+    """reset + `num_steps` expert steps: (final EnvState, StepRecord stacked over time)."""
+    state = self.env.reset(rng, task_id, split_id)
+    return jax.lax.scan(lambda s, _: self.step(s), state, None, length=num_steps)
+
+
+def episode_steps(env_config: env_lib.EnvConfig, seconds: float = 14.0) -> int:
+  """Control steps of an expert episode (long enough for the slowest task's primitives)."""
+  return int(round(seconds / env_config.ctrl_dt))
+
+
+@struct.dataclass
+class EpisodeResult:
+  success: jax.Array           # (B,) bool
+  primitives_done: jax.Array   # (B,) int32
+  diverged: jax.Array          # (B,) bool
+
+
+class EpisodeRunner:
+  """Batched (vmapped, jitted once) expert episodes; used by the oracle check."""
+
+  def __init__(self, controller: ctl.ControllerConfig = ctl.ControllerConfig(),
+               env_config: env_lib.EnvConfig | None = None, seconds: float = 14.0,
+               env: env_lib.StretchEnv | None = None):
+    self.env = env or env_lib.StretchEnv(env_config or env_lib.EnvConfig())
+    self.expert = Expert(self.env, controller)
+    self.num_steps = episode_steps(self.env.config, seconds)
+
+    def run(rngs, task_ids, split_ids):
+      final, _ = jax.vmap(lambda r, t, s: self.expert.rollout(r, t, s, self.num_steps))(
+          rngs, task_ids, split_ids)
+      return EpisodeResult(success=self.env.success(final),
+                           primitives_done=final.primitive_index, diverged=final.diverged)
+    self._run = jax.jit(run)
+
+  def run(self, seed: int, task_ids, split_ids, episode_ids) -> EpisodeResult:
+    rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(
+        jp.asarray(episode_ids, jp.int32))
+    return jax.device_get(self._run(rngs, jp.asarray(task_ids, jp.int32),
+                                    jp.asarray(split_ids, jp.int32)))

@@ -1,0 +1,230 @@
+"""Simulated ForceSight dataset: batched expert episodes written in the fsjax schema (tfds).
+
+  python -m envs.generate --out=DIR --episodes=N --tasks=all --image_size=S --seed=K [--views=V]
+
+Each episode is a vmapped expert rollout (envs/expert.py). Its primitives' keyframes are the goals;
+as in the original's multi-view folders (REFERENCE §5) every goal keyframe is paired with several
+start views, frames of the arm on its way to that keyframe from a randomised (often off-nominal)
+start pose, and the goal (fingertips, applied force) is expressed in each view's camera frame.
+Frames are re-rendered from their recorded joint positions, so a rollout keeps no images.
+Splits: `train` uses seen object instances, `test` unseen ones. Examples whose goal falls outside
+the view are dropped (the original's filter). Output is deterministic given --seed.
+"""
+import dataclasses
+import os
+import pathlib
+import sys
+
+import numpy as np
+from absl import app
+from absl import flags
+from absl import logging
+
+from fsjax import _platform  # noqa: F401  (XLA flags before jax)
+
+DATASET_NAME = "forcesight_sim"
+
+
+@dataclasses.dataclass(frozen=True)
+class GenerateConfig:
+  episodes: int = 40            # train episodes; test gets a quarter (at least 1)
+  test_episodes: int = -1       # -1: max(1, episodes // 4)
+  tasks: str = "all"
+  image_size: int = 64
+  seed: int = 0
+  views: int = 2                # start views per goal keyframe
+  batch: int = 10               # envs per vmapped rollout
+
+
+# The default small CPU dataset used by `python train.py` (a few minutes on 2 cores).
+DEFAULT = GenerateConfig()
+DEFAULT_CACHE = pathlib.Path(os.environ.get("FSJAX_CACHE", "~/.cache/fsjax")).expanduser()
+
+
+def parse_tasks(spec: str) -> list[str]:
+  from envs import tasks as tasks_lib  # pylint: disable=g-import-not-at-top
+  names = list(tasks_lib.TASK_NAMES) if spec == "all" else [
+      t.strip() for t in spec.split(",") if t.strip()]
+  unknown = [t for t in names if t not in tasks_lib.TASK_NAMES]
+  if unknown or not names:
+    raise ValueError(f"unknown task(s) {unknown or spec!r}; use 'all' or a comma-separated "
+                     f"subset of: {', '.join(tasks_lib.TASK_NAMES)}")
+  return names
+
+
+def check_config(config: GenerateConfig) -> None:
+  if not isinstance(config.image_size, int) or not 16 <= config.image_size <= 640:
+    raise ValueError(f"image_size must be an int in [16, 640], got {config.image_size!r}")
+  for name in ("episodes", "views", "batch"):
+    if getattr(config, name) < 1:
+      raise ValueError(f"{name} must be >= 1, got {getattr(config, name)}")
+  parse_tasks(config.tasks)
+
+
+class Generator:
+  """Runs expert episodes in batches and turns their records into dataset examples."""
+
+  def __init__(self, config: GenerateConfig):
+    import jax  # pylint: disable=g-import-not-at-top
+    import jax.numpy as jp  # pylint: disable=g-import-not-at-top
+    from mujoco import mjx  # pylint: disable=g-import-not-at-top
+    from envs import env as env_lib  # pylint: disable=g-import-not-at-top
+    from envs import expert as expert_lib  # pylint: disable=g-import-not-at-top
+    from envs import tasks as tasks_lib  # pylint: disable=g-import-not-at-top
+    check_config(config)
+    self.config, self.tasks_lib = config, tasks_lib
+    self.task_ids = [tasks_lib.task_id(t) for t in parse_tasks(config.tasks)]
+    s = config.image_size
+    self.env = env_lib.StretchEnv(env_lib.EnvConfig(image_height=s, image_width=s))
+    self.expert = expert_lib.Expert(self.env)
+    self.num_steps = expert_lib.episode_steps(self.env.config)
+    env, expert, steps = self.env, self.expert, self.num_steps
+
+    def rollout(rng, task_id, split_id):
+      final, records = expert.rollout(rng, task_id, split_id, steps)
+      return final, records
+    self._rollout = jax.jit(jax.vmap(rollout))
+
+    def render(task_params, mocap_pos, mocap_quat, qpos):
+      model = tasks_lib.apply_instance(env.model, task_params)
+      data = env._data0.replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat)  # pylint: disable=protected-access
+      data = mjx.camlight(model, mjx.kinematics(model, data))
+      return env.camera.render(model, data)
+    self._render = jax.jit(jax.vmap(render))
+    self._jax, self._jp = jax, jp
+
+  def _episodes(self, split_id: int, count: int, offset: int):
+    """Yields (episode_id, task_id, final state, records) as numpy, in batches."""
+    jax, jp, c = self._jax, self._jp, self.config
+    for start in range(0, count, c.batch):
+      ids = np.arange(start, min(start + c.batch, count)) + offset
+      pad = c.batch - len(ids)  # keep one compiled shape
+      run_ids = np.concatenate([ids, np.repeat(ids[-1:], pad)])
+      task_ids = np.array([self.task_ids[i % len(self.task_ids)] for i in run_ids], np.int32)
+      rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(c.seed), i))(
+          jp.asarray(run_ids, jp.int32))
+      final, records = jax.device_get(self._rollout(rngs, jp.asarray(task_ids),
+                                                    jp.full(len(run_ids), split_id, jp.int32)))
+      for b, episode_id in enumerate(ids):
+        one = lambda x, b=b: x[b]
+        yield int(episode_id), int(task_ids[b]), jax.tree_util.tree_map(one, final), \
+            jax.tree_util.tree_map(one, records)
+
+  def _pairs(self, records, rng):
+    """(view frame, keyframe, primitive index) triples of one episode."""
+    done = np.flatnonzero(records.primitive_done)
+    pairs, start = [], 0
+    for key in done:
+      k = int(records.primitive_index[key])
+      frames = np.arange(start, key + 1)
+      chosen = [frames[0]] + list(rng.choice(frames[1:], min(self.config.views - 1,
+                                                             len(frames) - 1), replace=False))
+      pairs += [(int(t), int(key), k) for t in sorted(chosen)]
+      start = key + 1
+    return pairs
+
+  def examples(self, split_id: int, count: int, offset: int, progress=None):
+    """All examples of one split as (key, example dict)."""
+    c, tl = self.config, self.tasks_lib
+    out = []
+    for episode_id, task_id, final, rec in self._episodes(split_id, count, offset):
+      if progress is not None:
+        progress.update(1)
+      if final.diverged:
+        continue
+      rng = np.random.default_rng([c.seed, episode_id])
+      pairs = self._pairs(rec, rng)
+      if not pairs:
+        continue
+      frames = np.array([t for t, _, _ in pairs])
+      n = len(frames)
+      tile = lambda x: np.broadcast_to(x, (n,) + np.shape(x))
+      params = self._jax.tree_util.tree_map(tile, final.task)
+      rgb, depth = self._jax.device_get(self._render(
+          params, tile(final.data.mocap_pos), tile(final.data.mocap_quat), rec.qpos[frames]))
+      task = tl.TASKS[task_id]
+      for i, (t, key, k) in enumerate(pairs):
+        pos, rot = rec.camera_pos[t], rec.camera_rot[t]
+        goal_tips = (rec.fingertips_world[key] - pos) @ rot
+        if np.any(goal_tips[:, 2] <= 0.01) or not _inside(goal_tips.mean(0), self.env, rgb.shape):
+          continue
+        force_world = rec.camera_rot[key] @ rec.applied_force[key]
+        out.append((f"{episode_id}_{k}_{t}", {
+            "rgb": rgb[i], "depth": depth[i],
+            "prompt": f"{task.prompt}, {task.primitives[k]}", "task": task.prompt,
+            "primitive": task.primitives[k], "primitive_index": np.int32(k),
+            "goal_fingertips": goal_tips.astype(np.float32),
+            "goal_applied_force": (force_world @ rot).astype(np.float32),
+            "goal_grip_force": np.float32(rec.grip_force[key]),
+            "fingertips": ((rec.fingertips_world[t] - pos) @ rot).astype(np.float32),
+            "applied_force": rec.applied_force[t].astype(np.float32),
+            "grip_force": np.float32(rec.grip_force[t]),
+            "intrinsics": np.asarray(self.env.camera.intrinsics, np.float32),
+            "episode_id": np.int64(episode_id),
+            "scene_seed": np.int64(c.seed * 1_000_003 + episode_id)}))
+    return out
+
+
+def _inside(point, env, image_shape) -> bool:
+  fx, fy, cx, cy = env.camera.intrinsics
+  u, v = fx * point[0] / point[2] + cx, fy * point[1] / point[2] + cy
+  h, w = image_shape[1], image_shape[2]
+  return bool(0 <= u < w and 0 <= v < h)
+
+
+def generate(out_dir, config: GenerateConfig = DEFAULT, overwrite: bool = False):
+  """Generates and writes the dataset; returns the tfds folder (`<out>/<name>/<version>`)."""
+  import tqdm  # pylint: disable=g-import-not-at-top
+  from fsjax.data import writer  # pylint: disable=g-import-not-at-top
+  gen = Generator(config)
+  test = config.test_episodes if config.test_episodes >= 0 else max(1, config.episodes // 4)
+  with tqdm.tqdm(total=config.episodes + test, desc="expert episodes", unit="ep") as bar:
+    train = gen.examples(0, config.episodes, 0, bar)
+    held_out = gen.examples(1, test, 10_000_000, bar)
+  if not train:
+    raise RuntimeError("no expert episode completed a primitive; nothing to write")
+  return writer.write_dataset(
+      out_dir, DATASET_NAME, {"train": lambda: iter(train), "test": lambda: iter(held_out)},
+      image_size=config.image_size,
+      description="Simulated Stretch 3 ForceSight demonstrations (scripted expert, MJX).",
+      metadata={"generate_config": dataclasses.asdict(config)}, overwrite=overwrite)
+
+
+def ensure_default_dataset(path=None) -> pathlib.Path:
+  """The default small dataset, generated once under `path` (default ~/.cache/fsjax)."""
+  root = pathlib.Path(path).expanduser() if path else DEFAULT_CACHE / "datasets"
+  found = sorted((root / DATASET_NAME).glob("*/dataset_info.json"))
+  if found:
+    return found[-1].parent
+  logging.info("Generating the default simulated dataset under %s (once)", root)
+  return pathlib.Path(str(generate(root, DEFAULT)))
+
+
+FLAGS = flags.FLAGS
+flags.DEFINE_string("out", None, "Output folder (the dataset lands in <out>/forcesight_sim/<v>).")
+flags.DEFINE_integer("episodes", DEFAULT.episodes, "Train episodes (test: a quarter).")
+flags.DEFINE_integer("test_episodes", -1, "Test episodes (-1: a quarter of --episodes).")
+flags.DEFINE_string("tasks", "all", "'all' or comma-separated task names.")
+flags.DEFINE_integer("image_size", DEFAULT.image_size, "Square render size in pixels.")
+flags.DEFINE_integer("seed", 0, "Seed; the output is deterministic given it.")
+flags.DEFINE_integer("views", DEFAULT.views, "Start views per goal keyframe.")
+flags.DEFINE_integer("batch", DEFAULT.batch, "Episodes per vmapped batch.")
+flags.DEFINE_bool("overwrite", False, "Replace an existing dataset of the same version.")
+
+
+def main(argv):
+  del argv
+  if not FLAGS.out:
+    sys.exit("--out is required")
+  config = GenerateConfig(episodes=FLAGS.episodes, test_episodes=FLAGS.test_episodes,
+                          tasks=FLAGS.tasks, image_size=FLAGS.image_size, seed=FLAGS.seed,
+                          views=FLAGS.views, batch=FLAGS.batch)
+  try:
+    check_config(config)
+  except ValueError as e:
+    sys.exit(f"error: {e}")
+  print(generate(FLAGS.out, config, FLAGS.overwrite))
+
+
+if __name__ == "__main__":
+  app.run(main)
