@@ -122,6 +122,12 @@ def test_resize_path(ds64):
   np.testing.assert_allclose(small["intrinsics"][2:], [15.5, 15.5])  # the image centre both times
   big = pipeline.resize_example(ex, 128)
   assert big["rgb"].shape == (128, 128, 3) and big["depth"].shape == (128, 128)
+  # Non-square storage (e.g. 640x480 originals) is squashed; each axis scales on its own.
+  wide = {"rgb": np.zeros((48, 64, 3), np.uint8), "depth": np.ones((48, 64), np.float32),
+          "intrinsics": np.array([64., 48., 31.5, 23.5], np.float32)}
+  square = pipeline.resize_example(wide, 16)
+  assert square["rgb"].shape == (16, 16, 3) and square["depth"].shape == (16, 16)
+  np.testing.assert_allclose(square["intrinsics"], [16., 16., 7.5, 7.5])
 
 
 # ----------------------------------------------------------------------------------- validation
@@ -197,6 +203,17 @@ def test_killed_writer_leftovers_are_ignored_then_removed(tmp_path):
   assert pipeline.resolve_dataset_dir(os.fspath(tmp_path), "forcesight_sim") == path
   with pytest.raises(FileExistsError):
     data_fixtures.write_synthetic_dataset(tmp_path, 4, 16)
+
+
+def test_overwrite_replaces_the_dataset(tmp_path):
+  data_fixtures.write_synthetic_dataset(tmp_path, 4, 16, seed=0)
+  config = _config(tmp_path, 16)
+  assert pipeline.open_dataset(config)[1].num_examples["train"] == 4
+  splits = {"train": lambda: data_fixtures.split_examples("train", 6, 16, 0)}
+  path = writer.write_dataset(tmp_path, "forcesight_sim", splits, 16, overwrite=True)
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["forcesight_sim"]
+  assert sorted(p.name for p in path.parent.iterdir()) == ["1.0.0"]
+  assert pipeline.open_dataset(config)[1].num_examples == {"train": 6}
 
 
 def test_missing_dir_and_split_messages(ds32, tmp_path):

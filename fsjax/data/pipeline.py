@@ -109,7 +109,8 @@ def _scan_vocabularies(builder) -> tuple[list[str], list[str]]:
 
 
 @functools.lru_cache(maxsize=8)
-def _open(dataset_dir: str):
+def _open(dataset_dir: str, info_mtime_ns: int):
+  del info_mtime_ns  # Part of the cache key only: a dataset rewritten in place is reopened.
   builder = tfds.builder_from_directory(dataset_dir)
   metadata = dict(builder.info.metadata or {})
   if "prompts" in metadata and "tasks" in metadata:
@@ -127,7 +128,7 @@ def _open(dataset_dir: str):
 def open_dataset(config) -> tuple[Any, DatasetInfo]:
   """The tfds builder and DatasetInfo for config.data (cached per folder)."""
   path = resolve_dataset_dir(config.data.data_dir, config.data.name)
-  return _open(os.fspath(path))
+  return _open(os.fspath(path), os.stat(path / "dataset_info.json").st_mtime_ns)
 
 
 def resize_example(example: dict, size: int) -> dict:
