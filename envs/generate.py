@@ -34,6 +34,7 @@ class GenerateConfig:
   seed: int = 0
   views: int = 2                # start views per goal keyframe
   batch: int = 10               # envs per vmapped rollout
+  seconds: float = 14.0         # episode length (long enough for the slowest task)
 
 
 # The default small CPU dataset used by `python train.py` (a few minutes on 2 cores).
@@ -77,7 +78,7 @@ class Generator:
     s = config.image_size
     self.env = env_lib.StretchEnv(env_lib.EnvConfig(image_height=s, image_width=s))
     self.expert = expert_lib.Expert(self.env)
-    self.num_steps = expert_lib.episode_steps(self.env.config)
+    self.num_steps = expert_lib.episode_steps(self.env.config, config.seconds)
     env, expert, steps = self.env, self.expert, self.num_steps
 
     def rollout(rng, task_id, split_id):
@@ -172,11 +173,15 @@ def _inside(point, env, image_shape) -> bool:
   return bool(0 <= u < w and 0 <= v < h)
 
 
-def generate(out_dir, config: GenerateConfig = DEFAULT, overwrite: bool = False):
-  """Generates and writes the dataset; returns the tfds folder (`<out>/<name>/<version>`)."""
+def generate(out_dir, config: GenerateConfig = DEFAULT, overwrite: bool = False,
+             generator: "Generator | None" = None):
+  """Generates and writes the dataset; returns the tfds folder (`<out>/<name>/<version>`).
+
+  `generator` (built for `config`) reuses already compiled rollouts.
+  """
   import tqdm  # pylint: disable=g-import-not-at-top
   from fsjax.data import writer  # pylint: disable=g-import-not-at-top
-  gen = Generator(config)
+  gen = generator or Generator(config)
   test = config.test_episodes if config.test_episodes >= 0 else max(1, config.episodes // 4)
   with tqdm.tqdm(total=config.episodes + test, desc="expert episodes", unit="ep") as bar:
     train = gen.examples(0, config.episodes, 0, bar)

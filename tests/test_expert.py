@@ -1,0 +1,47 @@
+"""Expert keyframes on freshly reset scenes (one jitted reset shared by the tests)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import env as env_lib
+from envs import expert as expert_lib
+from envs import tasks
+
+
+@pytest.fixture(scope="module")
+def setup():
+  env = env_lib.StretchEnv(env_lib.EnvConfig(image_height=16, image_width=16, settle_steps=10))
+  expert = expert_lib.Expert(env)
+  reset = jax.jit(jax.vmap(env.reset))
+  ids = jnp.arange(tasks.NUM_TASKS)
+  states = reset(jax.vmap(jax.random.PRNGKey)(ids), ids, jnp.zeros_like(ids))
+  return env, expert, states
+
+
+def test_goals_are_finite_and_consistent(setup):
+  env, expert, states = setup
+  world = jax.jit(jax.vmap(expert.world_goal))(states)
+  goal = jax.jit(jax.vmap(expert.goal))(states)
+  assert goal.fingertips.shape == (tasks.NUM_TASKS, 2, 3)
+  for leaf in jax.tree_util.tree_leaves((world, goal)):
+    assert np.all(np.isfinite(leaf))
+  # Camera-frame goal has the world goal's width and force magnitude.
+  width = np.linalg.norm(goal.fingertips[:, 1] - goal.fingertips[:, 0], axis=-1)
+  np.testing.assert_allclose(width, world.width, atol=1e-5)
+  np.testing.assert_allclose(np.linalg.norm(goal.applied_force, axis=-1),
+                             np.linalg.norm(world.applied_force, axis=-1), atol=1e-4)
+  # The goal lies in front of the camera.
+  assert np.all(goal.fingertips[..., 2] > 0)
+
+
+def test_thin_objects_are_pressed_onto_the_table(setup):
+  _, expert, states = setup
+  world = jax.jit(jax.vmap(expert.world_goal))(states)
+  for name in ("pick_keys", "pick_paperclip"):
+    i = tasks.task_id(name)
+    assert world.applied_force[i, 2] == pytest.approx(expert.config.press_force)
+  for name in ("pick_apple", "pick_cup"):
+    assert world.applied_force[tasks.task_id(name), 2] == 0.0
+  # Approach opens wider than the object; the switch is approached with closed fingers.
+  assert world.width[tasks.task_id("turn_off_switch")] == pytest.approx(0.01)
