@@ -89,7 +89,10 @@ def test_resize_posemb_keeps_cls_and_constant_grids():
 def test_maybe_load_pretrained_on_forcesight(tmp_path, scan):
   config = tiny.get_config()
   config.model.scan_blocks = scan
-  params = forcesight.init_params(config, jax.random.PRNGKey(0))
+  # Random values in the init's shapes: tracing is enough, compiling the init is not needed.
+  shapes = jax.eval_shape(lambda: forcesight.init_params(config, jax.random.PRNGKey(0)))
+  rng = np.random.default_rng(2)
+  params = jax.tree.map(lambda s: rng.normal(size=s.shape).astype(s.dtype), shapes)
   assert augreg.maybe_load_pretrained(params, config) is params  # '' = random init
   width, depth, mlp, heads = 96, 3, 384, 3
   npz = random_npz(width, depth, heads, mlp, patch=16, grid=3)  # a 48 px checkpoint, model at 96

@@ -1,5 +1,6 @@
 """Original-checkpoint conversion: a random torch reference model, saved, converted to an fsjax
 checkpoint and reloaded through the trainer's loader, gives the same outputs on the same input."""
+import jax
 import numpy as np
 import pytest
 
@@ -67,9 +68,9 @@ def test_outputs_match_the_original(converted):
   original_x = np.concatenate([rgb[..., ::-1] / 255.0, z16[..., None] / 65535.0], -1)
   np.testing.assert_allclose(x, original_x, rtol=1e-5, atol=1e-6)
 
-  ours = forcesight.build_model(config).apply({"params": params}, x, tokens, mask)
+  ours = jax.jit(forcesight.build_model(config).apply)({"params": params}, x, tokens, mask)
   with torch.no_grad():
-    vec = model(torch.from_numpy(x).permute(0, 3, 1, 2), torch.from_numpy(tokens),
+    vec = model(torch.from_numpy(x.copy()).permute(0, 3, 1, 2), torch.from_numpy(tokens),
                 torch.from_numpy(mask))
   theirs = {k: v.numpy() for k, v in ref.split_outputs(vec, TINY.image_size).items()}
   pairs = [("affordance_logits", "affordance"), ("depth", "depth"), ("applied_force", "force"),
