@@ -8,7 +8,7 @@ torch = pytest.importorskip("torch")
 transformers = pytest.importorskip("transformers")
 from tokenizers import Tokenizer, models, pre_tokenizers, processors  # noqa: E402
 
-from fsjax.models import t5  # noqa: E402
+from fsjax.models import t5, text  # noqa: E402
 
 WORDS = ["<pad>", "</s>", "<unk>", "pick", "up", "the", "apple", "grasp", "open", "drawer", "pull",
          ",", "lift", "cup", "place", "in", "trash", "approach"]
@@ -98,3 +98,5 @@ def test_mismatched_weights_are_listed(hf_folder, tmp_path):
     t5.params_from_hf_state(t5._load_state(str(path)), module)
   with pytest.raises(FileNotFoundError, match="config.json"):
     t5.T5Encoder.from_pretrained(str(tmp_path))
+  enc = t5.T5Encoder.from_pretrained(str(path), max_length=8)
+  assert isinstance(enc, text.TextEncoder) and enc.encode([])[0].shape == (0, 8, 32)

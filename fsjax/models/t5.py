@@ -22,6 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 from safetensors.numpy import load_file
 
+from fsjax.models import text
+
 _ACTIVATIONS: dict[str, Callable] = {
     "gelu_new": lambda x: jax.nn.gelu(x, approximate=True),
     "gelu_pytorch_tanh": lambda x: jax.nn.gelu(x, approximate=True),
@@ -220,7 +222,7 @@ class _Tokenizer:
     return self._encode(list(prompts))
 
 
-class T5Encoder:
+class T5Encoder(text.CachedTextEncoder):
   """Frozen T5 text encoder with the TextEncoder interface.
 
   `encode(prompts) -> (tokens float32 (N, max_length, d_model), mask bool (N, max_length))`;
@@ -229,16 +231,17 @@ class T5Encoder:
   """
 
   def __init__(self, module: T5EncoderModule, params: dict, tokenizer, max_length: int):
+    super().__init__()
     self.module, self.params, self.tokenizer = module, params, tokenizer
     self.dim, self.max_length = module.d_model, max_length
     self._apply = jax.jit(module.apply)
-    self._cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
   @classmethod
   def from_pretrained(cls, path: str, max_length: int = 256) -> "T5Encoder":
     config_path = os.path.join(path, "config.json")
     if not os.path.exists(config_path):
-      raise FileNotFoundError(f"{path} is not a Hugging Face T5 folder: no config.json")
+      raise FileNotFoundError(f"{path!r} is not a Hugging Face T5 folder: no config.json "
+                              "(set text.path)")
     with open(config_path) as f:
       module = module_from_hf_config(json.load(f))
     params = params_from_hf_state(_load_state(path), module)
@@ -254,14 +257,7 @@ class T5Encoder:
       ids[row, :len(seq)], mask[row, :len(seq)] = seq, True
     return ids, mask
 
-  def encode(self, prompts: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-    prompts = list(prompts)
-    new = sorted(set(p for p in prompts if p not in self._cache))
-    if new:
-      ids, mask = self.tokenize(new)
-      hidden = np.asarray(self._apply(self.params, ids, mask), np.float32)
-      hidden = np.where(mask[..., None], hidden, 0.0)
-      for i, p in enumerate(new):
-        self._cache[p] = (hidden[i], mask[i])
-    tokens = np.stack([self._cache[p][0] for p in prompts])
-    return tokens, np.stack([self._cache[p][1] for p in prompts])
+  def _encode_batch(self, prompts: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    ids, mask = self.tokenize(prompts)
+    hidden = np.asarray(self._apply(self.params, ids, mask), np.float32)
+    return np.where(mask[..., None], hidden, 0.0).astype(np.float32), mask
