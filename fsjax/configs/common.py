@@ -87,4 +87,5 @@ def base_config() -> ml_collections.ConfigDict:
   c.eval = ev = ml_collections.ConfigDict()
   ev.rollouts_per_task = 10
   ev.num_envs = 100
+  ev.max_steps = 233               # closed-loop timeout in control steps (14 s at 0.06 s)
   return c
