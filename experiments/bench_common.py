@@ -1,0 +1,96 @@
+"""Shared pieces of the GPU benchmarks: configs by name, random batches, timing and card facts.
+
+Timing: every measurement warms up (compile, autotune) first, then times `steps` calls with a host
+sync only at the end (`jax.block_until_ready` / `torch.cuda.synchronize`), and reports the median of
+`repeats` such windows. FLOPs come from XLA's cost analysis of the compiled step, which counts a
+multiply-add as 2 FLOPs.
+"""
+import statistics
+import time
+from typing import Callable
+
+import numpy as np
+
+# Dense peak rates by the datasheets (SXM parts), for MFU. Measured matmul rates are in PERF.md.
+PEAK_BF16_TFLOPS = {"H100": 989.0, "H200": 989.0}
+
+
+def load_config(name_or_path: str):
+  """'forcesight' / 'small' / 'tiny' or a path to a config file -> ConfigDict."""
+  import importlib
+  import importlib.util
+  import os
+  if os.path.isfile(name_or_path):
+    spec = importlib.util.spec_from_file_location("bench_config", name_or_path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+  else:
+    module = importlib.import_module(f"fsjax.configs.{name_or_path}")
+  return module.get_config()
+
+
+def random_batch(config, batch_size: int, num_prompts: int, seed: int = 0) -> dict:
+  """A host batch in the pipeline's layout, with goals that project inside the image."""
+  rng = np.random.default_rng(seed)
+  s = config.model.image_size
+  fx = 431.125 * s / 640
+  fy = 430.667 * s / 480
+  centre = np.stack([rng.uniform(-0.05, 0.05, batch_size), rng.uniform(-0.03, 0.05, batch_size),
+                     rng.uniform(0.15, 0.4, batch_size)], -1)
+  half = np.stack([rng.uniform(0.005, 0.04, batch_size), np.zeros(batch_size),
+                   rng.uniform(-0.01, 0.01, batch_size)], -1)
+  fingertips = np.stack([centre - half, centre + half], 1).astype(np.float32)
+  return {
+      "rgb": rng.integers(0, 256, (batch_size, s, s, 3), dtype=np.uint8),
+      "depth": rng.uniform(0.1, 1.0, (batch_size, s, s)).astype(np.float32),
+      "intrinsics": np.tile(np.array([fx, fy, 311.508 * s / 640, 237.872 * s / 480],
+                                     np.float32), (batch_size, 1)),
+      "prompt_id": rng.integers(0, num_prompts, batch_size).astype(np.int32),
+      "task_id": np.zeros(batch_size, np.int32),
+      "primitive_index": rng.integers(0, config.model.num_primitives, batch_size).astype(np.int32),
+      "goal_fingertips": fingertips,
+      "goal_applied_force": rng.normal(0, 2, (batch_size, 3)).astype(np.float32),
+      "goal_grip_force": rng.uniform(0, 10, batch_size).astype(np.float32),
+      "valid": np.ones(batch_size, bool),
+  }
+
+
+def random_text_table(num_prompts: int, length: int, dim: int, seed: int = 0):
+  """Frozen text embeddings stand in for the encoder, which runs once per prompt, not per step."""
+  rng = np.random.default_rng(seed)
+  tokens = rng.normal(0, 1, (num_prompts, length, dim)).astype(np.float32)
+  mask = np.zeros((num_prompts, length), bool)
+  for i, n in enumerate(rng.integers(4, length + 1, num_prompts)):
+    mask[i, :n] = True
+  return tokens * mask[..., None], mask
+
+
+def time_calls(call: Callable[[], None], sync: Callable[[], None], steps: int, warmup: int,
+               repeats: int = 3) -> float:
+  """Median seconds per call over `repeats` windows of `steps` calls."""
+  for _ in range(warmup):
+    call()
+  sync()
+  windows = []
+  for _ in range(repeats):
+    start = time.perf_counter()
+    for _ in range(steps):
+      call()
+    sync()
+    windows.append((time.perf_counter() - start) / steps)
+  return statistics.median(windows)
+
+
+def card_name() -> str:
+  import jax
+  kind = jax.devices()[0].device_kind
+  for name in PEAK_BF16_TFLOPS:
+    if name in kind:
+      return name
+  return kind
+
+
+def markdown_table(header, rows) -> str:
+  lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+  lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+  return "\n".join(lines)

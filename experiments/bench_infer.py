@@ -1,0 +1,137 @@
+"""Batch-1 latency of goal prediction (network + decode to fingertips): fsjax against PyTorch.
+
+Command (GPU):  python -m experiments.bench_infer --config=forcesight --calls=300
+CPU smoke run:  python -m experiments.bench_infer --config=tiny --calls=20 --torch=false
+
+Each call is what the closed loop does per frame: one RGB-D image (uint8 RGB + metres depth) and a
+prompt id in, fingertips (2, 3), forces and confidence out, synchronised (the host waits for the
+result) before the next call. Reported: median and p90 over `--calls` calls after warm-up.
+The torch reference runs the original architecture (experiments/torch_reference.py) in eval mode
+under `torch.inference_mode`, with the same decode written in torch.
+"""
+import copy
+import time
+
+from fsjax import _platform  # noqa: F401
+
+import numpy as np
+from absl import app, flags
+
+from experiments import bench_common as bc
+
+_CONFIG = flags.DEFINE_string("config", "forcesight", "Config name or file.")
+_CALLS = flags.DEFINE_integer("calls", 300, "Timed calls.")
+_WARMUP = flags.DEFINE_integer("warmup", 20, "Untimed calls first.")
+_DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "Compute dtypes.")
+_ATTENTION = flags.DEFINE_list("attention", ["xla"], "fsjax attention implementations.")
+_TORCH = flags.DEFINE_bool("torch", True, "Time the PyTorch reference too.")
+_NUM_PROMPTS = 16
+
+
+def _latencies(call, calls: int, warmup: int) -> np.ndarray:
+  for _ in range(warmup):
+    call()
+  out = np.empty(calls)
+  for i in range(calls):
+    start = time.perf_counter()
+    call()
+    out[i] = time.perf_counter() - start
+  return out
+
+
+def fsjax_latencies(config, calls: int, warmup: int) -> np.ndarray:
+  import jax
+
+  from fsjax import goals
+  from fsjax.models import forcesight
+
+  model = forcesight.build_model(config)
+  params = jax.jit(lambda: forcesight.init_params(config, jax.random.PRNGKey(0)))()
+  tokens, mask = bc.random_text_table(_NUM_PROMPTS, config.text.max_length,
+                                      forcesight.text_encoder_dim(config))
+  tokens, mask = jax.device_put(tokens), jax.device_put(mask)
+  scale = config.model.depth_output_scale
+
+  @jax.jit
+  def predict(params, rgb, depth, prompt_id, intrinsics):
+    rgbd = forcesight.preprocess(rgb, depth, config.model)
+    outputs = model.apply({"params": params}, rgbd, tokens[prompt_id], mask[prompt_id])
+    goal = goals.decode(outputs, intrinsics, depth_output_scale=scale)
+    return goal.fingertips, goal.applied_force, goal.grip_force, goal.confidence
+
+  batch = bc.random_batch(config, 1, _NUM_PROMPTS)
+  args = [jax.device_put(batch[k]) for k in ("rgb", "depth", "prompt_id", "intrinsics")]
+  return _latencies(lambda: jax.block_until_ready(predict(params, *args)), calls, warmup)
+
+
+def torch_latencies(config, bf16: bool, calls: int, warmup: int) -> np.ndarray:
+  import torch
+
+  from experiments import torch_reference as tr
+  from experiments.bench_train import reference_config
+
+  cfg = reference_config(config)
+  dev = torch.device("cuda")
+  torch.backends.cuda.matmul.allow_tf32 = bf16
+  model = tr.ForceSightReference(cfg).to(dev).eval()
+  s = cfg.image_size
+  batch = bc.random_batch(config, 1, _NUM_PROMPTS)
+  fx, fy, cx, cy = (float(v) for v in batch["intrinsics"][0])
+  rgb = torch.from_numpy(batch["rgb"]).to(dev)
+  depth = torch.from_numpy(batch["depth"]).to(dev)
+  tokens = torch.randn(1, config.text.max_length, cfg.text_dim, device=dev)
+  mask = torch.ones(1, config.text.max_length, dtype=torch.bool, device=dev)
+
+  @torch.inference_mode()
+  def predict():
+    rgbd = torch.cat([rgb.float() / 255.0, depth[..., None]], -1).permute(0, 3, 1, 2)
+    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=bf16):
+      out = model(rgbd, tokens, mask)
+    parts = tr.split_outputs(out.float(), s, cfg.num_timesteps)
+    flat = parts["affordance"].reshape(1, -1)
+    confidence, index = torch.softmax(flat, -1).max(-1)
+    y, x = index // s, index % s
+    r = parts["depth"].reshape(1, -1).gather(1, index[:, None])[:, 0]
+    u, v = (x - cx) / fx, (y - cy) / fy
+    z = torch.sqrt(r * r / (1 + u * u + v * v))
+    centre = torch.stack([u * z, v * z, z], -1)
+    yaw, width = parts["yaw"][:, 0], parts["width"][:, 0]
+    offset = torch.stack([torch.cos(yaw), torch.zeros_like(yaw), torch.sin(yaw)], -1) * width / 2
+    tips = torch.stack([centre - offset, centre + offset], 1)
+    return tips, parts["force"], parts["grip_force"], confidence
+
+  def call():
+    predict()
+    torch.cuda.synchronize()
+
+  return _latencies(call, calls, warmup)
+
+
+def main(argv):
+  del argv
+  import jax
+  base = bc.load_config(_CONFIG.value)
+  rows, torch_median = [], {}
+  if _TORCH.value:
+    for dtype in _DTYPES.value:
+      lat = torch_latencies(base, dtype == "bfloat16", _CALLS.value, _WARMUP.value) * 1e3
+      torch_median[dtype] = float(np.median(lat))
+      rows.append([f"torch {dtype}", f"{np.median(lat):.2f}", f"{np.percentile(lat, 90):.2f}", ""])
+      print(rows[-1], flush=True)
+  for dtype in _DTYPES.value:
+    for attention in _ATTENTION.value:
+      config = copy.deepcopy(base)
+      config.model.dtype, config.model.attention_impl = dtype, attention
+      lat = fsjax_latencies(config, _CALLS.value, _WARMUP.value) * 1e3
+      ref = min(torch_median.values()) if torch_median else None
+      rows.append([f"fsjax {dtype} {attention}", f"{np.median(lat):.2f}",
+                   f"{np.percentile(lat, 90):.2f}",
+                   f"{np.median(lat) / ref:.2f}" if ref else ""])
+      print(rows[-1], flush=True)
+  print(f"\nBatch-1 goal prediction (model + decode), config={_CONFIG.value}, "
+        f"card={jax.devices()[0].device_kind}, {_CALLS.value} calls")
+  print(bc.markdown_table(["implementation", "median ms", "p90 ms", "/ best torch median"], rows))
+
+
+if __name__ == "__main__":
+  app.run(main)

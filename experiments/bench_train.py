@@ -1,0 +1,186 @@
+"""Training throughput of fsjax against the original PyTorch ForceSight, in one run on one card.
+
+Command (GPU):  python -m experiments.bench_train --config=forcesight --batches=8,32,64
+Multi-GPU:      python -m experiments.bench_train --devices=1,2,4,8 --batches=32 --torch=false
+CPU smoke run:  python -m experiments.bench_train --config=tiny --batches=4 --steps=2 --torch=false
+
+Settings (issue: GPU speed):
+  (a) PyTorch as the original trains: batch 8, fp32, PyTorch defaults (TF32 matmul off).
+  (b) PyTorch at its best at the same batch: bf16 autocast, TF32 on.
+  (c) fsjax: the full jitted step (colour jitter, targets, forward, loss, backward, Adam) at batch 8
+      and larger, fp32 and bf16 compute (fp32 master weights).
+The torch step omits colour jitter, which the original runs in its CPU data loader; this favours
+torch. Text embeddings are a random frozen table in both (the encoder runs once per prompt).
+FLOPs/step come from XLA's cost analysis of the compiled fsjax step (per device); MFU is against
+the card's dense bf16 datasheet peak.
+"""
+import copy
+
+from fsjax import _platform  # noqa: F401
+
+from absl import app, flags
+
+from experiments import bench_common as bc
+
+_CONFIG = flags.DEFINE_string("config", "forcesight", "Config name or file.")
+_BATCHES = flags.DEFINE_list("batches", ["8", "32", "64"], "fsjax per-device batch sizes.")
+_DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "fsjax compute dtypes.")
+_ATTENTION = flags.DEFINE_list("attention", ["xla"], "fsjax attention implementations.")
+_REMAT = flags.DEFINE_bool("remat", False, "Also time nn.scan+remat over blocks.")
+_DEVICES = flags.DEFINE_list("devices", ["1"], "Device counts (data parallel, fixed per-device batch).")
+_TORCH = flags.DEFINE_bool("torch", True, "Time the PyTorch reference (settings a and b).")
+_STEPS = flags.DEFINE_integer("steps", 10, "Timed steps per window.")
+_WARMUP = flags.DEFINE_integer("warmup", 3, "Untimed steps first.")
+_NUM_PROMPTS = 16
+
+
+def fsjax_step(config, per_device_batch: int, num_devices: int, steps: int, warmup: int):
+  """(seconds per step, FLOPs per step per device) of the trainer's own jitted step."""
+  import jax
+  import numpy as np
+  from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+  from fsjax import train_lib
+  from fsjax.models import forcesight
+
+  devices = jax.devices()[:num_devices]
+  if len(devices) < num_devices:
+    raise ValueError(f"asked for {num_devices} devices, have {len(jax.devices())}")
+  mesh = Mesh(np.array(devices), (train_lib.DATA_AXIS,))
+  repl = NamedSharding(mesh, PartitionSpec())
+  data_sharding = NamedSharding(mesh, PartitionSpec(train_lib.DATA_AXIS))
+  tokens, mask = bc.random_text_table(_NUM_PROMPTS, config.text.max_length,
+                                      forcesight.text_encoder_dim(config))
+  model = forcesight.build_model(config)
+  optimizer = train_lib.make_optimizer(config)
+  abstract = jax.eval_shape(lambda: train_lib.create_state(config, optimizer))
+  state_sharding = jax.tree.map(lambda _: repl, abstract)
+  state = jax.jit(lambda: train_lib.create_state(config, optimizer),
+                  out_shardings=state_sharding)()
+  step = jax.jit(train_lib.make_train_step(model, optimizer, config, tokens, mask),
+                 in_shardings=(state_sharding, data_sharding), out_shardings=(state_sharding, repl),
+                 donate_argnums=0)
+  batch = train_lib.device_batch(
+      bc.random_batch(config, per_device_batch * num_devices, _NUM_PROMPTS), data_sharding)
+  compiled = step.lower(state, batch).compile()
+  cost = compiled.cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  flops = float(cost.get("flops", float("nan")))
+  holder = {"state": state, "metrics": None}
+
+  def call():
+    holder["state"], holder["metrics"] = compiled(holder["state"], batch)
+
+  def sync():
+    jax.block_until_ready(holder["metrics"])
+
+  seconds = bc.time_calls(call, sync, steps, warmup)
+  loss = float(holder["metrics"]["train/loss"])
+  if not np.isfinite(loss):
+    raise FloatingPointError(f"non-finite loss {loss} in the benchmark step")
+  return seconds, flops
+
+
+def reference_config(config):
+  """The torch reference's sizes for an fsjax config (the same network, parameter for parameter)."""
+  from experiments import torch_reference as tr
+  from fsjax.configs import common
+  from fsjax.models import forcesight
+
+  m = config.model
+  width, depth, mlp_dim, heads = common.VIT_VARIANTS[m.variant.split("/")[0]]
+  return tr.ReferenceConfig(width=width, depth=depth, num_heads=heads, mlp_dim=mlp_dim,
+                            patch_size=int(m.variant.split("/")[1]), image_size=m.image_size,
+                            text_dim=forcesight.text_encoder_dim(config),
+                            context_dim=m.context_dim, cross_attn_heads=m.cross_attn_heads,
+                            cross_attn_head_dim=m.cross_attn_head_dim,
+                            decoder_channels=tuple(m.decoder_channels), head_hidden=m.head_hidden,
+                            num_timesteps=m.num_primitives, text_conditioning=m.text_conditioning)
+
+
+def torch_step(config, batch_size: int, best: bool, steps: int, warmup: int) -> float:
+  """Seconds per training step of the original architecture in PyTorch on CUDA."""
+  import torch
+
+  from experiments import torch_reference as tr
+
+  torch.backends.cuda.matmul.allow_tf32 = best
+  torch.backends.cudnn.allow_tf32 = True if best else torch.backends.cudnn.allow_tf32
+  cfg = reference_config(config)
+  m = config.model
+  dev = torch.device("cuda")
+  model = tr.ForceSightReference(cfg).to(dev).train()
+  opt = torch.optim.Adam(model.parameters(), lr=config.train.learning_rate)
+  s, b = m.image_size, batch_size
+  g = torch.Generator(device=dev).manual_seed(0)
+  rgbd = torch.rand(b, 4, s, s, device=dev, generator=g)
+  tokens = torch.randn(b, config.text.max_length, cfg.text_dim, device=dev, generator=g)
+  mask = torch.ones(b, config.text.max_length, dtype=torch.bool, device=dev)
+  affordance = (torch.rand(b, s, s, device=dev, generator=g) > 0.99).float()
+  target = dict(affordance=affordance, depth=affordance * 0.04,
+                force=torch.randn(b, 3, device=dev), grip_force=torch.rand(b, 1, device=dev),
+                width=torch.rand(b, 1, device=dev) * 0.08, yaw=torch.randn(b, 1, device=dev),
+                timestep=torch.randint(0, cfg.num_timesteps, (b,), device=dev))
+  holder = {}
+
+  def call():
+    opt.zero_grad(set_to_none=True)
+    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=best):
+      out = model(rgbd, tokens, mask)
+    loss, _ = tr.original_loss(tr.split_outputs(out.float(), s, cfg.num_timesteps), target)
+    loss.backward()
+    opt.step()
+    holder["loss"] = loss
+
+  seconds = bc.time_calls(call, torch.cuda.synchronize, steps, warmup)
+  if not torch.isfinite(holder["loss"]):
+    raise FloatingPointError("non-finite loss in the torch benchmark step")
+  return seconds
+
+
+def main(argv):
+  del argv
+  import jax
+  base = bc.load_config(_CONFIG.value)
+  card = bc.card_name()
+  peak = bc.PEAK_BF16_TFLOPS.get(card)
+  rows, ref = [], {}
+  if _TORCH.value:
+    b = 8
+    for name, best in (("a: torch fp32 defaults", False), ("b: torch bf16+TF32", True)):
+      sec = torch_step(base, b, best, _STEPS.value, _WARMUP.value)
+      ref[name[0]] = b / sec
+      rows.append([name, 1, b, f"{b / sec:.1f}", f"{sec * 1e3:.1f}", "", "", "", ""])
+      print(rows[-1], flush=True)
+  variants = [(d, a, False) for d in _DTYPES.value for a in _ATTENTION.value]
+  if _REMAT.value:
+    variants += [(d, a, True) for d in _DTYPES.value for a in _ATTENTION.value]
+  for num_devices in map(int, _DEVICES.value):
+    for dtype, attention, remat in variants:
+      for b in map(int, _BATCHES.value):
+        config = copy.deepcopy(base)
+        config.model.dtype, config.model.attention_impl = dtype, attention
+        config.model.scan_blocks = config.model.remat = remat
+        try:
+          sec, flops = fsjax_step(config, b, num_devices, _STEPS.value, _WARMUP.value)
+        except Exception as e:  # out of memory at a large batch: report, go on
+          rows.append([f"c: fsjax {dtype} {attention}{' remat' if remat else ''}", num_devices, b,
+                       f"failed: {type(e).__name__}", "", "", "", "", ""])
+          print(rows[-1], str(e)[:300], flush=True)
+          continue
+        img_s = b * num_devices / sec
+        mfu = f"{flops / sec / (peak * 1e12):.1%}" if peak else "n/a"
+        rows.append([f"c: fsjax {dtype} {attention}{' remat' if remat else ''}", num_devices, b,
+                     f"{img_s:.1f}", f"{sec * 1e3:.1f}",
+                     f"{img_s / ref['a']:.2f}" if "a" in ref else "",
+                     f"{img_s / ref['b']:.2f}" if "b" in ref else "",
+                     f"{flops / 1e12:.3f}", mfu])
+        print(rows[-1], flush=True)
+  print(f"\nTraining step, config={_CONFIG.value}, card={jax.devices()[0].device_kind}, "
+        f"{len(jax.devices())} device(s) visible; FLOPs from XLA cost analysis (per device)")
+  print(bc.markdown_table(["setting", "devices", "batch/dev", "img/s", "step ms", "x(a)", "x(b)",
+                           "TFLOP/step/dev", "MFU (bf16 peak)"], rows))
+
+
+if __name__ == "__main__":
+  app.run(main)

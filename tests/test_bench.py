@@ -1,0 +1,33 @@
+"""The benchmarks compare like with like: the torch reference is the same network as fsjax."""
+import jax
+import numpy as np
+import pytest
+
+from experiments import bench_common, bench_train
+
+torch = pytest.importorskip("torch")
+
+
+@pytest.mark.parametrize("name", ["tiny", "small"])
+def test_torch_reference_has_the_same_parameters(name):
+  from experiments import torch_reference
+  from fsjax.models import forcesight
+  config = bench_common.load_config(name)
+  shapes = jax.eval_shape(lambda: forcesight.init_params(config, jax.random.PRNGKey(0)))
+  fsjax_count = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(shapes))
+  reference = torch_reference.ForceSightReference(bench_train.reference_config(config))
+  # mlp_fingertips is in the original checkpoint but unused by its forward pass.
+  torch_count = sum(p.numel() for k, p in reference.named_parameters()
+                    if not k.startswith("mlp_fingertips"))
+  assert fsjax_count == torch_count
+
+
+def test_random_batch_goals_project_inside_the_image():
+  from fsjax import goals
+  config = bench_common.load_config("tiny")
+  batch = bench_common.random_batch(config, 64, num_prompts=4)
+  centroid, _, _ = goals.fingertips_to_goal(batch["goal_fingertips"])
+  pixel = np.asarray(goals.project(centroid, batch["intrinsics"]))
+  size = config.model.image_size
+  assert np.all((pixel >= 0) & (pixel <= size - 1))
+  assert batch["rgb"].dtype == np.uint8 and batch["rgb"].shape == (64, size, size, 3)
