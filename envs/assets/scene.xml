@@ -94,17 +94,17 @@
     </body>
     <body name="human_hand" mocap="true" pos="-4 5 0.9" childclass="fixture">
       <geom name="palm" class="support" size="0.045 0.05 0.012" rgba="0.87 0.7 0.58 1"/>
-      <geom name="hand_finger_0" type="capsule" size="0.009 0.03" pos="-0.033 -0.08 0.006"
+      <geom name="hand_finger_0" type="capsule" size="0.009 0.03" pos="-0.033 0.08 0.006"
             quat="0.707107 0.707107 0 0" rgba="0.87 0.7 0.58 1"/>
-      <geom name="hand_finger_1" type="capsule" size="0.009 0.034" pos="-0.011 -0.085 0.006"
+      <geom name="hand_finger_1" type="capsule" size="0.009 0.034" pos="-0.011 0.085 0.006"
             quat="0.707107 0.707107 0 0" rgba="0.87 0.7 0.58 1"/>
-      <geom name="hand_finger_2" type="capsule" size="0.009 0.032" pos="0.011 -0.084 0.006"
+      <geom name="hand_finger_2" type="capsule" size="0.009 0.032" pos="0.011 0.084 0.006"
             quat="0.707107 0.707107 0 0" rgba="0.87 0.7 0.58 1"/>
-      <geom name="hand_finger_3" type="capsule" size="0.008 0.026" pos="0.033 -0.078 0.006"
+      <geom name="hand_finger_3" type="capsule" size="0.008 0.026" pos="0.033 0.078 0.006"
             quat="0.707107 0.707107 0 0" rgba="0.87 0.7 0.58 1"/>
       <geom name="hand_thumb" type="capsule" size="0.01 0.025" pos="0.065 -0.005 0.006"
             quat="0.653281 0.270598 0.653281 0.270598" rgba="0.87 0.7 0.58 1"/>
-      <geom name="forearm" type="capsule" size="0.03 0.15" pos="0 0.2 -0.01"
+      <geom name="forearm" type="capsule" size="0.03 0.15" pos="0 -0.2 -0.01"
             quat="0.707107 0.707107 0 0" rgba="0.3 0.35 0.5 1"/>
     </body>
     <body name="switch_panel" mocap="true" pos="-4 6 0.74" childclass="fixture">

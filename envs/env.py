@@ -1,0 +1,203 @@
+"""The Stretch env core: pure, vmappable reset / step / observe / success over one shared MJX model.
+
+    env = StretchEnv(EnvConfig())
+    state = jax.jit(jax.vmap(env.reset))(rngs, task_ids, split_ids)
+    state = jax.jit(jax.vmap(env.step))(state, command)
+    obs = jax.jit(jax.vmap(env.observe))(state)
+
+Physics substeps run in `lax.scan`. An env whose state turns non-finite or whose joint speeds
+explode is frozen at its last good state and flagged `diverged` (a failure); the batch goes on.
+"""
+import dataclasses
+
+import jax
+import jax.numpy as jp
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from envs import camera as camera_lib
+from envs import controller as controller_lib
+from envs import scene
+from envs import sensors
+from envs import stretch_constants as sc
+from envs import tasks
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+  image_height: int = 112
+  image_width: int = 112
+  ctrl_dt: float = 0.06          # s per control step (the original loop runs at ~16 Hz)
+  substeps: int = 12             # physics steps per control step (physics dt = ctrl_dt / substeps)
+  solver_iterations: int = 6
+  settle_steps: int = 60         # physics steps at reset before the rest F/T reading
+  max_joint_speed: float = 50.0  # |qvel| above this counts as divergence
+
+  def __post_init__(self):
+    for name in ("image_height", "image_width", "substeps", "solver_iterations"):
+      value = getattr(self, name)
+      if not isinstance(value, (int, np.integer)) or value <= 0:
+        raise ValueError(f"EnvConfig.{name} must be a positive int, got {value!r}")
+    if not isinstance(self.settle_steps, (int, np.integer)) or self.settle_steps < 0:
+      raise ValueError(f"EnvConfig.settle_steps must be an int >= 0, got {self.settle_steps!r}")
+    if not self.ctrl_dt > 0:
+      raise ValueError(f"EnvConfig.ctrl_dt must be > 0 s, got {self.ctrl_dt!r}")
+    if not self.max_joint_speed > 0:
+      raise ValueError(f"EnvConfig.max_joint_speed must be > 0, got {self.max_joint_speed!r}")
+
+  @property
+  def physics_dt(self) -> float:
+    return self.ctrl_dt / self.substeps
+
+
+@struct.dataclass
+class Command:
+  """One control step: increments of the position targets (m; gripper in m of aperture) for the
+  base drive, lift, arm and gripper, absolute wrist targets (rad)."""
+  base_translate: jax.Array
+  lift: jax.Array
+  arm: jax.Array
+  gripper: jax.Array
+  wrist_yaw: jax.Array
+  wrist_pitch: jax.Array
+  wrist_roll: jax.Array
+
+  @classmethod
+  def hold(cls, state: "EnvState") -> "Command":
+    """A command that keeps every target where it is."""
+    ctrl = state.data.ctrl
+    zero = jp.zeros(ctrl.shape[:-1], ctrl.dtype)
+    idx = sc.ACTUATORS
+    return cls(base_translate=zero, lift=zero, arm=zero, gripper=zero,
+               wrist_yaw=ctrl[..., idx.index("wrist_yaw")],
+               wrist_pitch=ctrl[..., idx.index("wrist_pitch")],
+               wrist_roll=ctrl[..., idx.index("wrist_roll")])
+
+
+@struct.dataclass
+class Observation:
+  rgb: jax.Array            # (H, W, 3) uint8
+  depth: jax.Array          # (H, W) float32 z-depth, m (0 = no return)
+  intrinsics: jax.Array     # (4,) fx, fy, cx, cy at the render size
+  fingertips: jax.Array     # (2, 3) left, right pad centres, camera frame, m
+  applied_force: jax.Array  # (3,) camera frame, N
+  grip_force: jax.Array     # () N
+
+
+@struct.dataclass
+class EnvState:
+  data: mjx.Data
+  task: tasks.TaskParams
+  primitive_index: jax.Array    # () int32, position in the task's primitive sequence
+  controller: controller_lib.ControllerState
+  rest_wrist: jax.Array         # (3,) wrist force sensor reading at rest (sensor frame)
+  time: jax.Array               # () s since reset
+  diverged: jax.Array           # () bool, frozen and counted as a failure
+  success_timer: jax.Array      # () s the success condition has held
+  succeeded: jax.Array          # () bool, latched
+
+
+class StretchEnv:
+  """All ten tasks in one MJX model; task and split ids are data, so batches can mix them."""
+
+  def __init__(self, config: EnvConfig = EnvConfig()):
+    self.config = config
+    self.mj_model = scene.load_mj_model(config.physics_dt, config.solver_iterations)
+    self.index = scene.scene_index(self.mj_model)
+    self.model = mjx.put_model(self.mj_model)
+    self.sampler = tasks.TaskSampler(self.mj_model, self.index)
+    self.camera = camera_lib.RayCamera(self.mj_model, sc.CAMERA, config.image_height,
+                                       config.image_width, geomgroup=sc.RENDER_GEOM_GROUPS,
+                                       exclude_bodies=sc.CAMERA_EXCLUDE_BODIES)
+    self._data0 = mjx.make_data(self.model)
+    self._ctrl_low = jp.asarray(self.mj_model.actuator_ctrlrange[:, 0], jp.float32)
+    self._ctrl_high = jp.asarray(self.mj_model.actuator_ctrlrange[:, 1], jp.float32)
+    self.num_primitives = np.array([len(t.primitives) for t in tasks.TASKS], np.int32)
+
+  # ------------------------------------------------------------------------------- physics --
+  def _physics(self, model: mjx.Model, data: mjx.Data, steps: int) -> mjx.Data:
+    def body(d, _):
+      return mjx.step(model, d), None
+    data, _ = jax.lax.scan(body, data, None, length=steps)
+    return data
+
+  def _healthy(self, data: mjx.Data) -> jax.Array:
+    finite = jp.all(jp.isfinite(data.qpos)) & jp.all(jp.isfinite(data.qvel))
+    return finite & (jp.max(jp.abs(data.qvel)) < self.config.max_joint_speed)
+
+  # ---------------------------------------------------------------------------------- reset --
+  def reset(self, rng: jax.Array, task_id, split_id) -> EnvState:
+    """A randomised initial state of task `task_id` (see tasks.TASKS) with instances of split
+    `split_id` (0 seen, 1 unseen). Traced ids are not range-checked; use tasks.task_id()."""
+    for name, value, count in (("task_id", task_id, tasks.NUM_TASKS),
+                               ("split_id", split_id, len(tasks.SPLITS))):
+      if isinstance(value, (int, np.integer)) and not 0 <= value < count:
+        raise ValueError(f"{name} must be in [0, {count}), got {value}")
+    params, qpos, ctrl, mocap_pos, mocap_quat = self.sampler.sample_task(rng, task_id, split_id)
+    model = tasks.apply_instance(self.model, params)
+    data = self._data0.replace(qpos=qpos, ctrl=ctrl, mocap_pos=mocap_pos, mocap_quat=mocap_quat)
+    data = self.sampler.place_held_object(params, mjx.kinematics(model, data))
+    data = self._physics(model, data, self.config.settle_steps)
+    data = mjx.forward(model, data)
+    # The settled pose is the start: objects' rest positions become the lift reference.
+    obj_pos = data.xpos[np.array(self.index.object_body)]
+    params = params.replace(object_start=obj_pos)
+    return EnvState(
+        data=data, task=params, primitive_index=jp.zeros((), jp.int32),
+        controller=controller_lib.ControllerState.init(),
+        rest_wrist=sensors.rest_reading(self.model, data),
+        time=jp.zeros((), jp.float32), diverged=~self._healthy(data),
+        success_timer=jp.zeros((), jp.float32), succeeded=jp.zeros((), bool))
+
+  # ----------------------------------------------------------------------------------- step --
+  def _targets(self, ctrl: jax.Array, command: Command) -> jax.Array:
+    a = self.index.actuator
+    f32 = lambda x: jp.asarray(x, jp.float32)
+    ctrl = ctrl.at[a["base_translate"]].add(f32(command.base_translate))
+    ctrl = ctrl.at[a["lift"]].add(f32(command.lift))
+    ctrl = ctrl.at[a["arm"]].add(f32(command.arm))
+    ctrl = ctrl.at[a["gripper"]].add(f32(command.gripper))
+    ctrl = ctrl.at[a["wrist_yaw"]].set(f32(command.wrist_yaw))
+    ctrl = ctrl.at[a["wrist_pitch"]].set(f32(command.wrist_pitch))
+    ctrl = ctrl.at[a["wrist_roll"]].set(f32(command.wrist_roll))
+    return jp.clip(ctrl, self._ctrl_low, self._ctrl_high)
+
+  def step(self, state: EnvState, command: Command) -> EnvState:
+    """Applies `command` and advances ctrl_dt; a diverged env stays frozen."""
+    model = tasks.apply_instance(self.model, state.task)
+    data = state.data.replace(ctrl=self._targets(state.data.ctrl, command))
+    data = self._physics(model, data, self.config.substeps)
+    diverged = state.diverged | ~self._healthy(data)
+    data = jax.tree_util.tree_map(lambda new, old: jp.where(diverged, old, new), data,
+                                  state.data)
+    done, timer = tasks.success(state.task, data, self.index, state.success_timer,
+                                self.config.ctrl_dt)
+    return state.replace(
+        data=data, diverged=diverged,
+        time=state.time + jp.where(diverged, 0.0, self.config.ctrl_dt),
+        success_timer=jp.where(diverged, state.success_timer, timer),
+        succeeded=(state.succeeded | done) & ~diverged)
+
+  def advance_primitive(self, state: EnvState, primitive_done: jax.Array) -> EnvState:
+    """Moves to the next primitive when the controller reports the current one done."""
+    last = jp.asarray(self.num_primitives)[state.task.task_id]
+    index = jp.minimum(state.primitive_index + primitive_done.astype(jp.int32), last)
+    return state.replace(primitive_index=index)
+
+  # -------------------------------------------------------------------------------- observe --
+  def observe(self, state: EnvState) -> Observation:
+    model = tasks.apply_instance(self.model, state.task)
+    rgb, depth = self.camera.render(model, state.data)
+    return Observation(
+        rgb=rgb, depth=depth, intrinsics=jp.asarray(self.camera.intrinsics, jp.float32),
+        fingertips=sensors.fingertips(self.model, state.data),
+        applied_force=sensors.applied_force(self.model, state.data, state.rest_wrist),
+        grip_force=sensors.grip_force(self.model, state.data))
+
+  def success(self, state: EnvState) -> jax.Array:
+    return state.succeeded & ~state.diverged
+
+  def target_in_camera(self, state: EnvState) -> jax.Array:
+    """The task's action point (3,) at reset in the current camera frame."""
+    return self.camera.to_camera_frame(state.task.target_point, state.data)
