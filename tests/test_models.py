@@ -53,7 +53,7 @@ def tiny_model():
   return c, params, inputs, TINY_APPLY({"params": params}, *inputs)
 
 
-# One jitted apply of the tiny model shared by the tests (ForceSight modules hash by config).
+# One jitted apply of the tiny model shared by the tests: every new jax.jit wrapper compiles anew.
 TINY_APPLY = jax.jit(forcesight.build_model(tiny.get_config()).apply)
 
 

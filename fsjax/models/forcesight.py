@@ -1,7 +1,7 @@
 """The ForceSight network: RGB-D ViT with text cross-attention, two map decoders and MLP heads.
 
-`ForceSight(config)` takes the `model` part of a config (`build_model` also accepts the full
-ConfigDict and picks `.model`). The text encoder is outside the network: its frozen token
+`ForceSight(config)` takes the full ConfigDict or its `model` part and reads only `model`;
+`build_model` freezes it so the module hashes and jitted applies are reused. The text encoder is outside the network: its frozen token
 embeddings come in as `text_tokens (B, L, D)` with a boolean `text_mask (B, L)`; `init_params` reads
 D from the text config through `text_encoder_dim`, which never loads weights.
 
@@ -40,12 +40,12 @@ def _model_config(config) -> ml_collections.ConfigDict:
 
 
 class ForceSight(nn.Module):
-  config: Any  # the `model` ConfigDict (see fsjax/configs/common.py)
+  config: Any  # the full ConfigDict or its `model` part (see fsjax/configs/common.py)
 
   @nn.compact
   def __call__(self, rgbd, text_tokens, text_mask, train: bool = False):
     del train  # no dropout or batch statistics anywhere in the network
-    c = self.config
+    c = _model_config(self.config)
     size = c.image_size
     if rgbd.ndim != 4 or rgbd.shape[1:] != (size, size, 4):
       raise ValueError(f"rgbd must be (B, {size}, {size}, 4), got {rgbd.shape}")
