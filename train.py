@@ -10,6 +10,7 @@ A run resumes from `<workdir>/checkpoints/latest` when there is one, with the sa
 killed run restarted with the same flags continues exactly where it left off. TensorBoard logs go
 to `<workdir>/tensorboard`, every logged scalar also to `<workdir>/metrics.jsonl`.
 """
+import json
 import os
 import sys
 
@@ -22,6 +23,10 @@ _CONFIG = config_flags.DEFINE_config_file(
     "config", "fsjax/configs/tiny.py", "Config file; override fields with --config.a.b=value.",
     lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", "runs/tiny", "Checkpoints, logs and the saved config.")
+_CACHE = flags.DEFINE_string(
+    "compilation_cache", "~/.cache/fsjax/xla",
+    "Persistent XLA compilation cache ('' = off); a restart or rerun skips most compile time. "
+    "The JAX_COMPILATION_CACHE_DIR environment variable, when set, wins.")
 DEFAULT_DATA_DIR = "data"
 
 
@@ -174,12 +179,17 @@ def train_and_evaluate(config, workdir: str) -> dict:
   print(f"\nOffline evaluation of the best checkpoint (step {best_step}) on "
         f"'{config.data.eval_split}':")
   print(evaluate.format_report(report))
+  report["best_step"] = best_step
+  with open(os.path.join(workdir, "offline_report.json"), "w") as f:
+    json.dump(report, f, indent=2)
   closed_loop = closed_loop_summary(config, params, workdir)
-  if closed_loop is not None:
+  if closed_loop is None:
+    print("Closed-loop evaluation skipped (no rollouts requested: eval.rollouts_per_task=0).")
+  else:
     report["closed_loop"] = closed_loop
     print("\nClosed-loop success rate per task:")
     for task, rate in closed_loop.items():
-      print(f"  {task:40s} {rate:6.1%}")
+      print(f"  {task:40s} {rate:6.1%}" if isinstance(rate, float) else f"  {task:40s} {rate}")
   return report
 
 
@@ -201,7 +211,14 @@ def _parse_flags(argv):
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  import jax
   from fsjax import train_lib
+  cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.expanduser(_CACHE.value)
+  if cache:
+    jax.config.update("jax_compilation_cache_dir", cache)
+    # Cache even quick compiles: eager init runs many small ones on the first call.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
   if not flags.FLAGS["verbosity"].present:
     logging.set_verbosity(logging.WARNING)  # Orbax and tfds are chatty at INFO.
   try:

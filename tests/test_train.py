@@ -1,0 +1,213 @@
+"""The trainer end to end on a small learnable dataset (CPU, a 64 px Mu/16 model).
+
+One reference run of train.py is shared by most tests: resume after SIGKILL, the 2-device run,
+the NaN stop and fsjax.evaluate all compare against it. Every subprocess shares one persistent
+XLA compilation cache, so only the first run of each program pays for compiling it.
+"""
+import json
+import os
+import pathlib
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from fsjax.data import writer
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+IMAGE_SIZE = 64
+NUM_STEPS = 150
+CHECKPOINT_EVERY = 50
+TASKS = {"pick up the apple": ("approach", "grasp", "lift"),
+         "open the drawer": ("approach", "grasp", "pull", "ungrasp")}
+
+
+def blob_example(rng: np.random.Generator, index: int) -> dict:
+  """A red disc near the image centre marks the goal; the depth image holds the goal z on it.
+
+  The goal's distance (0.25-0.75 m) is read off the input, which the train-mean baseline cannot
+  do; the disc stays near the centre so that a short run localises it well enough.
+  """
+  s = IMAGE_SIZE
+  fx = fy = 431.125 * s / 640.0
+  cx = cy = (s - 1) / 2.0
+  z = rng.uniform(0.25, 0.75)
+  pixel = rng.uniform(0.42 * s, 0.58 * s, 2)
+  centre = np.array([(pixel[0] - cx) * z / fx, (pixel[1] - cy) * z / fy, z], np.float32)
+  yy, xx = np.mgrid[0:s, 0:s]
+  disc = (xx - pixel[0]) ** 2 + (yy - pixel[1]) ** 2 <= (0.07 * s) ** 2
+  rgb = rng.integers(40, 120, (s, s, 3)).astype(np.uint8)
+  rgb[disc] = (230, 30, 30)
+  depth = np.full((s, s), 0.9, np.float32)
+  depth[disc] = z
+  task = list(TASKS)[index % len(TASKS)]
+  primitive_index = (index // len(TASKS)) % len(TASKS[task])
+  half = np.array([0.03, 0.0, 0.0], np.float32)
+  tips = np.stack([centre - half, centre + half]).astype(np.float32)
+  return {
+      "rgb": rgb, "depth": depth,
+      "prompt": f"{task}, {TASKS[task][primitive_index]}", "task": task,
+      "primitive": TASKS[task][primitive_index], "primitive_index": np.int32(primitive_index),
+      "goal_fingertips": tips, "goal_applied_force": np.zeros(3, np.float32) + primitive_index,
+      "goal_grip_force": np.float32(2.0 * primitive_index), "fingertips": tips,
+      "applied_force": np.zeros(3, np.float32), "grip_force": np.float32(0.0),
+      "intrinsics": np.array([fx, fy, cx, cy], np.float32),
+      "episode_id": np.int64(index), "scene_seed": np.int64(index),
+  }
+
+
+def write_blob_dataset(directory, num_train: int, num_test: int, seed: int = 0):
+  def split(name, n):
+    rng = np.random.default_rng([seed, 0 if name == "train" else 1])
+    return lambda: [(f"{name}_{i:04d}", blob_example(rng, i)) for i in range(n)]
+  return writer.write_dataset(directory, "forcesight_sim",
+                              {"train": split("train", num_train), "test": split("test", num_test)},
+                              IMAGE_SIZE, description="learnable blob test data")
+
+
+def train_flags(data_dir, workdir, **overrides):
+  values = {
+      "model.image_size": IMAGE_SIZE, "model.decoder_channels": "(48,24,12)",
+      "loss.affordance_radius_px": 40.0, "data.batch_size": 8, "data.num_threads": 1,
+      "train.num_steps": NUM_STEPS, "train.log_every": 1, "train.eval_every": 75, "eval.rollouts_per_task": 0,
+      "train.checkpoint_every": CHECKPOINT_EVERY, "data.data_dir": str(data_dir),
+  }
+  values.update(overrides)
+  return [f"--workdir={workdir}"] + [f"--config.{k}={v}" for k, v in values.items()]
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+  cache = tmp_path_factory.mktemp("xla_cache")
+  return dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO),
+              JAX_COMPILATION_CACHE_DIR=str(cache))
+
+
+def run_train(args, env, check=True, **kw):
+  proc = subprocess.run([sys.executable, "train.py", *args], cwd=REPO, env=env,
+                        capture_output=True, text=True, **kw)
+  if check and proc.returncode != 0:
+    raise AssertionError(f"train.py failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+  return proc
+
+
+def logged_losses(workdir) -> dict:
+  """{step: train/loss}, the last value logged for each step (a resumed run re-logs some)."""
+  losses = {}
+  path = pathlib.Path(workdir) / "metrics.jsonl"
+  for line in path.read_text().splitlines() if path.exists() else []:
+    record = json.loads(line)
+    if "train/loss" in record:
+      losses[record["step"]] = record["train/loss"]
+  return losses
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+  return write_blob_dataset(tmp_path_factory.mktemp("blob_data"), num_train=96, num_test=32)
+
+
+@pytest.fixture(scope="module")
+def reference_run(dataset, env, tmp_path_factory):
+  workdir = tmp_path_factory.mktemp("runs") / "reference"
+  proc = run_train(train_flags(dataset, workdir), env)
+  return workdir, proc
+
+
+def test_learns_beyond_the_train_mean_baseline(reference_run):
+  workdir, proc = reference_run
+  assert "model / predict-the-training-mean baseline" in proc.stdout
+  assert "Closed-loop evaluation skipped" in proc.stdout  # rollouts_per_task=0
+  report = json.loads((workdir / "offline_report.json").read_text())
+  model, baseline = report["model"]["all"], report["baseline"]["all"]
+  assert model["count"] == 32
+  assert model["fingertip_distance"] < 0.8 * baseline["fingertip_distance"], report
+  losses = logged_losses(workdir)
+  assert sorted(losses) == list(range(1, NUM_STEPS + 1))
+  assert np.mean([losses[s] for s in range(NUM_STEPS - 9, NUM_STEPS + 1)]) < losses[1]
+  assert json.loads((workdir / "config.json").read_text())["model"]["image_size"] == IMAGE_SIZE
+
+
+def test_resume_after_sigkill_matches_an_uninterrupted_run(dataset, env, reference_run,
+                                                           tmp_path):
+  workdir = tmp_path / "killed"
+  args = train_flags(dataset, workdir)
+  proc = subprocess.Popen([sys.executable, "train.py", *args], cwd=REPO, env=env,
+                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+  first_checkpoint = workdir / "checkpoints" / "latest" / str(CHECKPOINT_EVERY)
+  deadline = time.time() + 300
+  try:
+    # Kill once the first checkpoint is committed and a few later steps have run.
+    while max(logged_losses(workdir), default=0) < CHECKPOINT_EVERY + 5:
+      assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
+      assert time.time() < deadline, "the run to be killed did not get far enough"
+      time.sleep(0.2)
+    assert first_checkpoint.is_dir()
+  finally:
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+  assert max(logged_losses(workdir)) < NUM_STEPS
+  resumed = run_train(args, env)
+  assert f"Resumed from step {CHECKPOINT_EVERY}" in resumed.stdout
+  expected, got = logged_losses(reference_run[0]), logged_losses(workdir)
+  assert sorted(got) == list(range(1, NUM_STEPS + 1))
+  np.testing.assert_allclose([got[s] for s in range(CHECKPOINT_EVERY + 1, NUM_STEPS + 1)],
+                             [expected[s] for s in range(CHECKPOINT_EVERY + 1, NUM_STEPS + 1)],
+                             rtol=1e-6)
+
+
+def test_two_devices_give_the_same_losses(dataset, env, reference_run, tmp_path):
+  two = dict(env, XLA_FLAGS=env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
+  workdir = tmp_path / "two_devices"
+  proc = run_train(train_flags(dataset, workdir, **{"train.num_steps": 4}), two)
+  assert "Devices: 2 x cpu" in proc.stdout
+  expected, got = logged_losses(reference_run[0]), logged_losses(workdir)
+  np.testing.assert_allclose([got[s] for s in range(1, 5)], [expected[s] for s in range(1, 5)],
+                             rtol=2e-4)
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(dataset, env, reference_run,
+                                                                  tmp_path):
+  workdir = tmp_path / "nan"
+  shutil.copytree(reference_run[0], workdir)
+  steps = NUM_STEPS + 2 * CHECKPOINT_EVERY
+  proc = run_train(train_flags(dataset, workdir, **{"train.num_steps": steps,
+                                                    "train.learning_rate": 1e30}), env,
+                   check=False)
+  assert proc.returncode == 1, proc.stderr[-3000:]
+  error = proc.stderr.strip().splitlines()[-1]
+  assert "non-finite loss" in error and f"at step {NUM_STEPS + 2}" in error, error
+  kept = sorted(p.name for p in (workdir / "checkpoints" / "latest").iterdir())
+  assert kept == [str(NUM_STEPS)], kept
+
+
+def test_evaluate_prints_the_table_and_rejects_another_model(reference_run, env):
+  workdir = reference_run[0]
+  proc = subprocess.run([sys.executable, "-m", "fsjax.evaluate", f"--workdir={workdir}"],
+                        cwd=REPO, env=env, capture_output=True, text=True)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  lines = proc.stdout.splitlines()
+  assert any(l.startswith("task") and "fingertip dist (m)" in l and "primitive acc" in l
+             for l in lines)
+  for task in list(TASKS) + ["all"]:
+    assert any(l.startswith(task) for l in lines), (task, proc.stdout)
+  other = subprocess.run([sys.executable, "-m", "fsjax.evaluate", f"--workdir={workdir}",
+                          "--config=fsjax/configs/tiny.py"],
+                         cwd=REPO, env=env, capture_output=True, text=True)
+  assert other.returncode == 1
+  assert "does not match the requested model" in other.stderr
+  assert "model.image_size: checkpoint 64 vs requested 96" in other.stderr
+
+
+@pytest.mark.parametrize("flag", ["--config.train.no_such_key=1", "--config.train.num_steps=abc",
+                                  "--no_such_flag=1"])
+def test_bad_flags_give_a_one_line_error(flag, env, tmp_path):
+  proc = run_train([flag, f"--workdir={tmp_path}"], env, check=False, timeout=120)
+  assert proc.returncode == 2
+  lines = proc.stderr.strip().splitlines()
+  assert len(lines) == 1 and lines[0].startswith("train.py: error:"), proc.stderr
+  assert "Traceback" not in proc.stderr
