@@ -30,6 +30,7 @@ COLLISION_ONLY_GROUP = 3
 # Collision bits (contype): objects collide with supports, receptacles and pads; pads with
 # supports, objects and finger fixtures; nothing else collides.
 BIT_SUPPORT, BIT_OBJECT, BIT_PAD, BIT_RECEPTACLE, BIT_FINGER_FIXTURE = 1, 2, 4, 8, 16
+# (bit 8 is reserved for receptacle walls; the trash can currently draws its walls only.)
 
 TABLE_HEIGHT = 0.74  # m, the collision plane `table_plane`
 TABLE_HALF_EXTENT = (0.55, 0.45)  # m, the visible table top around the world origin

@@ -34,7 +34,7 @@ def test_scene_compiles_in_mjx_with_few_pairs(mj_model):
   assert mj_model.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
   from mujoco.mjx._src import collision_driver
   pairs = list(collision_driver.geom_pairs(mj_model))
-  assert len(pairs) <= 64, len(pairs)
+  assert len(pairs) <= 40, len(pairs)
   pads = {mj_model.geom("left_pad").id, mj_model.geom("right_pad").id}
   objects = set(index.object_geom)
   for g1, g2, _ in pairs:  # every pair involves a finger pad or an object, never the robot body

@@ -29,8 +29,10 @@
     </default>
     <default class="fixture">
       <geom group="0" contype="0" conaffinity="0" density="0"/>
+      <!-- The can's walls are drawn only: a released object falls onto the table plane inside
+           them, and leaving out wall contacts saves 24 box pairs per step. -->
       <default class="receptacle">
-        <geom type="box" contype="8" rgba="0.25 0.45 0.3 1"/>
+        <geom type="box" rgba="0.25 0.45 0.3 1"/>
       </default>
       <default class="finger_fixture">
         <geom type="box" contype="16" condim="3" friction="0.9 0.01 0.001"/>

@@ -24,12 +24,17 @@
   <option timestep="0.005" integrator="implicitfast" cone="pyramidal" iterations="6"
           ls_iterations="6"/>
 
+  <asset>
+    <!-- mjx.ray reads material alpha, so the model needs at least one material. -->
+    <material name="matte" rgba="1 1 1 1"/>
+  </asset>
+
   <default>
     <default class="stretch">
       <geom contype="0" conaffinity="0" group="1" density="0" rgba="0.12 0.12 0.12 1"/>
       <joint armature="0.01"/>
       <default class="pad">
-        <geom type="box" contype="4" conaffinity="19" group="1" condim="4" priority="1"
+        <geom type="box" contype="4" conaffinity="19" group="1" condim="3" priority="1"
               friction="1.2 0.02 0.002" solref="0.01 1" solimp="0.95 0.99 0.001"
               rgba="0.2 0.2 0.22 1"/>
       </default>

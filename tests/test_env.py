@@ -1,0 +1,132 @@
+"""StretchEnv on the CPU: one batch of all ten tasks, reset/step/observe jitted once per module."""
+import jax
+import jax.numpy as jp
+import numpy as np
+import pytest
+
+from envs import env as env_lib
+from envs import tasks
+
+H, W = 24, 32
+
+
+@pytest.fixture(scope="module")
+def env():
+  return env_lib.StretchEnv(env_lib.EnvConfig(image_height=H, image_width=W, settle_steps=40))
+
+
+@pytest.fixture(scope="module")
+def fns(env):
+  return (jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step)),
+          jax.jit(jax.vmap(env.observe)))
+
+
+@pytest.fixture(scope="module")
+def start(env, fns):
+  n = tasks.NUM_TASKS
+  rngs = jax.random.split(jax.random.PRNGKey(0), n)
+  splits = jp.arange(n, dtype=jp.int32) % 2  # mix seen and unseen instances
+  return fns[0](rngs, jp.arange(n, dtype=jp.int32), splits)
+
+
+def _hold(state):
+  return jax.vmap(env_lib.Command.hold)(state)
+
+
+def test_reset_is_finite_and_settled(start):
+  assert not np.asarray(start.diverged).any()
+  assert np.isfinite(np.asarray(start.data.qpos)).all()
+  assert np.abs(np.asarray(start.data.qvel)).max() < 1.0
+  assert np.asarray(start.task.task_id).tolist() == list(range(tasks.NUM_TASKS))
+
+
+def test_every_task_target_in_view_and_near(env, start):
+  points = np.asarray(jax.vmap(env.target_in_camera)(start))
+  fx, fy, cx, cy = env.camera.intrinsics
+  for task, p in zip(tasks.TASK_NAMES, points):
+    u, v = fx * p[0] / p[2] + cx, fy * p[1] / p[2] + cy
+    assert 0.05 < p[2] and np.linalg.norm(p) < 1.0, (task, p)
+    assert 0 <= u < W and 0 <= v < H, (task, u, v)
+
+
+def test_observation_shapes_and_values(env, start, fns):
+  obs = fns[2](start)
+  n = tasks.NUM_TASKS
+  assert obs.rgb.shape == (n, H, W, 3) and obs.rgb.dtype == jp.uint8
+  assert obs.depth.shape == (n, H, W) and obs.depth.dtype == jp.float32
+  assert obs.intrinsics.shape == (n, 4) and obs.fingertips.shape == (n, 2, 3)
+  assert obs.applied_force.shape == (n, 3) and obs.grip_force.shape == (n,)
+  for leaf in jax.tree_util.tree_leaves(obs):
+    assert np.isfinite(np.asarray(leaf, np.float32)).all()
+  depth = np.asarray(obs.depth)
+  assert (depth > 0).mean() > 0.5 and depth.max() < 3.0
+  tips = np.asarray(obs.fingertips)
+  assert (tips[:, :, 2] > 0.1).all() and (tips[:, 0, 0] < tips[:, 1, 0]).all()
+  # At rest the applied force is the reading minus itself: near zero.
+  assert np.abs(np.asarray(obs.applied_force)).max() < 1.0
+  # Place tasks start with the object squeezed between the pads.
+  grip = np.asarray(obs.grip_force)
+  place = [tasks.task_id("place_in_trash"), tasks.task_id("place_in_hand")]
+  assert (grip[place] > 1.0).all(), grip
+
+
+def test_commands_move_their_joints(env, start, fns):
+  step = fns[1]
+  index = env.index.qpos
+  command = _hold(start).replace(lift=jp.full(tasks.NUM_TASKS, 0.02),
+                                 arm=jp.full(tasks.NUM_TASKS, 0.01))
+  state = step(start, command)
+  for _ in range(4):
+    state = step(state, _hold(state))
+  q0, q1 = np.asarray(start.data.qpos), np.asarray(state.data.qpos)
+  lift, arm = q1[:, index["lift"]] - q0[:, index["lift"]], q1[:, index["arm"]] - q0[:, index["arm"]]
+  free = [tasks.task_id(t) for t in ("pick_apple", "pick_cup", "place_in_trash")]
+  np.testing.assert_allclose(lift[free], 0.02, atol=0.004)
+  np.testing.assert_allclose(arm[free], 0.01, atol=0.003)
+  base = q1[:, index["base_translate"]] - q0[:, index["base_translate"]]
+  assert np.abs(base).max() < 1e-3
+  assert not np.asarray(state.diverged).any()
+  np.testing.assert_allclose(np.asarray(state.time), 5 * env.config.ctrl_dt, rtol=1e-5)
+
+
+def test_divergence_freezes_only_that_env(env, start, fns):
+  step = fns[1]
+  qvel = start.data.qvel.at[0, 3].set(jp.nan)
+  broken = start.replace(data=start.data.replace(qvel=qvel))
+  state = step(broken, _hold(broken))
+  diverged = np.asarray(state.diverged)
+  assert diverged[0] and not diverged[1:].any()
+  np.testing.assert_array_equal(np.asarray(state.data.qpos[0]), np.asarray(start.data.qpos[0]))
+  assert float(state.time[0]) == 0.0 and (np.asarray(state.time[1:]) > 0).all()
+  assert np.isfinite(np.asarray(state.data.qpos[1:])).all()
+  assert not bool(jax.vmap(env.success)(state)[0])
+
+
+def test_success_checks_match_task_state(env, start):
+  # Force each task's goal state directly into the data and evaluate the condition.
+  cond = jax.vmap(lambda s: tasks.success_condition(s.task, s.data, env.index))
+  assert not np.asarray(cond(start)).any()
+  q = np.asarray(start.data.qpos).copy()
+  q[:, env.index.qpos["light_switch"]] = 0.2
+  q[:, env.index.qpos["drawer"]] = 0.15
+  for i, adr in enumerate(env.index.object_qpos):
+    q[:, adr + 2] += 0.08
+  moved = start.replace(data=start.data.replace(qpos=jp.asarray(q)))
+  from mujoco import mjx
+  moved = moved.replace(data=jax.vmap(mjx.kinematics, in_axes=(None, 0))(env.model, moved.data))
+  holds = np.asarray(cond(moved))
+  for name in ("pick_apple", "pick_keys", "turn_off_switch", "open_drawer"):
+    assert holds[tasks.task_id(name)], name
+
+
+def test_bad_config_and_task_raise(env):
+  with pytest.raises(ValueError, match="image_height"):
+    env_lib.EnvConfig(image_height=0)
+  with pytest.raises(ValueError, match="substeps"):
+    env_lib.EnvConfig(substeps=2.5)
+  with pytest.raises(ValueError, match="ctrl_dt"):
+    env_lib.EnvConfig(ctrl_dt=-1.0)
+  with pytest.raises(ValueError, match="task_id must be in"):
+    env.reset(jax.random.PRNGKey(0), 10, 0)
+  with pytest.raises(ValueError, match="split_id must be in"):
+    env.reset(jax.random.PRNGKey(0), 0, 2)
