@@ -105,7 +105,7 @@ class RayCamera:
 
   Build it once from the `mujoco.MjModel` (names, geom types and groups are static), then call
   `render(mjx_model, mjx_data)` inside jit/vmap. Depth is z-depth in metres, 0 where no surface lies
-  within [near, far]. The camera's own body is always excluded (the lens sits inside its housing);
+  within [near, far]. The camera's own body is always excluded (unless it is the world);
   `exclude_bodies` names more. `geomgroup` is a 6-flag visibility mask as in `mjx.ray`
   (empty = every group).
   """
@@ -137,13 +137,14 @@ class RayCamera:
     self._sky = np.asarray(sky_rgb, np.float32)
     self._ground = np.asarray(ground_rgb, np.float32)
 
-    excluded = {int(mj_model.cam_bodyid[self.camera_id])}
+    # The lens sits inside its own body's housing; a camera fixed to the world excludes nothing.
+    excluded = {int(mj_model.cam_bodyid[self.camera_id])} - {0}
     for name in exclude_bodies:
       body_id = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, name)
       if body_id < 0:
         raise ValueError(f"no body named {name!r} to exclude from the camera")
       excluded.add(body_id)
-    self._exclude = sorted(excluded)
+    self._exclude = sorted(excluded) or -1
     self._geomgroup = tuple(int(g) for g in geomgroup)
 
     visible = ~np.isin(mj_model.geom_bodyid, self._exclude)
@@ -176,7 +177,11 @@ class RayCamera:
   # --------------------------------------------------------------------------------- render --
   def _cast(self, m: mjx.Model, d: mjx.Data, origin, dirs):
     """Nearest hit (t, geom id) per world ray; t = inf and id = -1 on a miss."""
-    # mjx.ray handles every type but cylinders; its -1 miss becomes inf.
+    # mjx.ray handles every type but cylinders; its -1 miss becomes inf. It indexes mat_rgba by
+    # geom_matid even where the id is -1, which fails on a model without materials: give it one
+    # row (never used by a real geom).
+    if m.mat_rgba.shape[0] == 0:
+      m = m.replace(mat_rgba=jp.ones((1, 4), jp.float32))
     dist, geom = jax.vmap(lambda v: mjx.ray(m, d, origin, v, self._geomgroup, True,
                                             self._exclude))(dirs)
     dist = jp.where(geom >= 0, dist, jp.inf)

@@ -125,3 +125,22 @@ def test_vmap_over_envs_with_instance_overrides(scene):
   assert (np.asarray(depth[1])[grown] <= scene["depth"][grown] + 1e-6).all()
   blue = np.asarray(rgb[1])[grown]
   assert (blue[:, 2] > blue[:, 0]).all()
+
+
+def test_model_without_materials_renders():
+  xml = """<mujoco><worldbody>
+    <geom type="box" size="0.2 0.2 0.01" rgba="0.8 0.2 0.2 1"/>
+    <geom type="cylinder" size="0.05 0.05" pos="0 0 0.06" rgba="0.2 0.8 0.2 1"/>
+    <camera name="d405" pos="0 0 0.5"/>
+  </worldbody></mujoco>"""
+  m = mujoco.MjModel.from_xml_string(xml)
+  d = mujoco.MjData(m)
+  mujoco.mj_forward(m, d)
+  cam = camera_lib.RayCamera(m, "d405", 8, 8, intrinsics=(8.0, 8.0, 3.5, 3.5))
+  rgb, depth = jax.jit(cam.render)(mjx.put_model(m), mjx.put_data(m, d))
+  # The centre rays meet the cylinder's top cap at 0.5 - 0.11 = 0.39 m, outer ones the box, and
+  # the corner rays pass beside the box (no return).
+  np.testing.assert_allclose(np.asarray(depth)[3:5, 3:5], 0.39, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(depth)[1, 1], 0.49, atol=1e-5)
+  assert np.asarray(depth)[0, 0] == 0.0
+  assert np.asarray(rgb)[4, 4, 1] > np.asarray(rgb)[4, 4, 0]

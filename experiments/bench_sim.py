@@ -1,0 +1,112 @@
+r"""Simulator throughput: MJX physics steps/s and ray-cast RGB-D frames/s at several batch sizes.
+
+  .venv/bin/python experiments/bench_sim.py --batches=1,4 --steps=20      # CPU, about a minute
+  python experiments/bench_sim.py --batches=1,64,1024 --steps=200         # GPU
+
+Physics: `jax.vmap(mjx.step)` over the batch inside a `lax.scan` of --steps steps, timed after a
+warm-up call (compile excluded). Rendering: `jax.vmap(RayCamera.render)` at --image_size. Runs on
+the project scene (envs/scene.py at its first keyframe) and
+falls back to the reference Stretch scene while the project's is missing. Results go to stdout as
+a table; paste them into experiments/PERF.md with the date and the machine.
+"""
+import os
+import pathlib
+import platform
+import sys
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+from fsjax import _platform  # noqa: E402,F401  (XLA flags before jax)
+
+from absl import app  # noqa: E402
+from absl import flags  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jp  # noqa: E402
+import mujoco  # noqa: E402
+from mujoco import mjx  # noqa: E402
+import numpy as np  # noqa: E402
+
+from envs import camera as camera_lib  # noqa: E402
+
+_BATCHES = flags.DEFINE_string("batches", "", "comma-separated batch sizes; default 1,64,1024 on "
+                               "an accelerator and 1,4 on CPU")
+_STEPS = flags.DEFINE_integer("steps", 0, "physics steps per timed call (0: 200 on GPU, 20 on CPU)")
+_FRAMES = flags.DEFINE_integer("frames", 3, "timed render calls per batch size")
+_IMAGE = flags.DEFINE_integer("image_size", 112, "square render size (pixels)")
+_SCENE = flags.DEFINE_string("scene", "", "MJCF path; '' = the project scene (reference fallback)")
+
+_REFERENCE = pathlib.Path("/work/shared/reference/stretch3_mjx_scene.xml")
+
+
+def load_scene(size: int):
+  """(mj_model, mjx_model, one mjx_data, camera, scene name) for the benchmark.
+
+  States come from the model's first keyframe (or qpos0): task resets would add another MJX
+  compile, which on CPU costs more than the whole measurement.
+  """
+  if _SCENE.value:
+    return _build(mujoco.MjModel.from_xml_path(_SCENE.value), _SCENE.value, size)
+  try:
+    from envs import scene
+    from envs import stretch_constants as sc
+    return _build(scene.load_mj_model(), "envs/assets/scene.xml", size, sc.CAMERA,
+                  dict(geomgroup=sc.RENDER_GEOM_GROUPS, exclude_bodies=sc.CAMERA_EXCLUDE_BODIES))
+  except (ImportError, AttributeError, ValueError, KeyError, OSError) as e:
+    print(f"project scene unavailable ({type(e).__name__}: {e}); using the reference scene")
+  return _build(mujoco.MjModel.from_xml_path(str(_REFERENCE)), str(_REFERENCE), size)
+
+
+def _build(mj_model, name, size, camera=None, camera_kwargs=None):
+  mj_data = mujoco.MjData(mj_model)
+  if mj_model.nkey:
+    mujoco.mj_resetDataKeyframe(mj_model, mj_data, 0)
+  mujoco.mj_forward(mj_model, mj_data)
+  if camera is None:
+    has_d405 = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, "d405") >= 0
+    camera = "d405" if has_d405 else mj_model.camera(0).name
+  cam = camera_lib.RayCamera(mj_model, camera, size, size, **(camera_kwargs or {}))
+  return mj_model, mjx.put_model(mj_model), mjx.put_data(mj_model, mj_data), cam, name
+
+
+def _timed(fn, *args, repeats: int):
+  jax.block_until_ready(fn(*args))  # compile + warm-up
+  start = time.perf_counter()
+  for _ in range(repeats):
+    out = fn(*args)
+  jax.block_until_ready(out)
+  return (time.perf_counter() - start) / repeats
+
+
+def main(argv):
+  del argv
+  on_cpu = jax.default_backend() == "cpu"
+  batches = [int(b) for b in (_BATCHES.value or ("1,4" if on_cpu else "1,64,1024")).split(",")]
+  steps = _STEPS.value or (20 if on_cpu else 200)
+  size = _IMAGE.value
+  mj_model, mx, d0, cam, scene_name = load_scene(size)
+
+  @jax.jit
+  def physics(d):
+    def body(d, _):
+      return jax.vmap(mjx.step, in_axes=(None, 0))(mx, d), None
+    return jax.lax.scan(body, d, None, length=steps)[0]
+
+  render = jax.jit(jax.vmap(cam.render, in_axes=(None, 0)))
+
+  device = jax.devices()[0]
+  print(f"scene: {scene_name}  ngeom={mj_model.ngeom} nbody={mj_model.nbody} "
+        f"dt={mj_model.opt.timestep}  image {size}x{size}")
+  print(f"device: {device.device_kind} ({jax.default_backend()}), host: {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cpus")
+  print(f"{'batch':>6} {'physics steps/s':>16} {'env-steps/s':>12} {'frames/s':>10} "
+        f"{'ms/frame-batch':>15}")
+  for b in batches:
+    batch = jax.tree_util.tree_map(lambda x: jp.broadcast_to(x, (b,) + x.shape), d0)
+    step_time = _timed(physics, batch, repeats=1)
+    frame_time = _timed(render, mx, batch, repeats=_FRAMES.value)
+    print(f"{b:>6} {steps / step_time:>16.1f} {b * steps / step_time:>12.1f} "
+          f"{b / frame_time:>10.1f} {1e3 * frame_time:>15.2f}", flush=True)
+
+
+if __name__ == "__main__":
+  app.run(main)
