@@ -29,6 +29,23 @@ def load_config(name_or_path: str):
   return module.get_config()
 
 
+def reference_config(config):
+  """The torch reference's sizes for an fsjax config (the same network, parameter for parameter)."""
+  from experiments import torch_reference as tr
+  from fsjax.configs import common
+  from fsjax.models import forcesight
+
+  m = config.model
+  width, depth, mlp_dim, heads = common.VIT_VARIANTS[m.variant.split("/")[0]]
+  return tr.ReferenceConfig(width=width, depth=depth, num_heads=heads, mlp_dim=mlp_dim,
+                            patch_size=int(m.variant.split("/")[1]), image_size=m.image_size,
+                            text_dim=forcesight.text_encoder_dim(config),
+                            context_dim=m.context_dim, cross_attn_heads=m.cross_attn_heads,
+                            cross_attn_head_dim=m.cross_attn_head_dim,
+                            decoder_channels=tuple(m.decoder_channels), head_hidden=m.head_hidden,
+                            num_timesteps=m.num_primitives, text_conditioning=m.text_conditioning)
+
+
 def random_batch(config, batch_size: int, num_prompts: int, seed: int = 0) -> dict:
   """A host batch in the pipeline's layout, with goals that project inside the image."""
   rng = np.random.default_rng(seed)

@@ -68,9 +68,7 @@ def torch_latencies(config, bf16: bool, calls: int, warmup: int) -> np.ndarray:
   import torch
 
   from experiments import torch_reference as tr
-  from experiments.bench_train import reference_config
-
-  cfg = reference_config(config)
+  cfg = bc.reference_config(config)
   dev = torch.device("cuda")
   torch.backends.cuda.matmul.allow_tf32 = bf16
   model = tr.ForceSightReference(cfg).to(dev).eval()

@@ -81,23 +81,6 @@ def fsjax_step(config, per_device_batch: int, num_devices: int, steps: int, warm
   return seconds, flops
 
 
-def reference_config(config):
-  """The torch reference's sizes for an fsjax config (the same network, parameter for parameter)."""
-  from experiments import torch_reference as tr
-  from fsjax.configs import common
-  from fsjax.models import forcesight
-
-  m = config.model
-  width, depth, mlp_dim, heads = common.VIT_VARIANTS[m.variant.split("/")[0]]
-  return tr.ReferenceConfig(width=width, depth=depth, num_heads=heads, mlp_dim=mlp_dim,
-                            patch_size=int(m.variant.split("/")[1]), image_size=m.image_size,
-                            text_dim=forcesight.text_encoder_dim(config),
-                            context_dim=m.context_dim, cross_attn_heads=m.cross_attn_heads,
-                            cross_attn_head_dim=m.cross_attn_head_dim,
-                            decoder_channels=tuple(m.decoder_channels), head_hidden=m.head_hidden,
-                            num_timesteps=m.num_primitives, text_conditioning=m.text_conditioning)
-
-
 def torch_step(config, batch_size: int, best: bool, steps: int, warmup: int) -> float:
   """Seconds per training step of the original architecture in PyTorch on CUDA."""
   import torch
@@ -106,7 +89,7 @@ def torch_step(config, batch_size: int, best: bool, steps: int, warmup: int) -> 
 
   torch.backends.cuda.matmul.allow_tf32 = best
   torch.backends.cudnn.allow_tf32 = True if best else torch.backends.cudnn.allow_tf32
-  cfg = reference_config(config)
+  cfg = bc.reference_config(config)
   m = config.model
   dev = torch.device("cuda")
   model = tr.ForceSightReference(cfg).to(dev).train()

@@ -3,7 +3,7 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import bench_common, bench_train
+from experiments import bench_common
 
 torch = pytest.importorskip("torch")
 
@@ -15,7 +15,7 @@ def test_torch_reference_has_the_same_parameters(name):
   config = bench_common.load_config(name)
   shapes = jax.eval_shape(lambda: forcesight.init_params(config, jax.random.PRNGKey(0)))
   fsjax_count = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(shapes))
-  reference = torch_reference.ForceSightReference(bench_train.reference_config(config))
+  reference = torch_reference.ForceSightReference(bench_common.reference_config(config))
   # mlp_fingertips is in the original checkpoint but unused by its forward pass.
   torch_count = sum(p.numel() for k, p in reference.named_parameters()
                     if not k.startswith("mlp_fingertips"))
