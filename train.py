@@ -11,6 +11,7 @@ killed run restarted with the same flags continues exactly where it left off. Te
 to `<workdir>/tensorboard`, every logged scalar also to `<workdir>/metrics.jsonl`.
 """
 import json
+import logging as std_logging
 import os
 import sys
 
@@ -19,9 +20,26 @@ from fsjax import _platform  # noqa: F401  (XLA flags, before jax is imported)
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-_CONFIG = config_flags.DEFINE_config_file(
-    "config", "fsjax/configs/tiny.py", "Config file; override fields with --config.a.b=value.",
-    lock_config=True)
+
+
+def _exit_with_flag_error(argv, error: Exception):
+  """Prints one line naming the bad flag or config key and exits with status 2."""
+  if isinstance(error, (AttributeError, KeyError)):  # ml_collections: a key that is not there
+    keys = [a.split("=")[0] for a in argv[1:] if a.startswith("--config.")]
+    message = f"unknown config key in {' '.join(keys) or argv[1:]} ({error})"
+  else:
+    lines = [l.strip() for l in str(error).splitlines() if l.strip()] or [repr(error)]
+    message = lines[0] if len(lines) == 1 else f"{lines[0]} ... {lines[-1]}"
+  print(f"{os.path.basename(argv[0])}: error: {message}", file=sys.stderr)
+  sys.exit(2)
+
+
+try:  # The config file is loaded, and --config.* overrides applied, as the flag is defined.
+  _CONFIG = config_flags.DEFINE_config_file(
+      "config", "fsjax/configs/tiny.py", "Config file; override fields with --config.a.b=value.",
+      lock_config=True)
+except (AttributeError, KeyError, ValueError, TypeError) as e:
+  _exit_with_flag_error(sys.argv, e)
 _WORKDIR = flags.DEFINE_string("workdir", "runs/tiny", "Checkpoints, logs and the saved config.")
 _CACHE = flags.DEFINE_string(
     "compilation_cache", "~/.cache/fsjax/xla",
@@ -197,20 +215,21 @@ def _parse_flags(argv):
   """absl flag parsing, with every bad flag or config key reported in one line."""
   try:
     return flags.FLAGS(argv)
-  except flags.Error as e:
-    message = str(e)
-  except (AttributeError, KeyError) as e:  # ml_collections: an override of a key that is not there
-    keys = [a.split("=")[0] for a in argv[1:] if a.startswith("--config.")]
-    message = f"unknown config key in {' '.join(keys) or argv[1:]} ({e})"
-  except (OSError, ImportError, SyntaxError) as e:  # the config file itself
-    message = str(e).splitlines()[0] if str(e) else repr(e)
-  print(f"{os.path.basename(argv[0])}: error: {message}", file=sys.stderr)
-  sys.exit(2)
+  except (flags.Error, AttributeError, KeyError, OSError, ImportError, SyntaxError) as e:
+    _exit_with_flag_error(argv, e)
 
 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  try:
+    config = _CONFIG.value
+    config.keys()  # A config file that failed to load reports it here.
+  except OSError as e:
+    _exit_with_flag_error(argv, e)
+  if not flags.FLAGS["verbosity"].present:
+    logging.set_verbosity(logging.WARNING)  # Orbax, tfds and jax are chatty at INFO.
+    std_logging.getLogger("jax").setLevel(std_logging.WARNING)
   import jax
   from fsjax import train_lib
   cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.expanduser(_CACHE.value)
@@ -219,10 +238,8 @@ def main(argv):
     # Cache even quick compiles: eager init runs many small ones on the first call.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-  if not flags.FLAGS["verbosity"].present:
-    logging.set_verbosity(logging.WARNING)  # Orbax and tfds are chatty at INFO.
   try:
-    train_and_evaluate(_CONFIG.value, _WORKDIR.value)
+    train_and_evaluate(config, _WORKDIR.value)
   except (train_lib.NonFiniteLossError, ValueError, FileNotFoundError) as e:
     logging.debug("Traceback of the error below", exc_info=True)
     print(f"train.py: error: {e}", file=sys.stderr)
