@@ -144,3 +144,23 @@ def test_model_without_materials_renders():
   np.testing.assert_allclose(np.asarray(depth)[1, 1], 0.49, atol=1e-5)
   assert np.asarray(depth)[0, 0] == 0.0
   assert np.asarray(rgb)[4, 4, 1] > np.asarray(rgb)[4, 4, 0]
+
+
+def test_video_frames_and_mp4(scene, tmp_path):
+  """The OpenGL video path renders the wrist view and writes an mp4 with overlays."""
+  from envs import video
+  import imageio.v2 as imageio
+  try:
+    frames = video.render_rollout(scene["mj_model"], [scene["mj_data"]] * 3, "d405", 48, 64,
+                                  intrinsics=scene["cam"].intrinsics)
+  except Exception as e:  # noqa: BLE001 - any GL context failure means no backend here
+    pytest.skip(f"no OpenGL backend (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {e}")
+  assert frames.shape == (3, 48, 64, 3) and frames.dtype == np.uint8 and frames.std() > 5
+  marked = video.overlay(frames[0], ["grasp"], points=np.array([[32.0, 24.0]]))
+  assert (marked != frames[0]).any()
+  path = str(tmp_path / "clip.mp4")
+  assert video.write_mp4(path, frames, fps=10, texts=[["t=%d" % i] for i in range(3)]) == 3
+  back = imageio.mimread(path)
+  assert len(back) == 3 and back[0].shape == (48, 64, 3)
+  with pytest.raises(ValueError, match="uint8"):
+    video.write_mp4(str(tmp_path / "bad.mp4"), [np.zeros((4, 4, 3), np.float32)])
