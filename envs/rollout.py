@@ -1,0 +1,465 @@
+"""Batched closed-loop rollouts of a trained ForceSight model in the MJX Stretch env.
+
+Each control step of a vmapped batch: render RGB-D, run the model on the prompt "<task>,
+<primitive>" of the env's current primitive, decode the visual-force goal, run the servo controller
+(envs/controller.py), then the physics substeps. A whole chunk of control steps is one jitted
+`lax.scan`; the host only loops over chunks (progress, video frames, early exit once every env has
+succeeded or diverged).
+
+Goals live in the camera frame of the image they were predicted from. The rollout stores the last
+confident goal in the world frame and re-expresses it in the current camera frame each step, so a
+held goal stays put while the wrist camera moves. Below `min_confidence` (the softmax peak of the
+affordance map) the env either keeps servoing to its last confident goal (`low_confidence='hold'`)
+or stops moving until a confident goal comes (`'stop'`); an env with no confident goal yet holds
+still in both modes.
+
+Primitives advance in one of two ways:
+- 'state_machine' (the paper's): the next primitive when the controller reports arrival (|h| and
+  |g| under their thresholds); after the last one the env is "done" and holds still.
+- 'model_head': the primitive index follows the model's primitive head, monotonically and at most
+  one primitive per step; the controller's arrival ends only the last primitive. With prompts that
+  name the primitive, a head that merely echoes the prompt never advances.
+
+Closed-loop force error: at every arrival (a reached keyframe) the achieved applied and grip forces
+are compared with the goal's; `applied_force_se` sums the per-axis mean squared error.
+A diverged env (non-finite or exploding physics) is frozen by the env, reported, and counted as a
+failure; the rest of the batch goes on.
+"""
+import dataclasses
+from typing import Optional, Sequence
+
+import jax
+import jax.numpy as jp
+import mujoco
+import numpy as np
+from flax import struct
+
+from envs import controller as ctl
+from envs import env as env_lib
+from envs import tasks as tasks_lib
+from fsjax import goals
+from fsjax.models import forcesight
+
+ADVANCE_MODES = ("state_machine", "model_head")
+LOW_CONFIDENCE_MODES = ("hold", "stop")
+FORCE_ARROW_M_PER_N = 0.01  # drawn length of the applied-force arrow in videos
+
+
+def task_prompts(task_names: Sequence[str] = tasks_lib.TASK_NAMES) -> list:
+  """Every "<task>, <primitive>" prompt of the given tasks, in task then primitive order."""
+  return [f"{tasks_lib.TASKS[tasks_lib.task_id(n)].prompt}, {p}"
+          for n in task_names for p in tasks_lib.TASKS[tasks_lib.task_id(n)].primitives]
+
+
+def prompt_vocabulary(dataset_prompts: Sequence[str]) -> tuple:
+  """(prompts for the PromptTable, rollout prompts the model never saw in training).
+
+  The table starts with the dataset's prompts in their stored order (the ids the model was trained
+  with) and appends any task x primitive prompt the dataset lacks.
+  """
+  known = list(dict.fromkeys(dataset_prompts))
+  unseen = [p for p in task_prompts() if p not in known]
+  return known + unseen, unseen
+
+
+def prompt_id_grid(prompts: Sequence[str]) -> np.ndarray:
+  """(NUM_TASKS, MAX_PRIMITIVES) int32 table ids of each task's primitive prompts (padded)."""
+  ids = {p: i for i, p in enumerate(prompts)}
+  grid = np.zeros((tasks_lib.NUM_TASKS, tasks_lib.MAX_PRIMITIVES), np.int32)
+  for t, task in enumerate(tasks_lib.TASKS):
+    row = [ids[f"{task.prompt}, {p}"] for p in task.primitives]
+    grid[t] = row + [row[-1]] * (tasks_lib.MAX_PRIMITIVES - len(row))
+  return grid
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+  max_steps: int = 233             # timeout, control steps (14 s at the env's 0.06 s)
+  chunk_steps: int = 0             # control steps per jitted scan call; 0 = one call
+  min_confidence: float = 0.0      # affordance-peak gate (0 = every goal is used)
+  low_confidence: str = "hold"     # 'hold' the last confident goal or 'stop' moving
+  advance: str = "state_machine"   # or 'model_head'
+  use_forces: bool = True          # False: the controller ignores force goals ("w/o forces")
+  video_envs: int = 0              # the first N envs of a batch record frames
+
+  def __post_init__(self):
+    if self.max_steps < 1 or self.chunk_steps < 0:
+      raise ValueError(f"need max_steps >= 1 and chunk_steps >= 0, got {self.max_steps}, "
+                       f"{self.chunk_steps}")
+    if self.advance not in ADVANCE_MODES:
+      raise ValueError(f"advance must be one of {ADVANCE_MODES}, got {self.advance!r}")
+    if self.low_confidence not in LOW_CONFIDENCE_MODES:
+      raise ValueError(f"low_confidence must be one of {LOW_CONFIDENCE_MODES}, got "
+                       f"{self.low_confidence!r}")
+    if not 0.0 <= self.min_confidence <= 1.0:
+      raise ValueError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
+
+  @property
+  def chunk(self) -> int:
+    return min(self.chunk_steps or self.max_steps, self.max_steps)
+
+
+@struct.dataclass
+class RolloutState:
+  env: env_lib.EnvState
+  goal_tips_world: jax.Array      # (B, 2, 3) last confident goal, world frame
+  goal_force_world: jax.Array     # (B, 3)
+  goal_grip: jax.Array            # (B,)
+  has_goal: jax.Array             # (B,) bool
+  finish_step: jax.Array          # (B,) int32 step at which the last primitive ended, -1 if not
+  applied_force_se: jax.Array     # (B,) summed over reached keyframes
+  grip_force_se: jax.Array        # (B,)
+  keyframes: jax.Array            # (B,) int32 arrivals
+  low_confidence_steps: jax.Array  # (B,) int32
+  step: jax.Array                 # () int32
+
+
+@struct.dataclass
+class Frames:
+  """Per step, for the first `video_envs` envs: what the policy saw and the goal it acted on."""
+  rgb: jax.Array         # (V, H, W, 3) uint8, render size
+  affordance: jax.Array  # (V, S, S) softmax map, model size
+  tips_px: jax.Array     # (V, 2, 2) goal fingertips projected, render pixels
+  arrow_px: jax.Array    # (V, 2, 2) applied-force arrow (from, to), render pixels
+  confidence: jax.Array  # (V,)
+  primitive: jax.Array   # (V,) int32
+  success: jax.Array     # (V,) bool
+
+
+class Rollout:
+  """Jitted reset and chunked closed-loop scan for one model config and rollout config.
+
+  prompt_tokens (P, L, D), prompt_mask (P, L): a PromptTable's arrays, whose prompts cover every
+  task x primitive; prompt_ids: `prompt_id_grid(table.prompts)`. render_size: the dataset's image
+  size (images are resized to the model's size as the input pipeline does).
+  """
+
+  def __init__(self, config, rollout_config: RolloutConfig, prompt_ids: np.ndarray,
+               render_size: int, env: Optional[env_lib.StretchEnv] = None, table=None):
+    self.config, self.rc, self.table = config, rollout_config, table
+    self.model = forcesight.build_model(config)
+    self.size = int(config.model.image_size)
+    self.env = env or env_lib.StretchEnv(env_lib.EnvConfig(image_height=render_size,
+                                                           image_width=render_size))
+    self.render_size = self.env.camera.height
+    if self.env.camera.width != self.render_size:
+      raise ValueError("rollouts need a square render")
+    self.prompt_ids = jp.asarray(prompt_ids, jp.int32)
+    # Force goals are switched off per call (`run(use_forces=...)`) by replacing them with the
+    # current readings, which zeroes the controller's force errors exactly as its use_forces=False
+    # does, so both arms of the paired experiment share one compiled scan.
+    self.controller = ctl.ControllerConfig(use_forces=True)
+    self._base_body = mujoco.mj_name2id(self.env.mj_model, mujoco.mjtObj.mjOBJ_BODY, "base")
+    self._num_primitives = jp.asarray(self.env.num_primitives)
+    self._intrinsics = self._model_intrinsics()
+    self.reset = jax.jit(self._reset)
+    self._scans = {}  # (chunk length, batch size) -> jitted scan
+
+  # ----------------------------------------------------------------------------- inputs --
+  def _model_intrinsics(self) -> np.ndarray:
+    """The pipeline's resize rule (pixel centres): f' = f s, c' = (c + 0.5) s - 0.5."""
+    fx, fy, cx, cy = self.env.camera.intrinsics
+    s = self.size / self.render_size
+    return np.array([fx * s, fy * s, (cx + 0.5) * s - 0.5, (cy + 0.5) * s - 0.5], np.float32)
+
+  def _model_input(self, rgb, depth):
+    if self.size == self.render_size:
+      return rgb, depth
+    b = rgb.shape[0]
+    rgb = jax.image.resize(rgb.astype(jp.float32), (b, self.size, self.size, 3), "linear",
+                           antialias=True)
+    rgb = jp.clip(jp.round(rgb), 0, 255).astype(jp.uint8)
+    index = np.minimum(((np.arange(self.size) + 0.5) * self.render_size / self.size)
+                       .astype(np.int64), self.render_size - 1)  # the pipeline's nearest depth
+    return rgb, depth[:, index[:, None], index[None, :]]
+
+  # ------------------------------------------------------------------------------ reset --
+  def _reset(self, rngs, task_ids, split_ids) -> RolloutState:
+    env_state = jax.vmap(self.env.reset)(rngs, task_ids, split_ids)
+    b = task_ids.shape[0]
+    zf, zi = jp.zeros((b,), jp.float32), jp.zeros((b,), jp.int32)
+    return RolloutState(
+        env=env_state, goal_tips_world=jp.zeros((b, 2, 3)), goal_force_world=jp.zeros((b, 3)),
+        goal_grip=zf, has_goal=jp.zeros((b,), bool), finish_step=zi - 1,
+        applied_force_se=zf, grip_force_se=zf, keyframes=zi, low_confidence_steps=zi,
+        step=jp.zeros((), jp.int32))
+
+  # ------------------------------------------------------------------------------- step --
+  def _policy(self, params, tokens, mask, obs, state: env_lib.EnvState):
+    rgb, depth = self._model_input(obs.rgb, obs.depth)
+    rgbd = forcesight.preprocess(rgb, depth, self.config.model)
+    last = self._num_primitives[state.task.task_id] - 1
+    primitive = jp.clip(state.primitive_index, 0, last)
+    prompt = self.prompt_ids[state.task.task_id, primitive]
+    outputs = self.model.apply({"params": params}, rgbd, tokens[prompt], mask[prompt])
+    intrinsics = jp.broadcast_to(jp.asarray(self._intrinsics), (rgb.shape[0], 4))
+    goal = goals.decode(outputs, intrinsics,
+                        depth_output_scale=self.config.model.depth_output_scale)
+    flat = outputs.affordance_logits.reshape(rgb.shape[0], -1).astype(jp.float32)
+    affordance = jax.nn.softmax(flat, axis=-1).reshape(outputs.affordance_logits.shape)
+    return goal, affordance
+
+  def _step(self, params, tokens, mask, use_forces, rs: RolloutState, video_envs: int):
+    rc, s = self.rc, rs.env
+    obs = jax.vmap(self.env.observe)(s)
+    goal, affordance = self._policy(params, tokens, mask, obs, s)
+    cam_pos, cam_rot = jax.vmap(self.env.camera.camera_pose)(s.data)
+    confident = goal.confidence >= rc.min_confidence
+
+    # The last confident goal, kept in the world frame.
+    tips_w = jp.einsum("bij,bkj->bki", cam_rot, goal.fingertips) + cam_pos[:, None]
+    force_w = jp.einsum("bij,bj->bi", cam_rot, goal.applied_force)
+    pick = lambda new, old: jp.where(confident.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+    rs = rs.replace(goal_tips_world=pick(tips_w, rs.goal_tips_world),
+                    goal_force_world=pick(force_w, rs.goal_force_world),
+                    goal_grip=pick(goal.grip_force, rs.goal_grip),
+                    has_goal=rs.has_goal | confident)
+    target = ctl.Goal(
+        fingertips=jp.einsum("bki,bij->bkj", rs.goal_tips_world - cam_pos[:, None], cam_rot),
+        applied_force=jp.einsum("bi,bij->bj", rs.goal_force_world, cam_rot),
+        grip_force=rs.goal_grip)
+
+    base_rot = s.data.xmat[:, self._base_body]
+    base_from_cam = jax.vmap(ctl.base_from_camera)(base_rot, cam_rot)
+    servo_target = target.replace(
+        applied_force=jp.where(use_forces, target.applied_force, obs.applied_force),
+        grip_force=jp.where(use_forces, target.grip_force, obs.grip_force))
+    command, ctrl_state, arrived = jax.vmap(
+        lambda c, o, g, r: ctl.control(c, o, g, self.controller, r))(
+            s.controller, obs, servo_target, base_from_cam)
+
+    num = self._num_primitives[s.task.task_id]
+    finished = s.primitive_index >= num
+    moving = rs.has_goal & ~finished & ~s.diverged
+    if rc.low_confidence == "stop":
+      moving = moving & confident
+    hold = jax.vmap(env_lib.Command.hold)(s)
+    where_moving = lambda a, b: jp.where(moving.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+    command = jax.tree_util.tree_map(where_moving, command, hold)
+    ctrl_state = jax.tree_util.tree_map(where_moving, ctrl_state, s.controller)
+    arrived = arrived & moving
+
+    # Closed-loop force error at each reached keyframe.
+    applied_se = jp.mean((obs.applied_force - target.applied_force) ** 2, axis=-1)
+    grip_se = (obs.grip_force - target.grip_force) ** 2
+    rs = rs.replace(
+        applied_force_se=rs.applied_force_se + jp.where(arrived, applied_se, 0.0),
+        grip_force_se=rs.grip_force_se + jp.where(arrived, grip_se, 0.0),
+        keyframes=rs.keyframes + arrived.astype(jp.int32),
+        low_confidence_steps=rs.low_confidence_steps + (~confident).astype(jp.int32))
+
+    s = jax.vmap(self.env.step)(s.replace(controller=ctrl_state), command)
+    if rc.advance == "state_machine":
+      index = jp.minimum(s.primitive_index + arrived.astype(jp.int32), num)
+    else:
+      head = jp.clip(goal.primitive, s.primitive_index, jp.minimum(s.primitive_index + 1, num - 1))
+      index = jp.where(arrived & (s.primitive_index == num - 1), num,
+                       jp.where(moving, head, s.primitive_index))
+    s = s.replace(primitive_index=index)
+    newly_done = (index >= num) & (rs.finish_step < 0)
+    rs = rs.replace(env=s, finish_step=jp.where(newly_done, rs.step, rs.finish_step),
+                    step=rs.step + 1)
+
+    frames = None
+    if video_envs:
+      v = slice(0, video_envs)
+      project = jax.vmap(self.env.camera.project)
+      centroid = target.fingertips.mean(axis=1)
+      tip = centroid + FORCE_ARROW_M_PER_N * target.applied_force
+      frames = Frames(rgb=obs.rgb[v], affordance=affordance[v],
+                      tips_px=project(target.fingertips[v]),
+                      arrow_px=project(jp.stack([centroid, tip], axis=1)[v]),
+                      confidence=goal.confidence[v], primitive=index[v],
+                      success=(s.succeeded & ~s.diverged)[v])
+    return rs, frames
+
+  # ------------------------------------------------------------------------------ drive --
+  def run(self, params, prompt_tokens, prompt_mask, rs: RolloutState, progress=None,
+          use_forces: Optional[bool] = None):
+    """Runs `rs` to the timeout (or until every env succeeded or diverged).
+
+    use_forces: None = the rollout config's. Returns (final RolloutState, Frames stacked over
+    steps as numpy, or None).
+    """
+    frames, remaining = [], self.rc.max_steps
+    tokens, mask = jp.asarray(prompt_tokens), jp.asarray(prompt_mask)
+    use_forces = jp.asarray(self.rc.use_forces if use_forces is None else use_forces, bool)
+    while remaining > 0:
+      steps = min(self.rc.chunk, remaining)
+      rs, chunk_frames = self._scan(params, tokens, mask, use_forces, rs, steps)
+      remaining -= steps
+      if progress is not None:
+        progress.update(steps)
+      if chunk_frames is not None:
+        frames.append(jax.device_get(chunk_frames))
+      settled = np.asarray(rs.env.succeeded | rs.env.diverged)
+      if settled.all():  # every outcome is final: success latches, divergence freezes
+        break
+    stacked = (jax.tree_util.tree_map(lambda *x: np.concatenate(x), *frames) if frames else None)
+    return rs, stacked
+
+  def _scan(self, params, tokens, mask, use_forces, rs, steps):
+    batch = rs.has_goal.shape[0]
+    key = (steps, batch)
+    if key not in self._scans:
+      video = min(self.rc.video_envs, batch)
+
+      def scan(params, tokens, mask, use_forces, rs):
+        return jax.lax.scan(lambda r, _: self._step(params, tokens, mask, use_forces, r, video),
+                            rs, None, length=steps)
+      self._scans[key] = jax.jit(scan)
+    return self._scans[key](params, tokens, mask, use_forces, rs)
+
+
+@struct.dataclass
+class EpisodeStats:
+  """Per env outcome of one batch (numpy after `episode_stats`)."""
+  success: np.ndarray
+  diverged: np.ndarray
+  primitives_done: np.ndarray
+  finish_step: np.ndarray
+  steps: np.ndarray
+  applied_force_se: np.ndarray
+  grip_force_se: np.ndarray
+  keyframes: np.ndarray
+  low_confidence_steps: np.ndarray
+
+
+def episode_stats(env: env_lib.StretchEnv, rs: RolloutState) -> EpisodeStats:
+  rs = jax.device_get(rs)
+  s = rs.env
+  return EpisodeStats(
+      success=np.asarray(s.succeeded & ~s.diverged), diverged=np.asarray(s.diverged),
+      primitives_done=np.asarray(s.primitive_index), finish_step=np.asarray(rs.finish_step),
+      steps=np.full(s.diverged.shape, int(rs.step)),
+      applied_force_se=np.asarray(rs.applied_force_se), grip_force_se=np.asarray(rs.grip_force_se),
+      keyframes=np.asarray(rs.keyframes), low_confidence_steps=np.asarray(rs.low_confidence_steps))
+
+
+# ---------------------------------------------------------------------------------------------
+# Batches of episodes, results as JSON lines, and their summary.
+
+EPISODE_ID_BASE = 20_000_000  # rollout scenes never reuse a dataset episode's seed
+
+
+def plan_episodes(task_names: Sequence[str], splits: Sequence[str], trials: int) -> list:
+  """One dict per episode; the id fixes its initial conditions (paired across variants)."""
+  if trials < 1:
+    raise ValueError(f"trials must be >= 1, got {trials}")
+  plan = []
+  for split in splits:
+    for name in task_names:
+      t, s = tasks_lib.task_id(name), tasks_lib.split_id(split)
+      for trial in range(trials):
+        plan.append(dict(task=tasks_lib.TASKS[t].name, task_id=t, split=split, split_id=s,
+                         trial=trial, episode_id=EPISODE_ID_BASE + s * 1_000_000 + t * 1000 + trial))
+  return plan
+
+
+def run_episodes(rollout: Rollout, params, prompt_tokens, prompt_mask, plan: Sequence[dict],
+                 num_envs: int, seed: int = 0, jsonl_path: Optional[str] = None,
+                 extra: Optional[dict] = None, on_frames=None, progress=None,
+                 use_forces: Optional[bool] = None) -> list:
+  """Runs `plan` in batches of `num_envs` (the last one padded); returns one record per episode.
+
+  Each batch's records are appended to `jsonl_path` as soon as it ends. `on_frames(batch_plan,
+  frames)` receives the recorded frames of each batch (when rollout_config.video_envs > 0).
+  """
+  import json  # pylint: disable=g-import-not-at-top
+  if num_envs < 1:
+    raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+  key = jax.random.PRNGKey(seed)
+  records = []
+  for start in range(0, len(plan), num_envs):
+    batch = list(plan[start:start + num_envs])
+    padded = batch + [batch[-1]] * (num_envs - len(batch))  # one compiled batch size
+    ids = jp.asarray([e["episode_id"] for e in padded], jp.int32)
+    rngs = jax.vmap(lambda i: jax.random.fold_in(key, i))(ids)
+    rs = rollout.reset(rngs, jp.asarray([e["task_id"] for e in padded], jp.int32),
+                       jp.asarray([e["split_id"] for e in padded], jp.int32))
+    rs, frames = rollout.run(params, prompt_tokens, prompt_mask, rs, progress, use_forces)
+    stats = episode_stats(rollout.env, rs)
+    rows = []
+    for i, episode in enumerate(batch):
+      rows.append(dict(episode, **(extra or {}), seed=seed,
+                       success=bool(stats.success[i]), diverged=bool(stats.diverged[i]),
+                       primitives_done=int(stats.primitives_done[i]),
+                       finish_step=int(stats.finish_step[i]), steps=int(stats.steps[i]),
+                       applied_force_se=float(stats.applied_force_se[i]),
+                       grip_force_se=float(stats.grip_force_se[i]),
+                       keyframes=int(stats.keyframes[i]),
+                       low_confidence_steps=int(stats.low_confidence_steps[i])))
+    if jsonl_path:
+      with open(jsonl_path, "a") as f:
+        f.writelines(json.dumps(r) + "\n" for r in rows)
+    if on_frames is not None and frames is not None:
+      on_frames(batch, frames)
+    records += rows
+  return records
+
+
+# ---------------------------------------------------------------------------------------------
+# The trainer's hook.
+
+
+_ROLLOUTS = {}  # compiled rollouts by (model config, rollout config, dataset): reused in-process
+
+
+def rollout_for(config, rollout_config: RolloutConfig, encoder=None):
+  """(Rollout, prompt table) for a trained config; the table covers the dataset's prompts.
+
+  Rollouts are cached per (model config, rollout config, dataset, encoder), so a second call
+  (another variant with the same architecture, the trainer's hook after a test) skips compiling.
+  """
+  import json  # pylint: disable=g-import-not-at-top
+  from fsjax.data import pipeline  # pylint: disable=g-import-not-at-top
+  from fsjax.models import text  # pylint: disable=g-import-not-at-top
+  _, info = pipeline.open_dataset(config)
+  if info.image_size[0] != info.image_size[1]:
+    raise ValueError(f"rollouts render square images; the dataset is {info.image_size}")
+  key = (json.dumps(config.model.to_dict(), sort_keys=True, default=str), rollout_config,
+         info.data_dir, json.dumps(config.text.to_dict(), sort_keys=True), id(encoder))
+  if key not in _ROLLOUTS:
+    prompts, unseen = prompt_vocabulary(info.prompts)
+    if unseen:
+      print(f"Note: {len(unseen)} rollout prompt(s) never appear in the training data: "
+            f"{unseen[:4]}{'...' if len(unseen) > 4 else ''}")
+    table = text.PromptTable(encoder or text.build_text_encoder(config.text), prompts)
+    _ROLLOUTS[key] = Rollout(config, rollout_config, prompt_id_grid(table.prompts),
+                             info.image_size[0], table=table)
+  rollout = _ROLLOUTS[key]
+  return rollout, rollout.table
+
+
+def closed_loop_rollout_config(config) -> RolloutConfig:
+  """The trainer hook's rollouts: config.eval.max_steps in one scan, 2 envs recorded."""
+  steps = int(config.eval.max_steps)
+  return RolloutConfig(max_steps=steps, chunk_steps=steps,
+                       video_envs=min(2, int(config.eval.num_envs)))
+
+
+def closed_loop_summary(config, params, workdir: str) -> Optional[dict]:
+  """Success rate per task on unseen instances, `config.eval.rollouts_per_task` episodes each.
+
+  Quick by design (the trainer's end-of-run check); `experiments.evaluate_policy` is the full
+  evaluation. Episodes go to `<workdir>/closed_loop.jsonl`, the first two as mp4 to
+  `<workdir>/videos/`. None when rollouts_per_task is 0.
+  """
+  import os  # pylint: disable=g-import-not-at-top
+  from experiments import evaluate_policy  # pylint: disable=g-import-not-at-top
+  trials = int(config.eval.rollouts_per_task)
+  if trials <= 0:
+    return None
+  rc = closed_loop_rollout_config(config)
+  rollout, table = rollout_for(config, rc)
+  plan = plan_episodes(tasks_lib.TASK_NAMES, ["unseen"], trials)
+  path = os.path.join(workdir, "closed_loop.jsonl")
+  open(path, "w").close()
+  saver = evaluate_policy.VideoSaver(os.path.join(workdir, "videos"), rc.video_envs,
+                                     rollout.env.config.ctrl_dt)
+  records = run_episodes(rollout, params, table.tokens, table.mask, plan,
+                         num_envs=min(int(config.eval.num_envs), len(plan)), seed=config.seed,
+                         jsonl_path=path, on_frames=saver)
+  rates = {t: float(np.mean([r["success"] for r in records if r["task"] == t]))
+           for t in tasks_lib.TASK_NAMES}
+  return rates | {"all": float(np.mean([r["success"] for r in records]))}

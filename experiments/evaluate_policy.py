@@ -1,0 +1,289 @@
+"""Closed-loop evaluation of a trained checkpoint: batched MJX rollouts, success with Wilson intervals.
+
+  python -m experiments.evaluate_policy --workdir=runs/tiny [--num_envs=20 --trials=10
+      --tasks=all --split=seen,unseen --no_forces --advance=state_machine|model_head --videos=2]
+
+Restores `<workdir>/checkpoints/best` with the config saved in it (with --config, that config's
+model must match the checkpoint's, or it is an error), builds the prompt table over the
+checkpoint's dataset prompts, and runs every (split, task, trial) episode in vmapped batches (see
+envs/rollout.py). Prints, per split and task, the success rate with its 95% Wilson interval, the
+closed-loop RMSE between achieved and goal forces at reached keyframes, and diverged envs.
+Writes under --out (default `<workdir>/closed_loop`): `episodes.jsonl` (one line per episode,
+appended after every batch, so an interrupted run keeps what it finished), `summary.json` and
+`videos/*.mp4` (the policy's view with the affordance map, fingertip targets and the applied-force
+arrow). Episode ids fix the initial conditions, so two runs with the same --seed (e.g. with and
+without --no_forces) start from identical scenes.
+"""
+import json
+import math
+import os
+import sys
+import time
+
+from fsjax import _platform  # noqa: F401  (XLA flags before jax)
+
+import numpy as np
+
+
+# ---------------------------------------------------------------------------------------------
+# Text embeddings precomputed on a machine with the encoder, for machines without it.
+
+
+class PrecomputedTextEncoder:
+  """A TextEncoder over embeddings saved by `write_prompt_embeddings` (no model needed)."""
+
+  def __init__(self, path: str, text_config=None):
+    with np.load(path, allow_pickle=False) as f:
+      self.prompts = [str(p) for p in f["prompts"]]
+      self._tokens, self._mask = f["tokens"].astype(np.float32), f["mask"].astype(bool)
+      encoder, max_length = str(f["encoder"]), int(f["max_length"])
+    self.max_length, self.dim = self._tokens.shape[1], self._tokens.shape[2]
+    if text_config is not None and (text_config.encoder, text_config.max_length) != (
+        encoder, max_length):
+      raise ValueError(f"{path} holds {encoder} embeddings of length {max_length}; the config "
+                       f"asks for {text_config.encoder} of length {text_config.max_length}")
+    self._index = {p: i for i, p in enumerate(self.prompts)}
+
+  def encode(self, prompts):
+    missing = [p for p in prompts if p not in self._index]
+    if missing:
+      raise KeyError(f"prompts not in the precomputed embeddings: {missing[:4]}; rewrite them "
+                     f"with `python -m experiments.table2 --write_prompt_embeddings=FILE`")
+    ids = np.asarray([self._index[p] for p in prompts], np.int64)
+    return self._tokens[ids], self._mask[ids]
+
+
+def write_prompt_embeddings(path: str, text_config, prompts) -> int:
+  """Encodes `prompts` with the configured encoder and saves them for PrecomputedTextEncoder."""
+  from fsjax.models import text  # pylint: disable=g-import-not-at-top
+  prompts = list(dict.fromkeys(prompts))
+  tokens, mask = text.build_text_encoder(text_config).encode(prompts)
+  np.savez_compressed(path, prompts=np.asarray(prompts), tokens=tokens, mask=mask,
+                      encoder=np.asarray(text_config.encoder),
+                      max_length=np.asarray(text_config.max_length))
+  return len(prompts)
+
+
+# ---------------------------------------------------------------------------------------------
+# Success rates with Wilson intervals, closed-loop force errors.
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple:
+  """95% Wilson score interval of a binomial proportion."""
+  if trials <= 0:
+    return 0.0, 1.0
+  p = successes / trials
+  denom = 1 + z * z / trials
+  centre = (p + z * z / (2 * trials)) / denom
+  half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+  return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+def summarise(records: Sequence[dict]) -> dict:
+  """{split: {task | 'all': {successes, trials, rate, wilson, diverged, applied_force_rmse,
+  grip_force_rmse, keyframes}}}; force RMSEs are over reached keyframes (NaN if none)."""
+  out = {}
+  for split in dict.fromkeys(r["split"] for r in records):
+    rows = [r for r in records if r["split"] == split]
+    groups = {t: [r for r in rows if r["task"] == t] for t in dict.fromkeys(r["task"] for r in rows)}
+    groups["all"] = rows
+    out[split] = {}
+    for name, group in groups.items():
+      n, k = len(group), sum(r["success"] for r in group)
+      frames = sum(r["keyframes"] for r in group)
+      rmse = lambda f: float(math.sqrt(sum(r[f] for r in group) / frames)) if frames else float("nan")
+      out[split][name] = dict(successes=k, trials=n, rate=k / n, wilson=wilson_interval(k, n),
+                              diverged=sum(r["diverged"] for r in group), keyframes=frames,
+                              applied_force_rmse=rmse("applied_force_se"),
+                              grip_force_rmse=rmse("grip_force_se"))
+  return out
+
+
+def format_summary(summary: dict) -> str:
+  lines = []
+  for split, rows in summary.items():
+    width = max(len(t) for t in rows)
+    lines.append(f"{split} instances:")
+    lines.append(f"  {'task':<{width}}  success            95% Wilson    applied RMSE (N)  "
+                 f"grip RMSE (N)  diverged")
+    for task, r in rows.items():
+      lo, hi = r["wilson"]
+      lines.append(f"  {task:<{width}}  {r['successes']:3d}/{r['trials']:<3d} {r['rate']:6.1%}"
+                   f"   [{lo:5.1%}, {hi:5.1%}]  {r['applied_force_rmse']:16.3f}  "
+                   f"{r['grip_force_rmse']:13.3f}  {r['diverged']:8d}")
+  return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Videos.
+
+
+def draw_frame(frames, t: int, env: int, prompt: str, scale: int) -> np.ndarray:
+  """One annotated video frame: the policy's RGB with the affordance map, tips and force arrow."""
+  from PIL import Image, ImageDraw  # pylint: disable=g-import-not-at-top
+  from envs import video  # pylint: disable=g-import-not-at-top
+  rgb = frames.rgb[t, env].astype(np.float32) / 255.0
+  heat = frames.affordance[t, env]
+  h = rgb.shape[0]
+  rows = np.minimum((np.arange(h) * heat.shape[0]) // h, heat.shape[0] - 1)
+  heat = heat[rows[:, None], rows[None, :]]
+  heat = heat / max(float(heat.max()), 1e-12)
+  image = 0.6 * rgb
+  image[..., 0] = np.clip(image[..., 0] + 0.8 * heat, 0, 1)
+  image = (np.repeat(np.repeat(image, scale, 0), scale, 1) * 255).astype(np.uint8)
+  canvas = Image.fromarray(image)
+  (u0, v0), (u1, v1) = (frames.arrow_px[t, env] + 0.5) * scale
+  if np.all(np.isfinite([u0, v0, u1, v1])):
+    ImageDraw.Draw(canvas).line([u0, v0, u1, v1], fill=(255, 220, 0), width=2)
+  tips = (frames.tips_px[t, env] + 0.5) * scale
+  text = [prompt, f"step {t}  conf {frames.confidence[t, env]:.3f}  primitive "
+          f"{frames.primitive[t, env]}" + ("  SUCCESS" if frames.success[t, env] else "")]
+  return video.overlay(np.asarray(canvas), text, tips[np.all(np.isfinite(tips), -1)],
+                       point_rgb=(40, 255, 40))
+
+
+class VideoSaver:
+  """`on_frames` callback of rollout.run_episodes: writes the first `count` episodes as mp4."""
+
+  def __init__(self, folder: str, count: int, ctrl_dt: float):
+    self.folder, self.left, self.fps = folder, count, 1.0 / ctrl_dt
+    self.paths = []
+
+  def __call__(self, batch, frames):
+    from envs import tasks as tasks_lib  # pylint: disable=g-import-not-at-top
+    from envs import video  # pylint: disable=g-import-not-at-top
+    os.makedirs(self.folder, exist_ok=True)
+    scale = max(1, 256 // frames.rgb.shape[2])
+    for env in range(min(self.left, frames.rgb.shape[1], len(batch))):
+      e = batch[env]
+      task = tasks_lib.TASKS[e["task_id"]]
+      path = os.path.join(self.folder, f"{e['split']}_{e['task']}_{e['trial']}.mp4")
+      out = []
+      for t in range(frames.rgb.shape[0]):
+        k = min(int(frames.primitive[t, env]), len(task.primitives) - 1)
+        out.append(draw_frame(frames, t, env, f"{task.prompt}, {task.primitives[k]}", scale))
+      video.write_mp4(path, out, fps=self.fps)
+      self.paths.append(path)
+    self.left -= min(self.left, len(batch))
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoint -> rollouts.
+
+
+def load_checkpoint(workdir: str, requested_config=None, data_dir: str = "", which: str = "best"):
+  """(config, params) of a checkpoint; a requested config whose model differs is a ValueError."""
+  from fsjax import train_lib  # pylint: disable=g-import-not-at-top
+  config = train_lib.load_checkpoint_config(workdir, which)
+  if requested_config is not None:
+    mismatch = train_lib.model_config_mismatch(config.model, requested_config.model)
+    if mismatch:
+      raise ValueError(f"the checkpoint in {workdir} does not match the requested model: "
+                       f"{mismatch}")
+  if data_dir:
+    config.data.data_dir = data_dir
+  params, _ = train_lib.load_params(workdir, config, which)
+  return config, params
+
+
+def evaluate(config, params, out_dir: str, rollout_config, tasks="all", splits=("unseen",),
+             trials: int = 10, num_envs: int = 20, seed: int = 0, videos: int = 0,
+             encoder=None, rollout=None, extra=None, quiet: bool = False, use_forces=None):
+  """Runs the closed-loop evaluation; returns (summary, records). `rollout` reuses a compiled one."""
+  import dataclasses  # pylint: disable=g-import-not-at-top
+  from tqdm import tqdm  # pylint: disable=g-import-not-at-top
+  from envs import generate  # pylint: disable=g-import-not-at-top
+  from envs import rollout as rollout_lib  # pylint: disable=g-import-not-at-top
+  names = generate.parse_tasks(tasks) if isinstance(tasks, str) else list(tasks)
+  if videos:
+    rollout_config = dataclasses.replace(rollout_config, video_envs=min(videos, num_envs))
+  if rollout is None:
+    rollout, _ = rollout_lib.rollout_for(config, rollout_config, encoder)
+  table = rollout.table
+  plan = rollout_lib.plan_episodes(names, splits, trials)
+  os.makedirs(out_dir, exist_ok=True)
+  jsonl = os.path.join(out_dir, "episodes.jsonl")
+  open(jsonl, "w").close()
+  saver = VideoSaver(os.path.join(out_dir, "videos"), videos, rollout.env.config.ctrl_dt)
+  num_envs = min(num_envs, len(plan))
+  steps = rollout_config.max_steps * -(-len(plan) // num_envs)
+  with tqdm(total=steps, desc="rollout steps", disable=quiet, dynamic_ncols=True) as bar:
+    records = rollout_lib.run_episodes(rollout, params, table.tokens, table.mask, plan, num_envs,
+                                       seed, jsonl, extra, saver if videos else None, bar,
+                                       use_forces)
+  summary = summarise(records)
+  with open(os.path.join(out_dir, "summary.json"), "w") as f:
+    json.dump({"summary": summary, "videos": saver.paths, "use_forces": use_forces,
+               "rollout_config": dataclasses.asdict(rollout_config)}, f, indent=2)
+  return summary, records
+
+
+def main(argv):
+  del argv
+  from absl import flags  # pylint: disable=g-import-not-at-top
+  from envs import env as env_lib  # pylint: disable=g-import-not-at-top
+  from envs import rollout as rollout_lib  # pylint: disable=g-import-not-at-top
+  f = flags.FLAGS
+  try:
+    requested = f.config if f["config"].present else None
+    config, params = load_checkpoint(f.workdir, requested, f.data_dir, f.which)
+    encoder = (PrecomputedTextEncoder(f.prompt_embeddings, config.text)
+               if f.prompt_embeddings else None)
+    rc = rollout_lib.RolloutConfig(
+        max_steps=max(1, int(round(f.max_seconds / env_lib.EnvConfig().ctrl_dt))), chunk_steps=f.chunk_steps,
+        min_confidence=f.min_confidence, low_confidence=f.low_confidence, advance=f.advance,
+        use_forces=not f.no_forces)
+    splits = [s.strip() for s in f.split.split(",") if s.strip()]
+    out = f.out or os.path.join(f.workdir, "closed_loop")
+    start = time.time()
+    summary, _ = evaluate(config, params, out, rc, f.tasks, splits,
+                          f.trials or config.eval.rollouts_per_task,
+                          f.num_envs or config.eval.num_envs, f.seed, f.videos, encoder)
+  except (ValueError, FileNotFoundError, KeyError) as e:
+    print(f"evaluate_policy: error: {e}", file=sys.stderr)
+    sys.exit(1)
+  print(f"\nClosed-loop evaluation of {f.workdir} ({'no force goals' if f.no_forces else 'forces'},"
+        f" advance={f.advance}, {time.time() - start:.0f} s); results in {out}:")
+  print(format_summary(summary))
+
+
+def _define_flags_and_run():
+  from absl import app, flags  # pylint: disable=g-import-not-at-top
+  from ml_collections import config_flags  # pylint: disable=g-import-not-at-top
+  flags.DEFINE_string("workdir", None, "Training workdir holding checkpoints/.", required=True)
+  config_flags.DEFINE_config_file("config", None, "Optional config the checkpoint must match.",
+                                  lock_config=False)
+  flags.DEFINE_string("which", "best", "Checkpoint: best or latest.")
+  flags.DEFINE_string("data_dir", "", "Dataset (for its prompt vocabulary and image size); '' = "
+                      "the checkpoint's.")
+  flags.DEFINE_string("prompt_embeddings", "", "Precomputed text embeddings (.npz) instead of "
+                      "running the text encoder.")
+  flags.DEFINE_string("out", "", "Output folder; '' = <workdir>/closed_loop.")
+  flags.DEFINE_integer("num_envs", 0, "Envs per vmapped batch (0 = config.eval.num_envs).")
+  flags.DEFINE_integer("trials", 0, "Episodes per task and split (0 = config.eval.rollouts_per_task).")
+  flags.DEFINE_string("tasks", "all", "'all' or comma-separated task names.")
+  flags.DEFINE_string("split", "seen,unseen", "Instance splits: seen, unseen or both.")
+  flags.DEFINE_bool("no_forces", False, "The controller ignores force goals (w/o forces).")
+  flags.DEFINE_enum("advance", "state_machine", ["state_machine", "model_head"],
+                    "How primitives advance.")
+  flags.DEFINE_float("min_confidence", 0.0, "Affordance-peak confidence gate.")
+  flags.DEFINE_enum("low_confidence", "hold", ["hold", "stop"],
+                    "Below the gate: hold the last confident goal, or stop moving.")
+  flags.DEFINE_float("max_seconds", 14.0, "Episode timeout, simulated seconds.")
+  flags.DEFINE_integer("chunk_steps", 40, "Control steps per jitted scan call (progress bar).")
+  flags.DEFINE_integer("videos", 2, "Episodes saved as mp4.")
+  flags.DEFINE_integer("seed", 0, "Seed of the initial conditions.")
+
+  def parse(argv):
+    try:
+      return flags.FLAGS(argv)
+    except (flags.Error, AttributeError, KeyError, OSError, ImportError) as e:
+      print(f"evaluate_policy: error: {str(e).splitlines()[0] if str(e) else repr(e)}",
+            file=sys.stderr)
+      sys.exit(2)
+
+  app.run(main, flags_parser=parse)
+
+
+if __name__ == "__main__":
+  _define_flags_and_run()

@@ -1,0 +1,141 @@
+"""Closed-loop rollouts with a tiny trained checkpoint: records, videos, divergence, config errors.
+
+One checkpoint (a few train steps on a synthetic 32 px dataset, whose end-of-run hook already runs
+the closed loop) and one compiled rollout (2 envs, 4 control steps) are shared by every test here.
+"""
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import train
+from envs import rollout as rollout_lib
+from envs import tasks
+from experiments import evaluate_policy, table2
+from fsjax import train_lib
+from tests import data_fixtures
+
+
+def tiny_config(data_dir):
+  config = table2.base_config("", quick=True)
+  config.data.data_dir = os.fspath(data_dir)
+  config.data.batch_size = 4
+  config.train.num_steps = 6
+  config.train.eval_every = config.train.checkpoint_every = 6
+  config.eval.rollouts_per_task, config.eval.num_envs, config.eval.max_steps = 1, 2, 4
+  return config
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+  root = tmp_path_factory.mktemp("rollout")
+  data_dir = data_fixtures.write_synthetic_dataset(root / "data", num_examples=12, image_size=32)
+  config = tiny_config(data_dir)
+  workdir = os.fspath(root / "run")
+  report = train.train_and_evaluate(config, workdir)
+  params, _ = train_lib.load_params(workdir, config)
+  return config, params, workdir, report
+
+
+@pytest.fixture(scope="module")
+def batch(trained, tmp_path_factory):
+  """One run of 2 envs (pick_apple seen, open_drawer unseen) with env 0 made to diverge."""
+  config, params, _, _ = trained
+  rollout, table = rollout_lib.rollout_for(config, rollout_lib.closed_loop_rollout_config(config))
+  plan = rollout_lib.plan_episodes(["pick_apple"], ["seen"], 1) + rollout_lib.plan_episodes(
+      ["open_drawer"], ["unseen"], 1)
+  rngs = jax.vmap(jax.random.PRNGKey)(jnp.asarray([e["episode_id"] for e in plan]))
+  rs = rollout.reset(rngs, jnp.asarray([e["task_id"] for e in plan]),
+                     jnp.asarray([e["split_id"] for e in plan]))
+  start = jax.device_get(rs)
+  # Env 0 gets an exploding joint speed: the env must freeze and flag it, and env 1 go on.
+  qvel = rs.env.data.qvel.at[0].set(1e4)
+  rs = rs.replace(env=rs.env.replace(data=rs.env.data.replace(qvel=qvel)))
+  final, frames = rollout.run(params, table.tokens, table.mask, rs)
+  out = tmp_path_factory.mktemp("videos")
+  saver = evaluate_policy.VideoSaver(os.fspath(out), 2, rollout.env.config.ctrl_dt)
+  saver(plan, frames)
+  return rollout, table, plan, start, jax.device_get(final), frames, saver
+
+
+def test_prompt_vocabulary_keeps_training_ids_first():
+  prompts, unseen = rollout_lib.prompt_vocabulary(["open the drawer, pull", "x, y"])
+  assert prompts[:2] == ["open the drawer, pull", "x, y"]
+  assert "open the drawer, pull" not in unseen and len(prompts) == 2 + len(unseen)
+  grid = rollout_lib.prompt_id_grid(prompts)
+  drawer = tasks.task_id("open_drawer")
+  assert prompts[grid[drawer, 2]] == "open the drawer, pull"
+  pick = tasks.task_id("pick_apple")
+  assert [prompts[i] for i in grid[pick]] == ["pick up the apple, approach",
+                                              "pick up the apple, grasp",
+                                              "pick up the apple, lift",
+                                              "pick up the apple, lift"]  # padded
+
+
+def test_diverged_env_is_reported_and_the_batch_goes_on(batch):
+  rollout, _, _, start, final, _, _ = batch
+  stats = rollout_lib.episode_stats(rollout.env, final)
+  assert stats.diverged.tolist() == [True, False]
+  assert not stats.success[0]
+  assert int(final.step) == 4
+  # The healthy env moved on: its simulated clock ran 4 control steps, the frozen one's did not.
+  np.testing.assert_allclose(final.env.time, [0.0, 4 * rollout.env.config.ctrl_dt], atol=1e-6)
+  assert np.all(np.isfinite(final.env.data.qpos[1]))
+  assert not np.allclose(final.env.data.qpos[1], start.env.data.qpos[1])
+
+
+def test_frames_and_videos(batch):
+  rollout, _, _, _, _, frames, saver = batch
+  s, size = rollout.render_size, rollout.size
+  assert frames.rgb.shape == (4, 2, s, s, 3) and frames.rgb.dtype == np.uint8
+  assert frames.affordance.shape == (4, 2, size, size)
+  np.testing.assert_allclose(frames.affordance[:, 1].sum(axis=(-1, -2)), 1.0, rtol=1e-4)
+  assert frames.tips_px.shape == (4, 2, 2, 2) and np.all(np.isfinite(frames.tips_px[:, 1]))
+  assert len(saver.paths) == 2 and all(os.path.getsize(p) > 0 for p in saver.paths)
+
+
+def test_episodes_written_as_json_lines_and_summarised(trained, batch, tmp_path):
+  _, params, _, _ = trained
+  rollout, table, plan, _, _, _, _ = batch
+  path = os.fspath(tmp_path / "episodes.jsonl")
+  records = rollout_lib.run_episodes(rollout, params, table.tokens, table.mask, plan, 2,
+                                     jsonl_path=path, extra={"variant": "test"})
+  lines = [json.loads(l) for l in open(path)]
+  assert lines == records and len(lines) == 2
+  assert {r["task"] for r in lines} == {"pick_apple", "open_drawer"}
+  assert all(r["variant"] == "test" and not r["diverged"] for r in lines)
+  summary = evaluate_policy.summarise(records)
+  assert set(summary) == {"seen", "unseen"}
+  for split in summary.values():
+    lo, hi = split["all"]["wilson"]
+    assert 0.0 <= lo <= split["all"]["rate"] <= hi <= 1.0
+  assert "Wilson" in evaluate_policy.format_summary(summary)
+
+
+def test_wilson_interval_known_values():
+  lo, hi = evaluate_policy.wilson_interval(81, 100)
+  assert lo == pytest.approx(0.7222, abs=1e-3) and hi == pytest.approx(0.8750, abs=1e-3)
+  assert evaluate_policy.wilson_interval(0, 10)[0] == 0.0
+  assert evaluate_policy.wilson_interval(10, 10)[1] == 1.0
+
+
+def test_mismatched_checkpoint_config_is_a_clear_error(trained):
+  config, _, workdir, _ = trained
+  other = config.copy_and_resolve_references()
+  other.model.use_depth = False
+  with pytest.raises(ValueError, match="does not match the requested model: model.use_depth"):
+    evaluate_policy.load_checkpoint(workdir, other)
+
+
+def test_trainer_hook_ran_the_closed_loop(trained):
+  _, _, workdir, report = trained
+  rates = report["closed_loop"]
+  assert set(rates) == set(tasks.TASK_NAMES) | {"all"}
+  assert all(0.0 <= r <= 1.0 for r in rates.values())
+  lines = [json.loads(l) for l in open(os.path.join(workdir, "closed_loop.jsonl"))]
+  assert sorted(r["task"] for r in lines) == sorted(tasks.TASK_NAMES)
+  assert all(r["split"] == "unseen" and r["steps"] <= 4 for r in lines)
+  assert len(os.listdir(os.path.join(workdir, "videos"))) == 2

@@ -1,0 +1,67 @@
+"""Table II --quick end to end on a synthetic 32 px dataset: every row, the table, the plot."""
+import json
+import os
+
+import pytest
+
+from experiments import table2
+from tests import data_fixtures
+
+
+@pytest.fixture(scope="module")
+def quick_table(tmp_path_factory):
+  root = tmp_path_factory.mktemp("table2")
+  data_dir = data_fixtures.write_synthetic_dataset(root / "data", num_examples=12, image_size=32)
+  settings = dict(table2.QUICK, config="", data_dir=os.fspath(data_dir), tasks="pick_apple,open_drawer",
+                  steps=4, trials=2, num_envs=4, max_seconds=0.12, seed=0, pretrained_npz="",
+                  prompt_embeddings="", variants="all")
+  out = os.fspath(root / "out")
+  rows = table2.run(out, quick=True, settings=settings)
+  return out, rows
+
+
+def test_every_row_and_column(quick_table):
+  out, rows = quick_table
+  names = [r["variant"] for r in rows]
+  assert names == [v[0] for v in table2.VARIANTS] + ["train-mean baseline"]
+  for r in rows[:-1]:
+    assert r["closed_loop"]["trials"] == 2 * 2  # trials x tasks
+    lo, hi = r["closed_loop"]["wilson"]
+    assert 0.0 <= lo <= r["closed_loop"]["rate"] <= hi <= 1.0
+    assert r["offline"]["fingertip_distance"] > 0 and r["init"] == "random"
+  # "w/o forces" is the ForceSight model: identical offline columns.
+  assert rows[0]["offline"] == rows[1]["offline"]
+  table = open(os.path.join(out, "table.md")).read()
+  assert table.count("\n| ") == len(rows) + 1 and "randomly initialised" in table
+  assert os.path.getsize(os.path.join(out, "table2.png")) > 1000
+  results = json.load(open(os.path.join(out, "results.json")))
+  assert results["paired_forces"]["episodes"] == 4
+
+
+def test_paired_episodes_share_initial_conditions(quick_table):
+  out, _ = quick_table
+  read = lambda name: [json.loads(l) for l in open(os.path.join(out, "closed_loop", name,
+                                                                "episodes.jsonl"))]
+  with_forces, without = read("ForceSight"), read("wo_forces")
+  assert [r["episode_id"] for r in with_forces] == [r["episode_id"] for r in without]
+
+
+def test_precomputed_prompt_embeddings_round_trip(tmp_path):
+  from envs import rollout as rollout_lib
+  from experiments import evaluate_policy
+  from fsjax.models import text
+  config = table2.base_config("", quick=True)
+  path = os.fspath(tmp_path / "prompts.npz")
+  prompts = rollout_lib.task_prompts()
+  assert evaluate_policy.write_prompt_embeddings(path, config.text, prompts) == len(prompts)
+  stored = evaluate_policy.PrecomputedTextEncoder(path, config.text)
+  tokens, mask = stored.encode(prompts[:3])
+  direct_tokens, direct_mask = text.build_text_encoder(config.text).encode(prompts[:3])
+  assert (mask == direct_mask).all()
+  assert abs(tokens - direct_tokens).max() < 1e-6
+  with pytest.raises(KeyError, match="not in the precomputed"):
+    stored.encode(["make coffee, brew"])
+  other = config.copy_and_resolve_references()
+  other.text.max_length = 16
+  with pytest.raises(ValueError, match="length"):
+    evaluate_policy.PrecomputedTextEncoder(path, other.text)
