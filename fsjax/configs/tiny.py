@@ -1,7 +1,9 @@
-"""The embedded default: a CPU-sized ForceSight at 96x96 on the small simulated dataset.
+"""The embedded default: a CPU-sized ForceSight at 64x64 on the small simulated dataset.
 
 Command: python train.py            (this config, the default sim dataset, CPU)
-Runtime: a few minutes on 2 CPU cores, data generation included.
+Runtime: a few minutes on 2 CPU cores, data generation and a closed-loop check included. The
+  model's size is the dataset's render size (envs.generate's default, 64 px), so rollouts feed the
+  model what training saw, without resizing.
 Expected: held-out average fingertip distance under half of the predict-the-training-mean baseline.
 """
 from fsjax.configs import common
@@ -10,7 +12,7 @@ from fsjax.configs import common
 def get_config():
   c = common.base_config()
   c.model.variant = "Mu/16"
-  c.model.image_size = 96
+  c.model.image_size = 64
   c.model.context_dim = 96
   c.model.cross_attn_heads = 2
   c.model.cross_attn_head_dim = 32
@@ -23,6 +25,7 @@ def get_config():
   c.train.log_every = 50
   c.train.eval_every = 500
   c.train.checkpoint_every = 500
-  c.eval.rollouts_per_task = 2
-  c.eval.num_envs = 20
+  c.eval.rollouts_per_task = 1   # one unseen-instance episode per task: a quick closed-loop check
+  c.eval.num_envs = 10
+  c.eval.max_steps = 120         # 7.2 s of simulated time
   return c
