@@ -19,6 +19,7 @@ import math
 import os
 import sys
 import time
+from typing import Sequence
 
 from fsjax import _platform  # noqa: F401  (XLA flags before jax)
 

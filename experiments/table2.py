@@ -1,7 +1,7 @@
 """Table II in simulation: ForceSight and its ablations, offline and closed loop.
 
   python -m experiments.table2 --quick --out=DIR        # CPU smoke run, a few minutes
-  python -m experiments.table2 --out=DIR --config=fsjax/configs/small.py --steps=20000 \
+  python -m experiments.table2 --out=DIR --model_config=fsjax/configs/small.py --steps=20000 \
       --episodes=400 --image_size=112 --trials=10 --num_envs=100 \
       --prompt_embeddings=prompts.npz [--pretrained_npz=augreg.npz]
   python -m experiments.table2 --write_prompt_embeddings=prompts.npz   # on a machine with MiniLM
@@ -28,26 +28,6 @@ import time
 from fsjax import _platform  # noqa: F401  (XLA flags before jax)
 
 from absl import app, flags
-
-FLAGS = flags.FLAGS
-flags.DEFINE_string("out", "runs/table2", "Output folder.")
-flags.DEFINE_bool("quick", False, "Tiny everything: a CPU smoke run of the whole table.")
-flags.DEFINE_string("config", "", "Base config file ('' = fsjax/configs/tiny.py).")
-flags.DEFINE_string("data_dir", "", "Existing dataset; '' = generate one under --out/data.")
-flags.DEFINE_integer("episodes", 40, "Train episodes to generate (test: a quarter).")
-flags.DEFINE_integer("image_size", 0, "Render size of the generated dataset (0 = model size).")
-flags.DEFINE_integer("steps", 0, "Train steps per variant (0 = the config's).")
-flags.DEFINE_integer("batch_size", 0, "Train batch size (0 = the config's).")
-flags.DEFINE_integer("trials", 10, "Closed-loop episodes per task (unseen instances).")
-flags.DEFINE_string("tasks", "all", "'all' or comma-separated task names for the rollouts.")
-flags.DEFINE_integer("num_envs", 50, "Envs per vmapped rollout batch.")
-flags.DEFINE_float("max_seconds", 14.0, "Rollout timeout, simulated seconds.")
-flags.DEFINE_integer("seed", 0, "Seed of the rollouts' initial conditions.")
-flags.DEFINE_string("pretrained_npz", "", "AugReg .npz for every row but 'w/o pre-training'.")
-flags.DEFINE_string("prompt_embeddings", "", "Precomputed text embeddings (.npz).")
-flags.DEFINE_string("write_prompt_embeddings", "", "Write the embeddings of every prompt to this "
-                    ".npz and exit.")
-flags.DEFINE_string("variants", "all", "'all' or comma-separated row names (e.g. to split runs).")
 
 # (row, workdir name, config overrides); "w/o forces" reuses ForceSight's model.
 VARIANTS = (
@@ -180,7 +160,7 @@ def run(out: str, quick: bool, settings: dict) -> list:
   from fsjax.models import text  # pylint: disable=g-import-not-at-top
   s = settings
   os.makedirs(out, exist_ok=True)
-  base = base_config(s["config"], quick)
+  base = base_config(s["model_config"], quick)
   with base.unlocked():
     if s["steps"]:
       base.train.num_steps = s["steps"]
@@ -257,20 +237,43 @@ def _generate_once(generate, root, gen_config):
   return generate.generate(root, gen_config)
 
 
+def _define_flags():
+  """Flags live here, not at import: train.py (imported by run) defines its own."""
+  flags.DEFINE_string("out", "runs/table2", "Output folder.")
+  flags.DEFINE_bool("quick", False, "Tiny everything: a CPU smoke run of the whole table.")
+  flags.DEFINE_string("model_config", "", "Base config file ('' = fsjax/configs/tiny.py).")
+  flags.DEFINE_string("data_dir", "", "Existing dataset; '' = generate one under --out/data.")
+  flags.DEFINE_integer("episodes", 40, "Train episodes to generate (test: a quarter).")
+  flags.DEFINE_integer("image_size", 0, "Render size of the generated dataset (0 = model size).")
+  flags.DEFINE_integer("steps", 0, "Train steps per variant (0 = the config's).")
+  flags.DEFINE_integer("batch_size", 0, "Train batch size (0 = the config's).")
+  flags.DEFINE_integer("trials", 10, "Closed-loop episodes per task (unseen instances).")
+  flags.DEFINE_string("tasks", "all", "'all' or comma-separated task names for the rollouts.")
+  flags.DEFINE_integer("num_envs", 50, "Envs per vmapped rollout batch.")
+  flags.DEFINE_float("max_seconds", 14.0, "Rollout timeout, simulated seconds.")
+  flags.DEFINE_integer("seed", 0, "Seed of the rollouts' initial conditions.")
+  flags.DEFINE_string("pretrained_npz", "", "AugReg .npz for every row but 'w/o pre-training'.")
+  flags.DEFINE_string("prompt_embeddings", "", "Precomputed text embeddings (.npz).")
+  flags.DEFINE_string("write_prompt_embeddings", "", "Write the embeddings of every prompt to this "
+                      ".npz and exit.")
+  flags.DEFINE_string("variants", "all", "'all' or comma-separated row names (e.g. to split runs).")
+
+
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   from envs import rollout as rollout_lib  # pylint: disable=g-import-not-at-top
   from experiments import evaluate_policy  # pylint: disable=g-import-not-at-top
+  FLAGS = flags.FLAGS
   settings = {k: FLAGS[k].value for k in (
-      "config", "data_dir", "episodes", "image_size", "steps", "batch_size", "trials", "tasks",
+      "model_config", "data_dir", "episodes", "image_size", "steps", "batch_size", "trials", "tasks",
       "num_envs", "max_seconds", "seed", "pretrained_npz", "prompt_embeddings", "variants")}
   if FLAGS.quick:
     settings.update({k: v for k, v in QUICK.items() if not FLAGS[k].present})
   start = time.time()
   try:
     if FLAGS.write_prompt_embeddings:
-      config = base_config(FLAGS.config, FLAGS.quick)
+      config = base_config(FLAGS.model_config, FLAGS.quick)
       n = evaluate_policy.write_prompt_embeddings(FLAGS.write_prompt_embeddings, config.text,
                                                   rollout_lib.task_prompts())
       print(f"Wrote {n} prompt embeddings ({config.text.encoder}) to "
@@ -284,4 +287,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+  _define_flags()
   app.run(main)

@@ -5,18 +5,21 @@ the closed loop) and one compiled rollout (2 envs, 4 control steps) are shared b
 """
 import json
 import os
+import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import train
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path[:0] = [REPO, os.path.join(REPO, "tests")]  # train.py and the test data helpers
+import data_fixtures  # noqa: E402
+import train  # noqa: E402
 from envs import rollout as rollout_lib
 from envs import tasks
 from experiments import evaluate_policy, table2
 from fsjax import train_lib
-from tests import data_fixtures
 
 
 def tiny_config(data_dir):

@@ -1,18 +1,21 @@
 """Table II --quick end to end on a synthetic 32 px dataset: every row, the table, the plot."""
 import json
 import os
+import sys
 
 import pytest
 
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path[:0] = [REPO, os.path.join(REPO, "tests")]  # train.py and the test data helpers
+import data_fixtures  # noqa: E402
 from experiments import table2
-from tests import data_fixtures
 
 
 @pytest.fixture(scope="module")
 def quick_table(tmp_path_factory):
   root = tmp_path_factory.mktemp("table2")
   data_dir = data_fixtures.write_synthetic_dataset(root / "data", num_examples=12, image_size=32)
-  settings = dict(table2.QUICK, config="", data_dir=os.fspath(data_dir), tasks="pick_apple,open_drawer",
+  settings = dict(table2.QUICK, model_config="", data_dir=os.fspath(data_dir), tasks="pick_apple,open_drawer",
                   steps=4, trials=2, num_envs=4, max_seconds=0.12, seed=0, pretrained_npz="",
                   prompt_embeddings="", variants="all")
   out = os.fspath(root / "out")
