@@ -45,7 +45,6 @@ _CACHE = flags.DEFINE_string(
     "compilation_cache", "~/.cache/fsjax/xla",
     "Persistent XLA compilation cache ('' = off); a restart or rerun skips most compile time. "
     "The JAX_COMPILATION_CACHE_DIR environment variable, when set, wins.")
-DEFAULT_DATA_DIR = "data"
 
 
 def closed_loop_summary(config, params, workdir):
@@ -53,6 +52,8 @@ def closed_loop_summary(config, params, workdir):
 
   The hook point for `envs.rollout.closed_loop_summary(config, params, workdir) -> {task: rate}`.
   """
+  if config.eval.rollouts_per_task <= 0:
+    return None
   try:
     from envs import rollout
   except ImportError:
@@ -75,7 +76,7 @@ def resolve_data_dir(config) -> None:
                      "simulated dataset generator) is not available yet; pass "
                      "--config.data.data_dir=DIR") from None
   with config.unlocked():
-    config.data.data_dir = os.fspath(generate.ensure_default_dataset(DEFAULT_DATA_DIR))
+    config.data.data_dir = os.fspath(generate.ensure_default_dataset())
 
 
 def train_and_evaluate(config, workdir: str) -> dict:
@@ -127,6 +128,11 @@ def train_and_evaluate(config, workdir: str) -> dict:
   if restored is None:
     state = jax.jit(lambda: train_lib.create_state(config, optimizer),
                     out_shardings=state_sharding)()
+    if config.model.pretrained_npz:  # ImageNet-21k ViT; Adam's moments are zeros either way.
+      from fsjax import weights
+      params = weights.maybe_load_pretrained(jax.device_get(state.params), config)
+      state = state.replace(params=jax.device_put(params, state_sharding.params))
+      print(f"ViT initialised from {config.model.pretrained_npz}")
     start_step = 0
   else:
     state, position = restored

@@ -22,8 +22,7 @@ import mujoco
 from mujoco import mjx
 import numpy as np
 
-# RealSense D405 colour intrinsics at 640x480 (fx, fy, cx, cy), from the original system.
-D405_INTRINSICS_640x480 = (431.125, 430.667, 311.508, 237.872)
+from envs.stretch_constants import D405_INTRINSICS_640x480  # (fx, fy, cx, cy), the original's
 D405_SIZE = (480, 640)  # (height, width)
 
 _OPTICAL_FROM_MUJOCO_CAM = np.diag([1.0, -1.0, -1.0]).astype(np.float32)
@@ -32,10 +31,15 @@ _CYLINDER_TYPE = int(mujoco.mjtGeom.mjGEOM_CYLINDER)
 
 
 def scaled_intrinsics(height: int, width: int) -> np.ndarray:
-  """The D405 640x480 intrinsics scaled to a (height, width) render, as (fx, fy, cx, cy)."""
+  """The D405 640x480 intrinsics scaled to a (height, width) render, as (fx, fy, cx, cy).
+
+  Pixel centres sit at integer coordinates (pixel i covers [i-0.5, i+0.5], as `pixel_rays`
+  casts them), so c' = (c+0.5)*s - 0.5: the same convention as the data pipeline's resize
+  (fsjax/data/pipeline.py), so a rendered and a resized image of one scene agree.
+  """
   fx, fy, cx, cy = D405_INTRINSICS_640x480
   sx, sy = width / D405_SIZE[1], height / D405_SIZE[0]
-  return np.array([fx * sx, fy * sy, cx * sx, cy * sy], np.float32)
+  return np.array([fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5], np.float32)
 
 
 def pixel_rays(intrinsics: np.ndarray, height: int, width: int) -> np.ndarray:

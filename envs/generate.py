@@ -205,20 +205,22 @@ def ensure_default_dataset(path=None) -> pathlib.Path:
   return pathlib.Path(str(generate(root, DEFAULT)))
 
 
-FLAGS = flags.FLAGS
-flags.DEFINE_string("out", None, "Output folder (the dataset lands in <out>/forcesight_sim/<v>).")
-flags.DEFINE_integer("episodes", DEFAULT.episodes, "Train episodes (test: a quarter).")
-flags.DEFINE_integer("test_episodes", -1, "Test episodes (-1: a quarter of --episodes).")
-flags.DEFINE_string("tasks", "all", "'all' or comma-separated task names.")
-flags.DEFINE_integer("image_size", DEFAULT.image_size, "Square render size in pixels.")
-flags.DEFINE_integer("seed", 0, "Seed; the output is deterministic given it.")
-flags.DEFINE_integer("views", DEFAULT.views, "Start views per goal keyframe.")
-flags.DEFINE_integer("batch", DEFAULT.batch, "Episodes per vmapped batch.")
-flags.DEFINE_bool("overwrite", False, "Replace an existing dataset of the same version.")
+def _define_flags():
+  """Flags exist only when run as a script (other entry points import this module)."""
+  flags.DEFINE_string("out", None, "Output folder (the dataset lands in <out>/forcesight_sim/<v>).")
+  flags.DEFINE_integer("episodes", DEFAULT.episodes, "Train episodes (test: a quarter).")
+  flags.DEFINE_integer("test_episodes", -1, "Test episodes (-1: a quarter of --episodes).")
+  flags.DEFINE_string("tasks", "all", "'all' or comma-separated task names.")
+  flags.DEFINE_integer("image_size", DEFAULT.image_size, "Square render size in pixels.")
+  flags.DEFINE_integer("seed", 0, "Seed; the output is deterministic given it.")
+  flags.DEFINE_integer("views", DEFAULT.views, "Start views per goal keyframe.")
+  flags.DEFINE_integer("batch", DEFAULT.batch, "Episodes per vmapped batch.")
+  flags.DEFINE_bool("overwrite", False, "Replace an existing dataset of the same version.")
 
 
 def main(argv):
   del argv
+  FLAGS = flags.FLAGS
   if not FLAGS.out:
     sys.exit("--out is required")
   config = GenerateConfig(episodes=FLAGS.episodes, test_episodes=FLAGS.test_episodes,
@@ -232,4 +234,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+  _define_flags()
   app.run(main)

@@ -46,6 +46,37 @@ def reference_config(config):
                             num_timesteps=m.num_primitives, text_conditioning=m.text_conditioning)
 
 
+def forward_flops_per_image(config, text_length: int, text_dim: int) -> float:
+  """FLOPs of one image's forward pass, counted by hand (a multiply-add = 2 FLOPs).
+
+  Matmuls and convolutions only (norms, softmax and elementwise ops are a few per cent at most).
+  XLA's GPU cost analysis leaves out cuBLAS/cuDNN custom calls, so it undercounts badly there.
+  """
+  from fsjax.configs import common
+  m = config.model
+  name, patch = m.variant.split("/")
+  width, depth, mlp_dim, _ = common.VIT_VARIANTS[name]
+  patch = int(patch)
+  grid = m.image_size // patch
+  tokens = grid * grid + 1
+  channels = 4 if m.use_depth else 3
+  flops = 2 * grid * grid * channels * patch * patch * width
+  attn = 2 * tokens * width * 3 * width + 4 * tokens * tokens * width + 2 * tokens * width * width
+  mlp = 4 * tokens * width * mlp_dim
+  flops += depth * (attn + mlp)
+  if m.text_conditioning:
+    inner = m.cross_attn_heads * m.cross_attn_head_dim
+    cross = (2 * tokens * width * inner + 2 * text_length * m.context_dim * 2 * m.cross_attn_head_dim
+             + 4 * tokens * (text_length + 1) * inner + 2 * tokens * inner * width)
+    flops += depth * cross + 2 * text_length * text_dim * m.context_dim
+  channels_in, side = width, grid
+  for channels_out in list(m.decoder_channels) + [1]:
+    flops += 2 * 2 * side * side * channels_in * channels_out * 9  # two decoders
+    channels_in, side = channels_out, side * 2
+  flops += 2 * (2 * width * m.head_hidden) * 4 + 2 * 2 * m.head_hidden * (8 + m.num_primitives)
+  return float(flops)
+
+
 def random_batch(config, batch_size: int, num_prompts: int, seed: int = 0) -> dict:
   """A host batch in the pipeline's layout, with goals that project inside the image."""
   rng = np.random.default_rng(seed)

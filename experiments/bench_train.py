@@ -11,8 +11,9 @@ Settings (issue: GPU speed):
       and larger, fp32 and bf16 compute (fp32 master weights).
 The torch step omits colour jitter, which the original runs in its CPU data loader; this favours
 torch. Text embeddings are a random frozen table in both (the encoder runs once per prompt).
-FLOPs/step come from XLA's cost analysis of the compiled fsjax step (per device); MFU is against
-the card's dense bf16 datasheet peak.
+FLOPs/step are counted by hand (bench_common.forward_flops_per_image, training = 3x forward);
+XLA's cost analysis of the compiled step is printed beside it, but on GPU it omits the cuBLAS and
+cuDNN custom calls. MFU is against the card's dense bf16 datasheet peak.
 """
 import copy
 
@@ -152,17 +153,20 @@ def main(argv):
           print(rows[-1], str(e)[:300], flush=True)
           continue
         img_s = b * num_devices / sec
-        mfu = f"{flops / sec / (peak * 1e12):.1%}" if peak else "n/a"
+        from fsjax.models import forcesight
+        hand = 3 * b * bc.forward_flops_per_image(config, config.text.max_length,
+                                                  forcesight.text_encoder_dim(config))
+        mfu = f"{hand / sec / (peak * 1e12):.1%}" if peak else "n/a"
         rows.append([f"c: fsjax {dtype} {attention}{' remat' if remat else ''}", num_devices, b,
                      f"{img_s:.1f}", f"{sec * 1e3:.1f}",
                      f"{img_s / ref['a']:.2f}" if "a" in ref else "",
                      f"{img_s / ref['b']:.2f}" if "b" in ref else "",
-                     f"{flops / 1e12:.3f}", mfu])
+                     f"{hand / 1e12:.2f} ({flops / 1e12:.2f})", mfu])
         print(rows[-1], flush=True)
   print(f"\nTraining step, config={_CONFIG.value}, card={jax.devices()[0].device_kind}, "
-        f"{len(jax.devices())} device(s) visible; FLOPs from XLA cost analysis (per device)")
+        f"{len(jax.devices())} device(s) visible")
   print(bc.markdown_table(["setting", "devices", "batch/dev", "img/s", "step ms", "x(a)", "x(b)",
-                           "TFLOP/step/dev", "MFU (bf16 peak)"], rows))
+                           "TFLOP/step/dev by hand (XLA)", "MFU (bf16 peak)"], rows))
 
 
 if __name__ == "__main__":

@@ -81,7 +81,7 @@ def create_state(config: ml_collections.ConfigDict,
 
 
 def tree_norm(tree: PyTree) -> jax.Array:
-  return optax.global_norm(jax.tree.map(lambda x: x.astype(jnp.float32), tree))
+  return optax.tree.norm(jax.tree.map(lambda x: x.astype(jnp.float32), tree))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -5,3 +5,17 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 from fsjax import _platform  # noqa: E402,F401
+
+import tempfile  # noqa: E402
+
+import jax  # noqa: E402
+
+# Identical programs compiled by several test modules (an env's reset or step, a tiny model's
+# train step) are compiled once per run: MJX programs take tens of seconds to compile here.
+# A fresh cache per run keeps every run honest about its compile time.
+# Subprocesses (train.py runs) inherit it through JAX_COMPILATION_CACHE_DIR.
+os.environ["JAX_COMPILATION_CACHE_DIR"] = (os.environ.get("FSJAX_TEST_XLA_CACHE")
+                                           or tempfile.mkdtemp(prefix="fsjax-xla-"))
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

@@ -80,16 +80,16 @@ def format_table(rows: List[Tuple[str, int]]) -> str:
   return "\n".join(lines)
 
 
-_CONFIG = flags.DEFINE_string("config", "forcesight", "config name in fsjax/configs or a .py path")
-
-
 def main(argv):
   del argv
-  config = load_config(_CONFIG.value)
-  print(f"config: {_CONFIG.value} (variant {config.model.variant}, {config.model.image_size} px, "
+  name = flags.FLAGS.config
+  config = load_config(name)
+  print(f"config: {name} (variant {config.model.variant}, {config.model.image_size} px, "
         f"text {config.text.encoder} dim {forcesight.text_encoder_dim(config)})")
   print(format_table(parameter_table(param_shapes(config))))
 
 
 if __name__ == "__main__":
+  # Defined only when run as a script: train.py, imported beside this module, owns --config.
+  flags.DEFINE_string("config", "forcesight", "config name in fsjax/configs or a .py path")
   app.run(main)

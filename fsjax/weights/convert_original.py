@@ -226,14 +226,16 @@ def convert(pth_path: str, out_dir: str, **config_kwargs):
   return params, config
 
 
-FLAGS = flags.FLAGS
-flags.DEFINE_string("variant", "", "ViT variant, e.g. L/16 (default: from the tensors' sizes)")
-flags.DEFINE_integer("image_size", 0, "input size to check against the position embeddings")
-flags.DEFINE_string("t5_path", "", "local HF folder of google/t5-v1_1-base (stored in the config)")
-flags.DEFINE_integer("max_text_length", 256, "T5 tokens per prompt (the original's max_length)")
-
+def _define_flags():
+  """Flags exist only when run as a script (other entry points import this module)."""
+  flags.DEFINE_string("variant", "", "ViT variant, e.g. L/16 (default: from the tensors' sizes)")
+  flags.DEFINE_integer("image_size", 0, "input size to check against the position embeddings")
+  flags.DEFINE_string("t5_path", "", "local HF folder of google/t5-v1_1-base (stored in the config)")
+  flags.DEFINE_integer("max_text_length", 256, "T5 tokens per prompt (the original's max_length)")
+  
 
 def main(argv):
+  FLAGS = flags.FLAGS
   if len(argv) != 3:
     raise app.UsageError("usage: python -m fsjax.weights.convert_original model_best.pth OUT_DIR")
   _, config = convert(argv[1], argv[2], variant=FLAGS.variant, image_size=FLAGS.image_size,
@@ -244,4 +246,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+  _define_flags()
   app.run(main)
