@@ -33,6 +33,12 @@ class EnvConfig:
   solver_iterations: int = 6
   settle_steps: int = 60         # physics steps at reset before the rest F/T reading
   max_joint_speed: float = 50.0  # |qvel| above this counts as divergence
+  # Anti-windup: the base, lift and arm position targets stay within this distance (m) of their
+  # joints. The servo adds increments to the targets every control step, faster than the joints
+  # settle; unbounded, the targets run centimetres ahead and the hand overshoots a keyframe after
+  # it is reported reached. The bound still lets a target sink into a contact far enough for the
+  # force goals (about kp * lead = 12 N for the lift and arm).
+  max_target_lead: float = 0.012
 
   def __post_init__(self):
     for name in ("image_height", "image_width", "substeps", "solver_iterations"):
@@ -43,6 +49,8 @@ class EnvConfig:
       raise ValueError(f"EnvConfig.settle_steps must be an int >= 0, got {self.settle_steps!r}")
     if not self.ctrl_dt > 0:
       raise ValueError(f"EnvConfig.ctrl_dt must be > 0 s, got {self.ctrl_dt!r}")
+    if not self.max_target_lead > 0:
+      raise ValueError(f"EnvConfig.max_target_lead must be > 0 m, got {self.max_target_lead!r}")
     if not self.max_joint_speed > 0:
       raise ValueError(f"EnvConfig.max_joint_speed must be > 0, got {self.max_joint_speed!r}")
 
@@ -114,6 +122,10 @@ class StretchEnv:
     self._ctrl_low = jp.asarray(self.mj_model.actuator_ctrlrange[:, 0], jp.float32)
     self._ctrl_high = jp.asarray(self.mj_model.actuator_ctrlrange[:, 1], jp.float32)
     self.num_primitives = np.array([len(t.primitives) for t in tasks.TASKS], np.int32)
+    led = ("base_translate", "lift", "arm")
+    self._led_actuators = np.array([self.index.actuator[n] for n in led])
+    self._led_qpos = np.array([self.mj_model.jnt_qposadr[self.mj_model.actuator_trnid[
+        self.index.actuator[n], 0]] for n in led])
 
   # ------------------------------------------------------------------------------- physics --
   def _physics(self, model: mjx.Model, data: mjx.Data, steps: int) -> mjx.Data:
@@ -151,7 +163,7 @@ class StretchEnv:
         success_timer=jp.zeros((), jp.float32), succeeded=jp.zeros((), bool))
 
   # ----------------------------------------------------------------------------------- step --
-  def _targets(self, ctrl: jax.Array, command: Command) -> jax.Array:
+  def _targets(self, ctrl: jax.Array, command: Command, qpos: jax.Array) -> jax.Array:
     a = self.index.actuator
     f32 = lambda x: jp.asarray(x, jp.float32)
     ctrl = ctrl.at[a["base_translate"]].add(f32(command.base_translate))
@@ -161,12 +173,15 @@ class StretchEnv:
     ctrl = ctrl.at[a["wrist_yaw"]].set(f32(command.wrist_yaw))
     ctrl = ctrl.at[a["wrist_pitch"]].set(f32(command.wrist_pitch))
     ctrl = ctrl.at[a["wrist_roll"]].set(f32(command.wrist_roll))
+    joints, lead = qpos[self._led_qpos], self.config.max_target_lead
+    led = jp.clip(ctrl[self._led_actuators], joints - lead, joints + lead)
+    ctrl = ctrl.at[self._led_actuators].set(led)
     return jp.clip(ctrl, self._ctrl_low, self._ctrl_high)
 
   def step(self, state: EnvState, command: Command) -> EnvState:
     """Applies `command` and advances ctrl_dt; a diverged env stays frozen."""
     model = tasks.apply_instance(self.model, state.task)
-    data = state.data.replace(ctrl=self._targets(state.data.ctrl, command))
+    data = state.data.replace(ctrl=self._targets(state.data.ctrl, command, state.data.qpos))
     data = self._physics(model, data, self.config.substeps)
     diverged = state.diverged | ~self._healthy(data)
     data = jax.tree_util.tree_map(lambda new, old: jp.where(diverged, old, new), data,

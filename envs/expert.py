@@ -60,6 +60,7 @@ class WorldGoal:
   width: jax.Array          # ()
   applied_force: jax.Array  # (3,) world
   grip_force: jax.Array     # ()
+  force_free: jax.Array     # () bool: the applied force is left free (the goal is the reading)
 
 
 @struct.dataclass
@@ -127,10 +128,13 @@ class Expert:
     grasp = jp.concatenate([obj_pos[:2], jp.maximum(obj_pos[2], table_grip)[None]])
     lift = jp.concatenate([start[:2], (jp.maximum(start[2], table_grip) + c.lift_height)[None]])
     press = jp.where(thin, c.press_force, 0.0) * ez
+    # A squeeze also loads the wrist (the object's friction on the table); only a thin object's
+    # press is a constraint while grasping, so otherwise the expert leaves that force free.
     pick = (jp.where(prim >= 2, lift, grasp),
             2 * half_width + jp.where(prim == 0, c.open_margin, 0.0),
             jp.where(prim >= 2, -weight * ez, press),
-            jp.where(prim == 0, 0.0, c.grip_force))
+            jp.where(prim == 0, 0.0, c.grip_force),
+            (prim == 1) & ~thin)
 
     # Place: the held object over the can (or on the palm, pressed), then open.
     fixture = jp.maximum(p.target_fixture, 0)
@@ -140,7 +144,8 @@ class Expert:
     place = (p.target_point + above * ez,
              2 * half_width + jp.where(prim >= 1, c.open_margin + 0.01, 0.0),
              jp.where(prim >= 1, 0.0, 1.0) * place_force,
-             jp.where(prim >= 1, 0.0, c.grip_force))
+             jp.where(prim >= 1, 0.0, c.grip_force),
+             jp.bool_(False))
 
     # Fixture frame: +y faces the robot.
     quat = d.mocap_quat[jp.asarray(self._fixture_mocap)[fixture]]
@@ -151,7 +156,8 @@ class Expert:
     reach = c.pad_reach * jp.cos(self.controller.wrist_pitch)
     push_at = p.target_point + (reach - c.switch_depth) * toward
     push = (jp.where(prim == 0, p.target_point + (reach + 0.04) * toward, push_at),
-            jp.float32(0.01), jp.where(prim == 0, 0.0, c.switch_force) * toward, jp.float32(0.0))
+            jp.float32(0.01), jp.where(prim == 0, 0.0, c.switch_force) * toward, jp.float32(0.0),
+            jp.bool_(False))
 
     # Drawer: open around the handle, squeeze, pull towards the robot, release.
     handle = d.xpos[self._drawer_body] + d.xmat[self._drawer_body] @ self._handle_local
@@ -159,13 +165,14 @@ class Expert:
     pull = (jp.where(prim == 2, p.target_point + c.pull_distance * toward, handle),
             jp.where(holding, 0.012, 0.06),
             jp.where(prim == 2, -c.drawer_force, 0.0) * toward,
-            jp.where(holding, c.drawer_grip_force, 0.0))
+            jp.where(holding, c.drawer_grip_force, 0.0),
+            prim == 1)
 
     kind = p.kind
     fields = [jp.select([kind == tasks.PICK, kind == tasks.PLACE, kind == tasks.PUSH],
-                        [jp.asarray(a, jp.float32), jp.asarray(b, jp.float32),
-                         jp.asarray(e, jp.float32)], jp.asarray(f, jp.float32))
+                        [jp.asarray(a), jp.asarray(b), jp.asarray(e)], jp.asarray(f))
               for a, b, e, f in zip(pick, place, push, pull)]
+    fields = [x.astype(jp.float32) for x in fields[:4]] + [fields[4].astype(bool)]
     return WorldGoal(*fields)
 
   def goal(self, state: env_lib.EnvState) -> ctl.Goal:
@@ -176,7 +183,9 @@ class Expert:
     axis = cam_rot[:, 0] * jp.array([1.0, 1.0, 0.0])
     axis = axis / jp.maximum(jp.linalg.norm(axis), 1e-6)
     tips_world = jp.stack([w.centroid - axis * w.width / 2, w.centroid + axis * w.width / 2])
-    return ctl.Goal(fingertips=(tips_world - pos) @ rot, applied_force=w.applied_force @ rot,
+    reading = sensors.applied_force(self.env.model, state.data, state.rest_wrist)
+    force = jp.where(w.force_free, reading, w.applied_force @ rot)
+    return ctl.Goal(fingertips=(tips_world - pos) @ rot, applied_force=force,
                     grip_force=w.grip_force)
 
   # ------------------------------------------------------------------------------- stepping --

@@ -26,6 +26,8 @@ WRIST_FORCE = "wrist_force"
 WRIST_TORQUE = "wrist_torque"
 PAD_TOUCH = ("left_pad_touch", "right_pad_touch")
 FINGERTIP_SITES = ("left_fingertip", "right_fingertip")
+FINGER_JOINTS = ("left_finger", "right_finger")
+FINGER_STOP_MARGIN = 0.001  # m of finger travel from the closing stop that counts as "at the stop"
 
 Model = Union[mujoco.MjModel, mjx.Model]
 
@@ -76,14 +78,36 @@ def applied_force(model: Model, data, rest: jax.Array) -> jax.Array:
   return delta_world @ camera_rotation(model, data)
 
 
-def grip_force(model: Model, data) -> jax.Array:
-  """Compressive force () between the pads, N: the mean of the two pad touch sensors.
+def pad_touch(model: Model, data) -> jax.Array:
+  """The raw pad touch sensors (2,): every normal force on each pad, whatever its direction."""
+  return jp.stack([_sensor(model, data, name)[0] for name in PAD_TOUCH])
 
-  In a static squeeze both pads carry the same normal force; the mean also reads half of a
-  one-sided push, which is what the gripper would feel through its motor.
+
+def grip_force(model: Model, data) -> jax.Array:
+  """Squeeze () between the pads, N: the contact force along the fingers' closing direction.
+
+  Read as the constraint force on each finger's slide joint (what the gripper motor resists, as
+  the original estimates grip from motor effort), averaged over the two fingers. Unlike the pad
+  touch sensors, it ignores forces across the closing direction: a pad resting on the table or a
+  fingertip pushing a switch reads no grip. A finger at its closing stop reads none either (the
+  stop, not an object, holds it there).
   """
-  left, right = (_sensor(model, data, name)[0] for name in PAD_TOUCH)
-  return 0.5 * (left + right)
+  sites = [_id(model, mujoco.mjtObj.mjOBJ_SITE, n) for n in FINGERTIP_SITES]
+  tips = jp.asarray(data.site_xpos).reshape(-1, 3)[np.array(sites)]
+  forces = []
+  for i, name in enumerate(FINGER_JOINTS):
+    joint = _id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+    dof, adr = int(model.jnt_dofadr[joint]), int(model.jnt_qposadr[joint])
+    low, high = (float(x) for x in np.asarray(model.jnt_range)[joint])
+    # +1 where positive joint travel closes the finger (towards the other one), else -1.
+    axis = jp.asarray(data.xaxis).reshape(-1, 3)[joint]
+    closes = jp.sign(jp.dot(axis, tips[1 - i] - tips[i]))
+    # A squeezed object pushes the finger open, against its closing direction.
+    push = jp.maximum(-closes * jp.asarray(data.qfrc_constraint)[dof], 0.0)
+    q = jp.asarray(data.qpos)[adr]
+    at_stop = jp.where(closes > 0, q > high - FINGER_STOP_MARGIN, q < low + FINGER_STOP_MARGIN)
+    forces.append(jp.where(at_stop, 0.0, push))
+  return 0.5 * (forces[0] + forces[1])
 
 
 def fingertips(model: Model, data, camera: str = CAMERA) -> jax.Array:

@@ -120,12 +120,17 @@ class TaskParams:
   geom_rgba: jax.Array       # (ngeom, 4)
   body_mass: jax.Array       # (nbody,)
   body_inertia: jax.Array    # (nbody, 3)
+  # Fixture poses as model body poses: MJX's kinematics places a mocap body from mocap_pos but
+  # its children (the drawer, the switch rocker) from the model's body_pos, so both must agree.
+  body_pos: jax.Array        # (nbody, 3)
+  body_quat: jax.Array       # (nbody, 4)
 
 
 def apply_instance(model: mjx.Model, params: TaskParams) -> mjx.Model:
   """The model with this env's object instances."""
   return model.replace(geom_size=params.geom_size, geom_rgba=params.geom_rgba,
-                       body_mass=params.body_mass, body_inertia=params.body_inertia)
+                       body_mass=params.body_mass, body_inertia=params.body_inertia,
+                       body_pos=params.body_pos, body_quat=params.body_quat)
 
 
 def _yaw_quat(yaw):
@@ -204,6 +209,7 @@ class TaskSampler:
     camera's view; other objects are scattered around it as distractors or parked far away.
     """
     m, idx = self._mj_model, self.index
+    fixture_body, fixture_mocap = np.array(idx.fixture_body), np.array(idx.fixture_mocap)
     task = jp.asarray(task, jp.int32)
     split = jp.asarray(split, jp.int32)
     keys = jax.random.split(rng, 8)
@@ -319,7 +325,11 @@ class TaskSampler:
     params = TaskParams(
         task_id=task, split_id=split, kind=kind, target_object=target_object,
         target_fixture=target_fixture, target_point=target_point, object_start=pos,
-        geom_size=geom_size, geom_rgba=geom_rgba, body_mass=body_mass, body_inertia=body_inertia)
+        geom_size=geom_size, geom_rgba=geom_rgba, body_mass=body_mass, body_inertia=body_inertia,
+        body_pos=jp.asarray(m.body_pos, jp.float32).at[fixture_body].set(
+            mocap_pos[fixture_mocap]),
+        body_quat=jp.asarray(m.body_quat, jp.float32).at[fixture_body].set(
+            mocap_quat[fixture_mocap]))
     return params, qpos, ctrl, mocap_pos, mocap_quat
 
   def place_held_object(self, params: TaskParams, data: mjx.Data) -> mjx.Data:

@@ -98,8 +98,11 @@
                           pos="-0.012 0 0.13"/>
                     <geom name="left_pad" class="pad" size="0.008 0.012 0.022" pos="-0.008 0 0.195"/>
                     <site name="left_fingertip" pos="0 0 0.195" size="0.004" rgba="0 0 1 0"/>
-                    <site name="left_pad_touch" type="box" size="0.0045 0.0105 0.023"
-                          pos="-0.004 0 0.195" rgba="0 0 1 0"/>
+                    <!-- Touch zones enclose the whole pad with 1 mm to spare: box contacts sit on
+                         the pad's edges and corners. A pad pressed on the table reads too, as a real
+                         pad sensor would. -->
+                    <site name="left_pad_touch" type="box" size="0.009 0.013 0.023"
+                          pos="-0.008 0 0.195" rgba="0 0 1 0"/>
                   </body>
                   <body name="right_finger_link">
                     <joint name="right_finger" type="slide" axis="1 0 0" range="-0.005 0.07"
@@ -109,8 +112,8 @@
                           pos="0.012 0 0.13"/>
                     <geom name="right_pad" class="pad" size="0.008 0.012 0.022" pos="0.008 0 0.195"/>
                     <site name="right_fingertip" pos="0 0 0.195" size="0.004" rgba="0 0 1 0"/>
-                    <site name="right_pad_touch" type="box" size="0.0045 0.0105 0.023"
-                          pos="0.004 0 0.195" rgba="0 0 1 0"/>
+                    <site name="right_pad_touch" type="box" size="0.009 0.013 0.023"
+                          pos="0.008 0 0.195" rgba="0 0 1 0"/>
                   </body>
                 </body>
               </body>
