@@ -44,14 +44,24 @@ class ExpertConfig:
   switch_force: float = 5.0     # N, beyond the rocker's ~3 N toggle threshold
   drawer_force: float = 6.0     # N, the slide's friction felt while pulling
   pad_clearance: float = 0.018  # m, pad centre above its lowest point at the held wrist pitch
-  press_depth: float = 0.004    # m, the thin-object target below the pad's table contact
   thin: float = 0.006           # m, objects with a smaller half height are "thin"
   open_margin: float = 0.04     # m, aperture beyond the object's width before grasping
+  # Widest aperture asked for: the fingers stop at 0.14 m, and a goal beyond it never lets |g|
+  # fall below 0.02, so the hand never moves (a large cup across its diagonal is 0.114 m wide).
+  max_aperture: float = 0.13
   lift_height: float = 0.12     # m
   place_height: float = 0.05    # m, the held object's bottom above the trash can's rim
   pull_distance: float = 0.15   # m, beyond the 0.10 m counted as opened
   pad_reach: float = 0.02       # m, pad tip ahead of the pad centre along the approach
   switch_depth: float = 0.012   # m, push target behind the rocker's face
+  # A press goal is a constraint only where the pads are over their target: applied during the
+  # approach from afar it drives the hand onto the table or the palm's edge, short of the target.
+  near: float = 0.02            # m, pad centroid within this (horizontally) of the keyframe
+  hover: float = 0.02           # m, keyframe height above the press height until near
+  # The pads' lowest band (a thin object's contact) lies ahead of the pad centre at the held pitch:
+  # the pad tip's lower corner is 0.0175 m ahead, and a 2.4 mm paperclip meets the pad 10-18 mm
+  # ahead of its centre, a 6 mm key -2-19 mm.
+  thin_lead: float = 0.012      # m, thin object's centre ahead of the pad centroid
 
 
 @struct.dataclass
@@ -121,17 +131,27 @@ class Expert:
     weight = p.body_mass[body] * GRAVITY
     obj_pos, start = d.xpos[body], p.object_start[obj]
     thin = half_height < c.thin
-    table_grip = sc.TABLE_HEIGHT + c.pad_clearance - jp.where(thin, c.press_depth, 0.0)
+    # The thin press height is the pads' table contact itself (not below it): the force goal does
+    # the pressing, so a position-only goal stops at or above the contact.
+    table_grip = sc.TABLE_HEIGHT + c.pad_clearance
     prim = state.primitive_index
+    tips_xy = d.site_xpos[jp.asarray(self._tips)].mean(0)[:2]
+    forward = cam_rot[:, 2] * jp.array([1.0, 1.0, 0.0])  # the fingers point along the optical axis
+    forward = forward / jp.maximum(jp.linalg.norm(forward), 1e-6)
 
     # Pick: pads around the object (pressed onto the table if it is thin), squeeze, lift.
-    grasp = jp.concatenate([obj_pos[:2], jp.maximum(obj_pos[2], table_grip)[None]])
+    grasp_xy = obj_pos[:2] - jp.where(thin, c.thin_lead, 0.0) * forward[:2]
+    near_obj = jp.linalg.norm(tips_xy - grasp_xy) < c.near
+    pressing = thin & (near_obj | (prim >= 1))
+    grasp_z = jp.maximum(obj_pos[2], table_grip) + jp.where(thin & ~pressing, c.hover, 0.0)
+    grasp = jp.concatenate([grasp_xy, grasp_z[None]])
     lift = jp.concatenate([start[:2], (jp.maximum(start[2], table_grip) + c.lift_height)[None]])
-    press = jp.where(thin, c.press_force, 0.0) * ez
+    press = jp.where(pressing, c.press_force, 0.0) * ez
     # A squeeze also loads the wrist (the object's friction on the table); only a thin object's
     # press is a constraint while grasping, so otherwise the expert leaves that force free.
     pick = (jp.where(prim >= 2, lift, grasp),
-            2 * half_width + jp.where(prim == 0, c.open_margin, 0.0),
+            jp.minimum(2 * half_width + jp.where(prim == 0, c.open_margin, 0.0),
+                       jp.maximum(c.max_aperture, 2 * half_width)),
             jp.where(prim >= 2, -weight * ez, press),
             jp.where(prim == 0, 0.0, c.grip_force),
             (prim == 1) & ~thin)
@@ -139,10 +159,15 @@ class Expert:
     # Place: the held object over the can (or on the palm, pressed), then open.
     fixture = jp.maximum(p.target_fixture, 0)
     to_hand = p.target_fixture == sc.FIXTURES.index("human_hand")
-    above = jp.where(to_hand, half_height, half_height + c.place_height)
-    place_force = jp.where(to_hand, c.press_force * ez, -weight * ez)
+    # Onto the palm: over it first (the carry clears the palm's edge), then press.
+    near_palm = jp.linalg.norm(tips_xy - p.target_point[:2]) < c.near
+    on_palm = to_hand & (near_palm | (prim >= 1))
+    above = jp.where(to_hand, half_height + jp.where(on_palm, 0.0, c.hover),
+                     half_height + c.place_height)
+    place_force = jp.where(on_palm, c.press_force * ez, jp.where(to_hand, 0.0, -weight) * ez)
     place = (p.target_point + above * ez,
-             2 * half_width + jp.where(prim >= 1, c.open_margin + 0.01, 0.0),
+             jp.minimum(2 * half_width + jp.where(prim >= 1, c.open_margin + 0.01, 0.0),
+                        jp.maximum(c.max_aperture, 2 * half_width)),
              jp.where(prim >= 1, 0.0, 1.0) * place_force,
              jp.where(prim >= 1, 0.0, c.grip_force),
              jp.bool_(False))

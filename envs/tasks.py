@@ -247,7 +247,9 @@ class TaskSampler:
     ahead = pick_range([a[0] for a in approach], u[0])
     above = pick_range([a[1] for a in approach], u[1])
     pitch = pick_range([a[2] for a in approach], u[2])
-    arm = jax.random.uniform(u[3], (), minval=0.05, maxval=0.3)
+    # The arm must be able to extend to the target: arm + ahead stays 6 cm inside its 0.52 m
+    # range (beyond it the target is out of reach and the approach stalls at the stop).
+    arm = jax.random.uniform(u[3], (), minval=0.05, maxval=jp.minimum(0.3, 0.46 - ahead))
     lateral = jax.random.uniform(u[4], (), minval=-0.05, maxval=0.05)
     yaw = jp.pi + jax.random.uniform(u[5], (), minval=-0.35, maxval=0.35)
     grasp0 = jp.stack([jp.interp(pitch, jp.asarray(self._pitch_grid),
@@ -258,7 +260,10 @@ class TaskSampler:
     t = jax.random.split(keys[3], 3)
     table_xy = jp.stack([jax.random.uniform(t[0], (), minval=-0.3, maxval=0.3),
                          jax.random.uniform(t[1], (), minval=-0.2, maxval=0.15)])
-    fixture_yaw = yaw + jp.pi + jax.random.uniform(t[2], (), minval=-0.15, maxval=0.15)
+    # The fixture's +y (its front) is the base's +y, against the arm's -y extension: it faces the
+    # hand. (yaw + pi turned the front away: the hand met the switch plate's back and pushed the
+    # drawer open from inside the cabinet shell.)
+    fixture_yaw = yaw + jax.random.uniform(t[2], (), minval=-0.15, maxval=0.15)
     palm_lift = jax.random.uniform(keys[4], (), minval=sc.PALM_HEIGHT_RANGE[0],
                                    maxval=sc.PALM_HEIGHT_RANGE[1])
     action_local = jp.asarray(_FIXTURE_ACTION_POINT)[jp.maximum(target_fixture, 0)]
