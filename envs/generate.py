@@ -186,8 +186,11 @@ def generate(out_dir, config: GenerateConfig = DEFAULT, overwrite: bool = False,
   with tqdm.tqdm(total=config.episodes + test, desc="expert episodes", unit="ep") as bar:
     train = gen.examples(0, config.episodes, 0, bar)
     held_out = gen.examples(1, test, 10_000_000, bar)
-  if not train:
-    raise RuntimeError("no expert episode completed a primitive; nothing to write")
+  for split, examples in (("train", train), ("test", held_out)):
+    if not examples:
+      raise RuntimeError(f"no example for the '{split}' split: no expert episode completed a "
+                         f"primitive with its goal in view; nothing was written. Use more "
+                         f"--episodes (or a longer GenerateConfig.seconds)")
   return writer.write_dataset(
       out_dir, DATASET_NAME, {"train": lambda: iter(train), "test": lambda: iter(held_out)},
       image_size=config.image_size,
@@ -195,9 +198,28 @@ def generate(out_dir, config: GenerateConfig = DEFAULT, overwrite: bool = False,
       metadata={"generate_config": dataclasses.asdict(config)}, overwrite=overwrite)
 
 
+def sim_fingerprint() -> str:
+  """Hash of everything that decides what the generator writes (sim code, assets, defaults).
+
+  The default dataset's cache folder carries it, so a changed expert, scene or task regenerates
+  the data instead of silently reusing a stale copy.
+  """
+  import hashlib  # pylint: disable=g-import-not-at-top
+  envs_dir = pathlib.Path(__file__).resolve().parent
+  digest = hashlib.sha256(repr(dataclasses.asdict(DEFAULT)).encode())
+  for source in sorted(envs_dir.glob("*.py")) + sorted((envs_dir / "assets").glob("*.xml")):
+    if source.name not in ("rollout.py", "video.py", "__init__.py"):
+      digest.update(source.name.encode() + source.read_bytes())
+  return digest.hexdigest()[:12]
+
+
 def ensure_default_dataset(path=None) -> pathlib.Path:
-  """The default small dataset, generated once under `path` (default ~/.cache/fsjax)."""
-  root = pathlib.Path(path).expanduser() if path else DEFAULT_CACHE / "datasets"
+  """The default small dataset, generated once under `path` (default ~/.cache/fsjax).
+
+  Without `path` it lives in a folder named after `sim_fingerprint()`.
+  """
+  root = (pathlib.Path(path).expanduser() if path
+          else DEFAULT_CACHE / "datasets" / f"default-{sim_fingerprint()}")
   found = sorted((root / DATASET_NAME).glob("*/dataset_info.json"))
   if found:
     return found[-1].parent

@@ -25,6 +25,8 @@ from fsjax import _platform  # noqa: F401  (XLA flags before jax)
 
 import numpy as np
 
+from fsjax import metrics
+
 
 # ---------------------------------------------------------------------------------------------
 # Text embeddings precomputed on a machine with the encoder, for machines without it.
@@ -69,15 +71,7 @@ def write_prompt_embeddings(path: str, text_config, prompts) -> int:
 # Success rates with Wilson intervals, closed-loop force errors.
 
 
-def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple:
-  """95% Wilson score interval of a binomial proportion."""
-  if trials <= 0:
-    return 0.0, 1.0
-  p = successes / trials
-  denom = 1 + z * z / trials
-  centre = (p + z * z / (2 * trials)) / denom
-  half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-  return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+wilson_interval = metrics.wilson_interval  # re-exported: the scripts' tables use it
 
 
 def summarise(records: Sequence[dict]) -> dict:

@@ -10,6 +10,7 @@ Per-example values (all shape (N,)):
 `aggregate` turns them into {group: {name: value}} with RMSEs for the squared errors and means
 otherwise. Aggregation runs on the host over a whole evaluation set, so it is numpy.
 """
+import math
 from typing import Dict, Mapping, Optional, Sequence
 
 import jax.numpy as jnp
@@ -106,3 +107,16 @@ def mean_baseline(train: Mapping[str, np.ndarray]) -> goals.VisualForceGoal:
       grip_force=f32("goal_grip_force"),
       primitive=jnp.asarray([primitive], jnp.int32),
   )
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
+  """95% Wilson score interval of a binomial proportion (exactly 0 and 1 at the extremes)."""
+  if trials <= 0:
+    return 0.0, 1.0
+  p = successes / trials
+  denom = 1 + z * z / trials
+  centre = (p + z * z / (2 * trials)) / denom
+  half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+  low = 0.0 if successes <= 0 else max(0.0, centre - half)
+  high = 1.0 if successes >= trials else min(1.0, centre + half)
+  return float(low), float(high)

@@ -95,7 +95,7 @@ def test_maybe_load_pretrained_on_forcesight(tmp_path, scan):
   params = jax.tree.map(lambda s: rng.normal(size=s.shape).astype(s.dtype), shapes)
   assert augreg.maybe_load_pretrained(params, config) is params  # '' = random init
   width, depth, mlp, heads = 96, 3, 384, 3
-  npz = random_npz(width, depth, heads, mlp, patch=16, grid=3)  # a 48 px checkpoint, model at 96
+  npz = random_npz(width, depth, heads, mlp, patch=16, grid=3)  # a 48 px checkpoint, model at the tiny size
   np.savez(tmp_path / "vit.npz", **npz)
   config.model.pretrained_npz = str(tmp_path / "vit.npz")
   loaded = augreg.maybe_load_pretrained(params, config)
@@ -107,6 +107,7 @@ def test_maybe_load_pretrained_on_forcesight(tmp_path, scan):
                                 npz["Transformer/encoderblock_2/MlpBlock_3/Dense_1/kernel"])
   jax.tree.map(np.testing.assert_array_equal, block["CrossAttention_0"],
                before["Transformer"]["encoderblock_2"]["CrossAttention_0"])
-  assert after["Transformer"]["posembed_input"]["pos_embedding"].shape == (1, 37, width)
+  grid = config.model.image_size // 16  # resized from the checkpoint's 3x3 grid
+  assert after["Transformer"]["posembed_input"]["pos_embedding"].shape == (1, grid * grid + 1, width)
   for name in set(params) - {"vit"}:
     assert loaded[name] is params[name]

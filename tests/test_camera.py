@@ -32,8 +32,9 @@ def test_intrinsics_are_d405_scaled_to_render_size(scene):
   full = camera_lib.RayCamera(scene["mj_model"], "d405", 480, 640)
   np.testing.assert_allclose(full.intrinsics, [431.125, 430.667, 311.508, 237.872], rtol=1e-6)
   np.testing.assert_allclose(scene["cam"].intrinsics,
-                             [431.125 * 64 / 640, 430.667 * 48 / 480, 311.508 * 64 / 640,
-                              237.872 * 48 / 480], rtol=1e-6)
+                             [431.125 * 64 / 640, 430.667 * 48 / 480,
+                              (311.508 + 0.5) * 64 / 640 - 0.5, (237.872 + 0.5) * 48 / 480 - 0.5],
+                             rtol=1e-6)  # pixel centres at integers, as the data pipeline
 
 
 def test_bad_arguments_raise(scene):

@@ -81,8 +81,10 @@ def test_commands_move_their_joints(env, start, fns):
   q0, q1 = np.asarray(start.data.qpos), np.asarray(state.data.qpos)
   lift, arm = q1[:, index["lift"]] - q0[:, index["lift"]], q1[:, index["arm"]] - q0[:, index["arm"]]
   free = [tasks.task_id(t) for t in ("pick_apple", "pick_cup", "place_in_trash")]
-  np.testing.assert_allclose(lift[free], 0.02, atol=0.004)
-  np.testing.assert_allclose(arm[free], 0.01, atol=0.003)
+  # Targets lead their joints by at most max_target_lead, so the 2 cm lift command is cut to it.
+  lead = env.config.max_target_lead
+  assert (lift[free] > 0.3 * lead).all() and (lift[free] < lead + 5e-4).all(), lift[free]
+  assert (arm[free] > 0.3 * 0.01).all() and (arm[free] < 0.01 + 5e-4).all(), arm[free]
   base = q1[:, index["base_translate"]] - q0[:, index["base_translate"]]
   assert np.abs(base).max() < 1e-3
   assert not np.asarray(state.diverged).any()

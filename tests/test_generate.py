@@ -7,7 +7,7 @@ from envs import generate
 from fsjax.data import schema
 
 TINY = generate.GenerateConfig(episodes=2, test_episodes=1, tasks="pick_apple,turn_off_switch",
-                               image_size=16, views=2, batch=2, seconds=3.0, seed=3)
+                               image_size=16, views=2, batch=2, seconds=4.5, seed=3)
 
 
 def test_bad_arguments_fail_clearly():
@@ -40,3 +40,15 @@ def test_tiny_dataset_roundtrip(tmp_path, generator):
     example = schema.validate_example(source[i], i, image_size=16)
     assert example["prompt"].startswith(example["task"])
     assert example["goal_fingertips"][:, 2].min() > 0
+
+
+def test_an_empty_split_is_a_clear_error(tmp_path, generator):
+  class NoTest(generate.Generator):  # the compiled generator, with every test episode failing
+    def __init__(self, inner):
+      self.__dict__.update(inner.__dict__)
+
+    def examples(self, split_id, count, offset, progress=None):
+      return [] if split_id == 1 else super().examples(split_id, count, offset, progress)
+  with pytest.raises(RuntimeError, match="no example for the 'test' split"):
+    generate.generate(tmp_path, TINY, generator=NoTest(generator))
+  assert not list(tmp_path.iterdir())  # nothing half-written

@@ -59,7 +59,8 @@ TINY_APPLY = jax.jit(forcesight.build_model(tiny.get_config()).apply)
 
 def test_tiny_config_outputs_have_the_contract_shapes(tiny_model):
   out = tiny_model[3]
-  expected = dict(affordance_logits=(2, 96, 96), depth=(2, 96, 96), applied_force=(2, 3),
+  size = tiny.get_config().model.image_size
+  expected = dict(affordance_logits=(2, size, size), depth=(2, size, size), applied_force=(2, 3),
                   grip_force=(2,), width=(2,), yaw=(2,), primitive_logits=(2, 4))
   for name, shape in expected.items():
     value = getattr(out, name)

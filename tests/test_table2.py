@@ -11,13 +11,18 @@ import data_fixtures  # noqa: E402
 from experiments import table2
 
 
+# Every row but "w/o text cond.": each architecture costs an MJX rollout compile (minutes on CI);
+# w/o depth keeps a second architecture in the run, the text-free model is covered by test_models.
+QUICK_VARIANTS = ("ForceSight", "w/o forces", "w/o augmentation", "w/o depth", "w/o pre-training")
+
+
 @pytest.fixture(scope="module")
 def quick_table(tmp_path_factory):
   root = tmp_path_factory.mktemp("table2")
   data_dir = data_fixtures.write_synthetic_dataset(root / "data", num_examples=12, image_size=32)
   settings = dict(table2.QUICK, model_config="", data_dir=os.fspath(data_dir), tasks="pick_apple,open_drawer",
                   steps=4, trials=2, num_envs=4, max_seconds=0.12, seed=0, pretrained_npz="",
-                  prompt_embeddings="", variants="all")
+                  prompt_embeddings="", variants=",".join(QUICK_VARIANTS))
   out = os.fspath(root / "out")
   rows = table2.run(out, quick=True, settings=settings)
   return out, rows
@@ -26,7 +31,7 @@ def quick_table(tmp_path_factory):
 def test_every_row_and_column(quick_table):
   out, rows = quick_table
   names = [r["variant"] for r in rows]
-  assert names == [v[0] for v in table2.VARIANTS] + ["train-mean baseline"]
+  assert names == list(QUICK_VARIANTS) + ["train-mean baseline"]
   for r in rows[:-1]:
     assert r["closed_loop"]["trials"] == 2 * 2  # trials x tasks
     lo, hi = r["closed_loop"]["wilson"]
@@ -35,7 +40,8 @@ def test_every_row_and_column(quick_table):
   # "w/o forces" is the ForceSight model: identical offline columns.
   assert rows[0]["offline"] == rows[1]["offline"]
   table = open(os.path.join(out, "table.md")).read()
-  assert table.count("\n| ") == len(rows) + 1 and "randomly initialised" in table
+  table_lines = [l for l in table.splitlines() if l.startswith("| ")]
+  assert len(table_lines) == len(rows) + 1 and "randomly initialised" in table  # header + rows
   assert os.path.getsize(os.path.join(out, "table2.png")) > 1000
   results = json.load(open(os.path.join(out, "results.json")))
   assert results["paired_forces"]["episodes"] == 4

@@ -232,7 +232,7 @@ def test_evaluate_prints_the_table_and_rejects_another_model(reference_run, env)
   for task in list(TASKS) + ["all"]:
     assert any(l.startswith(task) for l in lines), (task, proc.stdout)
   other = subprocess.run([sys.executable, "-m", "fsjax.evaluate", f"--workdir={workdir}",
-                          "--config=fsjax/configs/tiny.py"],
+                          "--config=fsjax/configs/tiny.py", "--config.model.image_size=96"],
                          cwd=REPO, env=env, capture_output=True, text=True)
   assert other.returncode == 1
   assert "does not match the requested model" in other.stderr
