@@ -52,8 +52,7 @@ class ExpertConfig:
   lift_height: float = 0.12     # m
   place_height: float = 0.05    # m, the held object's bottom above the trash can's rim
   pull_distance: float = 0.15   # m, beyond the 0.10 m counted as opened
-  pad_reach: float = 0.02       # m, pad tip ahead of the pad centre along the approach
-  switch_depth: float = 0.012   # m, push target behind the rocker's face
+  switch_depth: float = 0.004   # m, push target behind the rocker's face (the pads' true reach)
   # A press goal is a constraint only where the pads are over their target: applied during the
   # approach from afar it drives the hand onto the table or the palm's edge, short of the target.
   near: float = 0.02            # m, pad centroid within this (horizontally) of the keyframe
@@ -104,6 +103,9 @@ class Expert:
     self._drawer_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "drawer")
     handle = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "drawer_handle")
     self._handle_local = np.asarray(m.geom_pos[handle], np.float32)
+    self._handle_half = np.asarray(m.geom_size[handle], np.float32)
+    self._pad_half = np.asarray(m.geom_size[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM,
+                                                               "left_pad")], np.float32)
     self._tips = np.array([idx.site[s] for s in sc.FINGERTIP_SITES])
     self._obj_body = np.array(idx.object_body)
     self._obj_geom = np.array(idx.object_geom)
@@ -178,7 +180,10 @@ class Expert:
     toward = jp.stack([-jp.sin(yaw), jp.cos(yaw), 0.0])
 
     # Switch: closed fingers in front of the rocker's upper half, then push through its face.
-    reach = c.pad_reach * jp.cos(self.controller.wrist_pitch)
+    # The pads' frontmost point at the held pitch: the upper tip corner, half a length along the
+    # finger and half a thickness up (0.025 m ahead of the pad centre at pitch -0.3).
+    pitch = self.controller.wrist_pitch
+    reach = self._pad_half[2] * np.cos(pitch) + self._pad_half[1] * abs(np.sin(pitch))
     push_at = p.target_point + (reach - c.switch_depth) * toward
     push = (jp.where(prim == 0, p.target_point + (reach + 0.04) * toward, push_at),
             jp.float32(0.01), jp.where(prim == 0, 0.0, c.switch_force) * toward, jp.float32(0.0),
@@ -187,8 +192,12 @@ class Expert:
     # Drawer: open around the handle, squeeze, pull towards the robot, release.
     handle = d.xpos[self._drawer_body] + d.xmat[self._drawer_body] @ self._handle_local
     holding = (prim == 1) | (prim == 2)
+    # The held width is the handle's true extent across the fingers (it turns with the fixture):
+    # the squeeze is the grip-force goal's, not a width goal below the handle's.
+    handle_width = 2 * _box_extent(axis, d.xmat[self._drawer_body], jp.asarray(self._handle_half),
+                                   jp.bool_(False))
     pull = (jp.where(prim == 2, p.target_point + c.pull_distance * toward, handle),
-            jp.where(holding, 0.012, 0.06),
+            jp.where(holding, handle_width, 0.06),
             jp.where(prim == 2, -c.drawer_force, 0.0) * toward,
             jp.where(holding, c.drawer_grip_force, 0.0),
             prim == 1)

@@ -38,9 +38,14 @@ def test_goals_are_finite_and_consistent(setup):
 def test_thin_objects_are_pressed_onto_the_table(setup):
   _, expert, states = setup
   world = jax.jit(jax.vmap(expert.world_goal))(states)
+  # The press starts once the pads are over the object (not at reset, 0.1-0.3 m away) and holds
+  # through the grasp.
+  grasp = jax.jit(jax.vmap(expert.world_goal))(
+      states.replace(primitive_index=jnp.ones_like(states.primitive_index)))
   for name in ("pick_keys", "pick_paperclip"):
     i = tasks.task_id(name)
-    assert world.applied_force[i, 2] == pytest.approx(expert.config.press_force)
+    assert world.applied_force[i, 2] == 0.0
+    assert grasp.applied_force[i, 2] == pytest.approx(expert.config.press_force)
   for name in ("pick_apple", "pick_cup"):
     assert world.applied_force[tasks.task_id(name), 2] == 0.0
   # Approach opens wider than the object; the switch is approached with closed fingers.
