@@ -23,21 +23,22 @@ from absl import logging
 from fsjax import _platform  # noqa: F401  (XLA flags before jax)
 
 DATASET_NAME = "forcesight_sim"
+CHUNK_STEPS = 40  # control steps per jitted call of the expert (2.4 s of simulated time)
 
 
 @dataclasses.dataclass(frozen=True)
 class GenerateConfig:
-  episodes: int = 40            # train episodes; test gets a quarter (at least 1)
-  test_episodes: int = -1       # -1: max(1, episodes // 4)
+  episodes: int = 30            # train episodes
+  test_episodes: int = 10       # -1: max(1, episodes // 4)
   tasks: str = "all"
   image_size: int = 64
   seed: int = 0
-  views: int = 2                # start views per goal keyframe
+  views: int = 6                # start views per goal keyframe (more examples, render cost only)
   batch: int = 10               # envs per vmapped rollout
-  seconds: float = 14.0         # episode length (long enough for the slowest task)
+  seconds: float = 9.6          # episode length, 4 chunks (the slowest tasks may end early)
 
 
-# The default small CPU dataset used by `python train.py` (a few minutes on 2 cores).
+# The default small CPU dataset used by `python train.py` (about 5 minutes on 2 cores).
 DEFAULT = GenerateConfig()
 DEFAULT_CACHE = pathlib.Path(os.environ.get("FSJAX_CACHE", "~/.cache/fsjax")).expanduser()
 
@@ -81,10 +82,13 @@ class Generator:
     self.num_steps = expert_lib.episode_steps(self.env.config, config.seconds)
     env, expert, steps = self.env, self.expert, self.num_steps
 
-    def rollout(rng, task_id, split_id):
-      final, records = expert.rollout(rng, task_id, split_id, steps)
-      return final, records
-    self._rollout = jax.jit(jax.vmap(rollout))
+    # Episodes run in chunks of control steps, so a batch stops once every episode in it has
+    # finished its primitives (or diverged): most tasks end long before the slowest one.
+    self.chunk = min(CHUNK_STEPS, steps)
+    self._reset = jax.jit(jax.vmap(env.reset))
+    self._chunk = jax.jit(jax.vmap(
+        lambda state: jax.lax.scan(lambda s, _: expert.step(s), state, None, length=self.chunk)))
+    self._num_primitives = jp.asarray(env.num_primitives)
 
     def render(task_params, mocap_pos, mocap_quat, qpos):
       model = tasks_lib.apply_instance(env.model, task_params)
@@ -104,8 +108,17 @@ class Generator:
       task_ids = np.array([self.task_ids[i % len(self.task_ids)] for i in run_ids], np.int32)
       rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(c.seed), i))(
           jp.asarray(run_ids, jp.int32))
-      final, records = jax.device_get(self._rollout(rngs, jp.asarray(task_ids),
-                                                    jp.full(len(run_ids), split_id, jp.int32)))
+      state = self._reset(rngs, jp.asarray(task_ids), jp.full(len(run_ids), split_id, jp.int32))
+      chunks = []
+      for _ in range(-(-self.num_steps // self.chunk)):
+        state, records = self._chunk(state)
+        chunks.append(jax.device_get(records))
+        finished = (state.primitive_index >= self._num_primitives[state.task.task_id]) | \
+            state.diverged
+        if bool(jax.device_get(finished.all())):
+          break
+      final = jax.device_get(state)
+      records = jax.tree_util.tree_map(lambda *x: np.concatenate(x, axis=1), *chunks)
       for b, episode_id in enumerate(ids):
         one = lambda x, b=b: x[b]
         yield int(episode_id), int(task_ids[b]), jax.tree_util.tree_map(one, final), \
@@ -138,7 +151,10 @@ class Generator:
       if not pairs:
         continue
       frames = np.array([t for t, _, _ in pairs])
-      n = len(frames)
+      # One render shape for every episode (views x the longest primitive sequence), so the
+      # renderer compiles once instead of once per distinct number of frames.
+      n = c.views * self.tasks_lib.MAX_PRIMITIVES
+      frames = np.concatenate([frames, np.repeat(frames[-1:], n - len(frames))])
       tile = lambda x: np.broadcast_to(x, (n,) + np.shape(x))
       params = self._jax.tree_util.tree_map(tile, final.task)
       rgb, depth = self._jax.device_get(self._render(

@@ -1,7 +1,7 @@
 """The embedded default: a CPU-sized ForceSight at 64x64 on the small simulated dataset.
 
 Command: python train.py            (this config, the default sim dataset, CPU)
-Runtime: a few minutes on 2 CPU cores, data generation and a closed-loop check included. The
+Runtime: about 10 minutes on 2 CPU cores, data generation (about 5) and a closed-loop check included. The
   model's size is the dataset's render size (envs.generate's default, 64 px), so rollouts feed the
   model what training saw, without resizing.
 Expected: held-out average fingertip distance under half of the predict-the-training-mean baseline.
@@ -21,7 +21,7 @@ def get_config():
   c.data.batch_size = 32
   c.data.num_threads = 2
   c.train.learning_rate = 1e-3
-  c.train.num_steps = 1500
+  c.train.num_steps = 1000         # the held-out metrics stop improving by about step 500
   c.train.log_every = 50
   c.train.eval_every = 500
   c.train.checkpoint_every = 500
