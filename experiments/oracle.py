@@ -9,7 +9,6 @@ contact-critical tasks (paperclip, keys, hand, drawer, switch) and barely elsewh
   python -m experiments.oracle --quick          # 2 episodes per task, a couple of minutes on CPU
   python -m experiments.oracle --episodes=20 --split=test
 """
-import math
 import sys
 import time
 
@@ -27,15 +26,10 @@ flags.DEFINE_integer("batch", 0, "Envs per vmapped batch (0 = every episode of a
 flags.DEFINE_bool("quick", False, "2 episodes per task: a smoke run of the whole check.")
 
 
-def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
-  """95% Wilson score interval of a binomial proportion (well-behaved at 0 and n)."""
-  if trials <= 0:
-    return 0.0, 1.0
-  p = successes / trials
-  denom = 1 + z * z / trials
-  centre = (p + z * z / (2 * trials)) / denom
-  half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-  return max(0.0, centre - half), min(1.0, centre + half)
+def wilson_interval(successes: int, trials: int) -> tuple[float, float]:
+  """95% Wilson score interval (fsjax.metrics), imported late so that --help stays fast."""
+  from fsjax import metrics  # pylint: disable=g-import-not-at-top
+  return metrics.wilson_interval(successes, trials)
 
 
 def format_table(results: dict[str, dict[str, tuple[int, int]]]) -> str:

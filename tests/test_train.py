@@ -196,11 +196,11 @@ def test_resume_after_sigkill_matches_an_uninterrupted_run(dataset, env, referen
                              rtol=1e-6)
 
 
-def test_two_devices_give_the_same_losses(dataset, env, reference_run, tmp_path):
-  two = dict(env, XLA_FLAGS=env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
-  workdir = tmp_path / "two_devices"
-  proc = run_train(train_flags(dataset, workdir, **{"train.num_steps": 4}), two)
-  assert "Devices: 2 x cpu" in proc.stdout
+def test_four_devices_give_the_same_losses(dataset, env, reference_run, tmp_path):
+  four = dict(env, XLA_FLAGS=env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4")
+  workdir = tmp_path / "four_devices"
+  proc = run_train(train_flags(dataset, workdir, **{"train.num_steps": 4}), four)
+  assert "Devices: 4 x cpu" in proc.stdout  # batch 8 split 2 per device
   expected, got = logged_losses(reference_run[0]), logged_losses(workdir)
   np.testing.assert_allclose([got[s] for s in range(1, 5)], [expected[s] for s in range(1, 5)],
                              rtol=2e-4)
