@@ -5,8 +5,9 @@ Runtime: about 10 minutes on 2 CPU cores: data generation (about 5, once), train
   evaluation and a closed-loop check. The model's size is the dataset's render size
   (envs.generate's default, 64 px), so rollouts feed the model what training saw, without resizing.
 Expected: held-out average fingertip distance well below the predict-the-training-mean baseline;
-  measured 0.051 m vs 0.091 m (0.56 of it) on 2026-12-15 with 40 train episodes. The target is
-  under half.
+  measured 0.060 m vs 0.093 m (0.65 of it) on 2026-12-15 with the default 30 train episodes, in
+  10 min 45 s end to end (0.051 vs 0.091 m with 40 episodes and 1500 steps). The target is under
+  half.
 """
 from fsjax.configs import common
 
