@@ -25,6 +25,10 @@ _WARMUP = flags.DEFINE_integer("warmup", 20, "Untimed calls first.")
 _DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "Compute dtypes.")
 _ATTENTION = flags.DEFINE_list("attention", ["xla"], "fsjax attention implementations.")
 _TORCH = flags.DEFINE_bool("torch", True, "Time the PyTorch reference too.")
+_WEIGHTS = flags.DEFINE_list("weights", ["float32"], "fsjax parameter storage dtypes; 'bfloat16' "
+                             "casts the fp32 weights once (inference only; halves weight reads).")
+_SCAN = flags.DEFINE_bool("scan_blocks", False, "fsjax: nn.scan over the ViT blocks (one block "
+                          "compiled instead of 24).")
 _NUM_PROMPTS = 16
 
 
@@ -39,14 +43,17 @@ def _latencies(call, calls: int, warmup: int) -> np.ndarray:
   return out
 
 
-def fsjax_latencies(config, calls: int, warmup: int) -> np.ndarray:
+def fsjax_latencies(config, calls: int, warmup: int, weights: str = "float32") -> np.ndarray:
   import jax
+  import jax.numpy as jnp
 
   from fsjax import goals
   from fsjax.models import forcesight
 
   model = forcesight.build_model(config)
   params = jax.jit(lambda: forcesight.init_params(config, jax.random.PRNGKey(0)))()
+  if weights != "float32":
+    params = jax.tree.map(lambda p: p.astype(jnp.dtype(weights)), params)
   tokens, mask = bc.random_text_table(_NUM_PROMPTS, config.text.max_length,
                                       forcesight.text_encoder_dim(config))
   tokens, mask = jax.device_put(tokens), jax.device_put(mask)
@@ -116,16 +123,19 @@ def main(argv):
       torch_median[dtype] = float(np.median(lat))
       rows.append([f"torch {dtype}", f"{np.median(lat):.2f}", f"{np.percentile(lat, 90):.2f}", ""])
       print(rows[-1], flush=True)
-  for dtype in _DTYPES.value:
-    for attention in _ATTENTION.value:
-      config = copy.deepcopy(base)
-      config.model.dtype, config.model.attention_impl = dtype, attention
-      lat = fsjax_latencies(config, _CALLS.value, _WARMUP.value) * 1e3
-      ref = min(torch_median.values()) if torch_median else None
-      rows.append([f"fsjax {dtype} {attention}", f"{np.median(lat):.2f}",
-                   f"{np.percentile(lat, 90):.2f}",
-                   f"{np.median(lat) / ref:.2f}" if ref else ""])
-      print(rows[-1], flush=True)
+  variants = [(d, a, w) for d in _DTYPES.value for a in _ATTENTION.value for w in _WEIGHTS.value
+              if not (d == "float32" and w != "float32")]
+  for dtype, attention, weights in variants:
+    config = copy.deepcopy(base)
+    config.model.dtype, config.model.attention_impl = dtype, attention
+    config.model.scan_blocks = _SCAN.value
+    lat = fsjax_latencies(config, _CALLS.value, _WARMUP.value, weights) * 1e3
+    ref = min(torch_median.values()) if torch_median else None
+    label = f"fsjax {dtype} {attention}, {weights} weights" + (", scan" if _SCAN.value else "")
+    rows.append([label, f"{np.median(lat):.2f}",
+                 f"{np.percentile(lat, 90):.2f}",
+                 f"{np.median(lat) / ref:.2f}" if ref else ""])
+    print(rows[-1], flush=True)
   print(f"\nBatch-1 goal prediction (model + decode), config={_CONFIG.value}, "
         f"card={jax.devices()[0].device_kind}, {_CALLS.value} calls")
   print(bc.markdown_table(["implementation", "median ms", "p90 ms", "/ best torch median"], rows))

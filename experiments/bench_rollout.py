@@ -60,6 +60,8 @@ _STEPS = flags.DEFINE_integer("steps", 0, "control steps per scan, calls per sta
 _REPEATS = flags.DEFINE_integer("repeats", 3, "timed windows (the median is reported)")
 _DTYPE = flags.DEFINE_string("dtype", "", "model compute dtype; '' = the config's")
 _SEED = flags.DEFINE_integer("seed", 0, "params and reset seed")
+_PROFILE = flags.DEFINE_string("profile_batches", "", "batches that also get physics-only and the "
+                               "stage profile; '' = every batch (each stage is its own compile)")
 
 HEADER = ["config", "image", "batch", "physics-only env-steps/s", "render ms", "model ms",
           "control+physics ms", "closed-loop env-steps/s",
@@ -141,6 +143,7 @@ def main(argv):
   sizes = [int(v) for v in (_SIZES.value or ("32" if on_cpu else "112,224")).split(",")]
   batches = [int(v) for v in (_BATCHES.value or ("2" if on_cpu else "64,256,1024")).split(",")]
   steps, repeats, seed = _STEPS.value or (3 if on_cpu else 20), _REPEATS.value, _SEED.value
+  profiled = {int(v) for v in _PROFILE.value.split(",")} if _PROFILE.value else set(batches)
   dev = jax.devices()[0]
   _log(f"device: {dev.device_kind} ({jax.default_backend()}, {jax.device_count()} device(s)), "
        f"host {platform.machine()}, {os.cpu_count()} cpus, jax {jax.__version__}")
@@ -180,7 +183,9 @@ def main(argv):
         rs = tile_states(rs0, batch)
         s = rs.env
 
-        if batch not in physics_rate:
+        if batch not in profiled:
+          physics_rate.setdefault(batch, None)
+        elif batch not in physics_rate:
           def physics():
             exe = _compile("physics-only", ("-", "-", batch), physics_program(env, steps), s)
             return batch * steps / _seconds(exe, s, calls=1, repeats=repeats)[0]
@@ -190,7 +195,7 @@ def main(argv):
           exe = _compile("render", key, jax.vmap(env.observe), s)
           return _seconds(exe, s, calls=steps, repeats=repeats)
         obs = goal = None
-        if (out := _attempt(f"render {key}", render)) is not None:
+        if batch in profiled and (out := _attempt(f"render {key}", render)) is not None:
           cells["render"], obs = out
 
         def model():
@@ -228,14 +233,18 @@ def main(argv):
           return batch * steps / _seconds(run, calls=1, repeats=repeats)[0]
         cells["closed"] = _attempt(f"closed-loop {key}", closed_loop)
 
-        ms = lambda k: f"{1e3 * cells[k]:.2f}" if k in cells else "fail"
+        skipped = "-" if batch not in profiled else "fail"
+        ms = lambda k: f"{1e3 * cells[k]:.2f}" if k in cells else skipped
         stages = {k: cells[k] for k in ("render", "model", "control") if k in cells}
         total, dominant = sum(stages.values()), "incomplete"
         if len(stages) == 3:
           shares = "/".join(f"{100 * v / total:.0f}" for v in stages.values())
           dominant = f"{max(stages, key=stages.get)} ({shares} %)"
+        elif batch not in profiled:
+          dominant = "not profiled"
         rate = lambda v: "fail" if v is None else f"{v:,.0f}"
-        row = [name, size, batch, rate(physics_rate[batch]), ms("render"), ms("model"),
+        physics_cell = rate(physics_rate[batch]) if batch in profiled else "-"
+        row = [name, size, batch, physics_cell, ms("render"), ms("model"),
                ms("control"), rate(cells["closed"]), dominant]
         rows.append(row)
         _log("| " + " | ".join(str(c) for c in row) + " |")
@@ -251,7 +260,7 @@ def main(argv):
   if substeps:
     _log("physics steps/s (env-steps/s x {} substeps): ".format(substeps) + ", ".join(
         f"batch {b}: " + ("fail" if r is None else f"{r * substeps:,.0f}")
-        for b, r in physics_rate.items()))
+        for b, r in physics_rate.items() if b in profiled))
   _log("\nCompile seconds (trace + lower + compile, excluded from the rates)")
   _log(bc.markdown_table(["program", "config", "image", "batch", "compile s"],
                          [(*c[:4], f"{c[4]:.1f}") for c in COMPILES]))
