@@ -114,6 +114,7 @@ def train_and_evaluate(config, workdir: str) -> dict:
 
   # ----------------------------------------------------------------------------- optimizer
   optimizer = train_lib.make_optimizer(config)
+  learning_rate = train_lib.learning_rate_schedule(config)
 
   # ----------------------------------------------------------------------------- state (shapes first)
   abstract_state = jax.eval_shape(lambda: train_lib.create_state(config, optimizer))
@@ -177,7 +178,8 @@ def train_and_evaluate(config, workdir: str) -> dict:
             f"non-finite loss ({bad[1]}) at step {bad[0]}; stopping. The last good checkpoint is "
             f"step {checkpoints.latest.latest_step()} in {workdir}/checkpoints/latest")
       logged = {k: float(np.mean([m[k] for _, m in history])) for k in history[-1][1]}
-      logged |= {"train/img_per_s": throughput.rate(), "train/learning_rate": tc.learning_rate}
+      logged |= {"train/img_per_s": throughput.rate(),
+                 "train/learning_rate": float(learning_rate(step))}
       writer.scalars(step, logged)
       progress.set_postfix(loss=f"{logged['train/loss']:.4g}")
       history = []

@@ -63,12 +63,36 @@ def config_from_json(data: Mapping[str, Any]) -> ml_collections.ConfigDict:
   return ml_collections.ConfigDict(fix(dict(data)))
 
 
-def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
-  """Adam at a constant rate, no weight decay and no clipping, as the original."""
-  lr = config.train.learning_rate
+SCHEDULES = ("constant", "cosine")
+
+
+def learning_rate_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
+  """config.train.schedule: 'constant' (the original's Adam) or 'cosine' (linear warm-up over the
+  first train.warmup_fraction of train.num_steps, then cosine decay to 0 at train.num_steps).
+
+  Short runs (tiny) decay the rate so that they end on a settled checkpoint; the paper's long runs
+  keep the original's constant rate.
+  """
+  tc = config.train
+  lr = tc.learning_rate
   if not (isinstance(lr, (int, float)) and lr > 0 and math.isfinite(lr)):
     raise ValueError(f"config.train.learning_rate must be a positive number, got {lr!r}")
-  return optax.adam(lr)
+  schedule = tc.get("schedule", "constant")
+  if schedule == "constant":
+    return optax.constant_schedule(lr)
+  if schedule != "cosine":
+    raise ValueError(f"config.train.schedule must be one of {SCHEDULES}, got {schedule!r}")
+  fraction = tc.get("warmup_fraction", 0.0)
+  if not (isinstance(fraction, (int, float)) and 0 <= fraction < 1):
+    raise ValueError(f"config.train.warmup_fraction must be in [0, 1), got {fraction!r}")
+  warmup = int(fraction * tc.num_steps)
+  return optax.warmup_cosine_decay_schedule(0.0 if warmup else lr, lr, warmup, tc.num_steps)
+
+
+def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
+  """Adam, no weight decay and no clipping, as the original; the rate follows
+  `learning_rate_schedule` (constant by default, as the original)."""
+  return optax.adam(learning_rate_schedule(config))
 
 
 def create_state(config: ml_collections.ConfigDict,

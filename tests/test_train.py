@@ -151,6 +151,7 @@ def test_a_few_steps_lower_the_loss_on_a_fixed_batch(dataset):
   config = tiny.get_config()
   config.model.image_size, config.model.decoder_channels = IMAGE_SIZE, (48, 24, 12)
   config.data.data_dir, config.data.batch_size, config.data.num_threads = str(dataset), 8, 1
+  config.train.schedule = "constant"  # the step itself, at the full rate from step 0
   batches, info = pipeline.batches(config, "train")
   batch = train_lib.device_batch(next(batches), None)
   table = text.PromptTable(text.build_text_encoder(config.text), info.prompts)
@@ -247,3 +248,24 @@ def test_bad_flags_give_a_one_line_error(flag, env, tmp_path):
   lines = proc.stderr.strip().splitlines()
   assert len(lines) == 1 and lines[0].startswith("train.py: error:"), proc.stderr
   assert "Traceback" not in proc.stderr
+
+
+def test_learning_rate_schedules():
+  from fsjax import train_lib
+  from fsjax.configs import tiny
+  config = tiny.get_config()
+  config.train.update(learning_rate=1e-3, num_steps=100, warmup_fraction=0.1, schedule="constant")
+  constant = train_lib.learning_rate_schedule(config)
+  assert [float(constant(s)) for s in (0, 50, 100)] == pytest.approx([1e-3] * 3)
+  config.train.schedule = "cosine"
+  cosine = train_lib.learning_rate_schedule(config)
+  assert float(cosine(0)) == 0.0
+  assert float(cosine(10)) == pytest.approx(1e-3)
+  assert float(cosine(55)) == pytest.approx(5e-4, rel=1e-3)  # half way through the decay
+  assert float(cosine(100)) == pytest.approx(0.0, abs=1e-9)
+  for key, value in (("schedule", "linear"), ("warmup_fraction", 1.0), ("learning_rate", -1.0)):
+    bad = tiny.get_config()
+    bad.train.update(num_steps=100, warmup_fraction=0.1, schedule="cosine")
+    bad.train[key] = value
+    with pytest.raises(ValueError, match=key):
+      train_lib.learning_rate_schedule(bad)

@@ -77,6 +77,8 @@ def base_config() -> ml_collections.ConfigDict:
 
   c.train = tr = ml_collections.ConfigDict()
   tr.learning_rate = 5e-5
+  tr.schedule = "constant"         # 'constant' (the original) or 'cosine' (warm-up, decay to 0)
+  tr.warmup_fraction = 0.0         # cosine only: linear warm-up over this share of num_steps
   tr.num_steps = 500_000
   tr.log_every = 100
   tr.eval_every = 5000

@@ -21,9 +21,14 @@ def get_config():
   c.model.cross_attn_head_dim = 32
   c.model.decoder_channels = (48, 24, 12)
   c.model.head_hidden = 64
+  # The original's 10 px disc (at 640x480) is 3.5 px at 224 but 1 px at 64, too small a target
+  # for the depth head to be trained where the peak lands: 40 px keeps about 4 model pixels.
+  c.loss.affordance_radius_px = 40.0
   c.data.batch_size = 32
   c.data.num_threads = 2
   c.train.learning_rate = 1e-3
+  c.train.schedule = "cosine"      # decays to 0, so the last checkpoint is a settled one
+  c.train.warmup_fraction = 0.05
   c.train.num_steps = 1000         # the held-out metrics stop improving by about step 500
   c.train.log_every = 50
   c.train.eval_every = 500
