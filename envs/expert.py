@@ -209,15 +209,18 @@ class Expert:
     fields = [x.astype(jp.float32) for x in fields[:4]] + [fields[4].astype(bool)]
     return WorldGoal(*fields)
 
-  def goal(self, state: env_lib.EnvState) -> ctl.Goal:
-    """The current primitive's keyframe in the current camera frame (controller units)."""
+  def goal(self, state: env_lib.EnvState, reading: jax.Array | None = None) -> ctl.Goal:
+    """The current primitive's keyframe in the current camera frame (controller units).
+
+    reading: this step's applied-force reading (camera frame), when the caller has it already.
+    """
     w = self.world_goal(state)
     pos, rot = self.env.camera.camera_pose(state.data)
-    _, cam_rot = pos, rot
-    axis = cam_rot[:, 0] * jp.array([1.0, 1.0, 0.0])
+    axis = rot[:, 0] * jp.array([1.0, 1.0, 0.0])
     axis = axis / jp.maximum(jp.linalg.norm(axis), 1e-6)
     tips_world = jp.stack([w.centroid - axis * w.width / 2, w.centroid + axis * w.width / 2])
-    reading = sensors.applied_force(self.env.model, state.data, state.rest_wrist)
+    if reading is None:
+      reading = sensors.applied_force(self.env.model, state.data, state.rest_wrist)
     force = jp.where(w.force_free, reading, w.applied_force @ rot)
     return ctl.Goal(fingertips=(tips_world - pos) @ rot, applied_force=force,
                     grip_force=w.grip_force)
@@ -239,7 +242,8 @@ class Expert:
     obs = self.observe_state(state)
     pos, rot = self.env.camera.camera_pose(d)
     base_from_cam = ctl.base_from_camera(d.xmat[self._base_body], rot)
-    command, ctrl_state, done = ctl.control(state.controller, obs, self.goal(state),
+    command, ctrl_state, done = ctl.control(state.controller, obs,
+                                            self.goal(state, obs.applied_force),
                                             self.controller, base_from_cam)
     active = (state.primitive_index < self._num_primitives[state.task.task_id]) & ~state.diverged
     hold = env_lib.Command.hold(state)
