@@ -76,6 +76,9 @@ def train_flags(data_dir, workdir, **overrides):
       "loss.affordance_radius_px": 40.0, "data.batch_size": 8, "data.num_threads": 1,
       "train.num_steps": NUM_STEPS, "train.log_every": 1, "train.eval_every": 20, "eval.rollouts_per_task": 0,
       "train.checkpoint_every": CHECKPOINT_EVERY, "data.data_dir": str(data_dir),
+      # The trainer's mechanics (resume, devices) compare runs of different lengths: a cosine
+      # schedule would give each length its own rates.
+      "train.schedule": "constant",
   }
   values.update(overrides)
   return [f"--workdir={workdir}"] + [f"--config.{k}={v}" for k, v in values.items()]
