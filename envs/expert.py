@@ -43,7 +43,7 @@ class ExpertConfig:
   drawer_grip_force: float = 10.0
   switch_force: float = 5.0     # N, beyond the rocker's ~3 N toggle threshold
   drawer_force: float = 6.0     # N, the slide's friction felt while pulling
-  pad_clearance: float = 0.018  # m, pad centre above its lowest point at the held wrist pitch
+  pad_clearance: float = 0.012  # m, pad centre above its flat bottom at the held wrist pitch
   thin: float = 0.006           # m, objects with a smaller half height are "thin"
   open_margin: float = 0.04     # m, aperture beyond the object's width before grasping
   # Widest aperture asked for: the fingers stop at 0.14 m, and a goal beyond it never lets |g|
@@ -57,10 +57,9 @@ class ExpertConfig:
   # approach from afar it drives the hand onto the table or the palm's edge, short of the target.
   near: float = 0.02            # m, pad centroid within this (horizontally) of the keyframe
   hover: float = 0.02           # m, keyframe height above the press height until near
-  # The pads' lowest band (a thin object's contact) lies ahead of the pad centre at the held pitch:
-  # the pad tip's lower corner is 0.0175 m ahead, and a 2.4 mm paperclip meets the pad 10-18 mm
-  # ahead of its centre, a 6 mm key -2-19 mm.
-  thin_lead: float = 0.012      # m, thin object's centre ahead of the pad centroid
+  # The pads' bottoms are flat on the table at the held pitch (envs/assets/stretch3.xml), so a
+  # thin object is centred between the pad centres.
+  thin_lead: float = 0.0        # m, thin object's centre ahead of the pad centroid
 
 
 @struct.dataclass
@@ -104,8 +103,10 @@ class Expert:
     handle = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "drawer_handle")
     self._handle_local = np.asarray(m.geom_pos[handle], np.float32)
     self._handle_half = np.asarray(m.geom_size[handle], np.float32)
-    self._pad_half = np.asarray(m.geom_size[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM,
-                                                               "left_pad")], np.float32)
+    pad = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "left_pad")
+    self._pad_half = np.asarray(m.geom_size[pad], np.float32)
+    # The pad's tilt about the opening axis in its finger (0.3 rad: flat at the held pitch).
+    self._pad_tilt = float(2 * np.arctan2(m.geom_quat[pad, 1], m.geom_quat[pad, 0]))
     self._tips = np.array([idx.site[s] for s in sc.FINGERTIP_SITES])
     self._obj_body = np.array(idx.object_body)
     self._obj_geom = np.array(idx.object_geom)
@@ -180,10 +181,10 @@ class Expert:
     toward = jp.stack([-jp.sin(yaw), jp.cos(yaw), 0.0])
 
     # Switch: closed fingers in front of the rocker's upper half, then push through its face.
-    # The pads' frontmost point at the held pitch: the upper tip corner, half a length along the
-    # finger and half a thickness up (0.025 m ahead of the pad centre at pitch -0.3).
-    pitch = self.controller.wrist_pitch
-    reach = self._pad_half[2] * np.cos(pitch) + self._pad_half[1] * abs(np.sin(pitch))
+    # The pads' frontmost point at the held pitch: a tip corner, half a length along the pad and
+    # half a thickness up or down (0.022 m ahead of the pad centre when the pad is level).
+    tilt = self.controller.wrist_pitch + self._pad_tilt
+    reach = self._pad_half[2] * np.cos(tilt) + self._pad_half[1] * abs(np.sin(tilt))
     push_at = p.target_point + (reach - c.switch_depth) * toward
     push = (jp.where(prim == 0, p.target_point + (reach + 0.04) * toward, push_at),
             jp.float32(0.01), jp.where(prim == 0, 0.0, c.switch_force) * toward, jp.float32(0.0),

@@ -96,13 +96,18 @@
                     <inertial pos="-0.01 0 0.14" mass="0.1" diaginertia="1.5e-4 1.5e-4 5e-6"/>
                     <geom name="left_finger_shaft" type="box" size="0.006 0.01 0.045"
                           pos="-0.012 0 0.13"/>
-                    <geom name="left_pad" class="pad" size="0.008 0.012 0.022" pos="-0.008 0 0.195"/>
+                    <geom name="left_pad" class="pad" size="0.008 0.012 0.022" pos="-0.008 0 0.195"
+                          euler="0.3 0 0"/>
                     <site name="left_fingertip" pos="0 0 0.195" size="0.004" rgba="0 0 1 0"/>
+                    <!-- The pad is tilted 0.3 rad about the opening axis, the held wrist pitch
+                         (envs/controller.py), so its bottom face meets the table flat: a tilted
+                         pad touches it only at the tip's edge and wedges over a thin object's
+                         top edge as the fingers close. -->
                     <!-- Touch zones enclose the whole pad with 1 mm to spare: box contacts sit on
                          the pad's edges and corners. A pad pressed on the table reads too, as a real
                          pad sensor would. -->
                     <site name="left_pad_touch" type="box" size="0.009 0.013 0.023"
-                          pos="-0.008 0 0.195" rgba="0 0 1 0"/>
+                          pos="-0.008 0 0.195" euler="0.3 0 0" rgba="0 0 1 0"/>
                   </body>
                   <body name="right_finger_link">
                     <joint name="right_finger" type="slide" axis="1 0 0" range="-0.005 0.07"
@@ -110,10 +115,11 @@
                     <inertial pos="0.01 0 0.14" mass="0.1" diaginertia="1.5e-4 1.5e-4 5e-6"/>
                     <geom name="right_finger_shaft" type="box" size="0.006 0.01 0.045"
                           pos="0.012 0 0.13"/>
-                    <geom name="right_pad" class="pad" size="0.008 0.012 0.022" pos="0.008 0 0.195"/>
+                    <geom name="right_pad" class="pad" size="0.008 0.012 0.022" pos="0.008 0 0.195"
+                          euler="0.3 0 0"/>
                     <site name="right_fingertip" pos="0 0 0.195" size="0.004" rgba="0 0 1 0"/>
                     <site name="right_pad_touch" type="box" size="0.009 0.013 0.023"
-                          pos="0.008 0 0.195" rgba="0 0 1 0"/>
+                          pos="0.008 0 0.195" euler="0.3 0 0" rgba="0 0 1 0"/>
                   </body>
                 </body>
               </body>
