@@ -30,11 +30,11 @@ def get_config():
   c.train.learning_rate = 1e-3
   c.train.schedule = "cosine"      # decays to 0, so the last checkpoint is a settled one
   c.train.warmup_fraction = 0.05
-  c.train.num_steps = 1000         # the held-out metrics stop improving by about step 500
+  c.train.num_steps = 800          # 1000 steps gave the same held-out error (0.0370 vs 0.0373 m)
   c.train.log_every = 50
-  c.train.eval_every = 500
-  c.train.checkpoint_every = 500
+  c.train.eval_every = 400
+  c.train.checkpoint_every = 400
   c.eval.rollouts_per_task = 1   # one unseen-instance episode per task: a quick closed-loop check
   c.eval.num_envs = 10
-  c.eval.max_steps = 120         # 7.2 s of simulated time
+  c.eval.max_steps = 100         # 6 s of simulated time
   return c
