@@ -2,13 +2,13 @@
 
 Command: python train.py            (this config, the default sim dataset, CPU)
 Runtime: about 8 minutes on 2 CPU cores the first time: data generation (about 5, once),
-  training (about 2.5), the offline evaluation and a 10-episode closed-loop check. The model's size
-  is the dataset's render size (envs.generate's default, 64 px), so rollouts feed the model what
-  training saw, without resizing.
+  training (2), the offline evaluation and a 10-episode closed-loop check. The model's size is the
+  dataset's render size (envs.generate's default, 64 px), so rollouts feed the model what training
+  saw, without resizing.
 Expected: held-out average fingertip distance under half the predict-the-training-mean baseline;
-  measured 0.0358 m vs 0.0927 m (0.39 of it) on 2026-12-15, fresh cache, 8 min 5 s end to end
-  (2-core CPU); closed loop 1/10 (place_in_trash). With the original's 1 px disc and a constant
-  rate it was 0.0599 m (0.65).
+  measured 0.0373 m vs 0.0904 m (0.41 of it) on 2026-12-15, fresh cache, 7 min 38 s end to end
+  (2-core CPU); closed loop 0/10. With the original's 1 px disc and a constant rate it was
+  0.0599 m vs 0.0927 m (0.65).
 """
 from fsjax.configs import common
 
