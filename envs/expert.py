@@ -237,6 +237,10 @@ class Expert:
         applied_force=sensors.applied_force(m, d, state.rest_wrist),
         grip_force=sensors.grip_force(m, d))
 
+  def active(self, state: env_lib.EnvState) -> jax.Array:
+    """Whether a primitive is still running (not all done, not diverged); works on a batch."""
+    return (state.primitive_index < self._num_primitives[state.task.task_id]) & ~state.diverged
+
   def step(self, state: env_lib.EnvState) -> tuple[env_lib.EnvState, StepRecord]:
     """One expert control step: goal, servo command, env step, primitive bookkeeping."""
     d = state.data
@@ -246,7 +250,7 @@ class Expert:
     command, ctrl_state, done = ctl.control(state.controller, obs,
                                             self.goal(state, obs.applied_force),
                                             self.controller, base_from_cam)
-    active = (state.primitive_index < self._num_primitives[state.task.task_id]) & ~state.diverged
+    active = self.active(state)
     hold = env_lib.Command.hold(state)
     command = jax.tree_util.tree_map(lambda a, b: jp.where(active, a, b), command, hold)
     done = done & active

@@ -88,7 +88,6 @@ class Generator:
     self._reset = jax.jit(jax.vmap(env.reset))
     self._chunk = jax.jit(jax.vmap(
         lambda state: jax.lax.scan(lambda s, _: expert.step(s), state, None, length=self.chunk)))
-    self._num_primitives = jp.asarray(env.num_primitives)
 
     def render(task_params, mocap_pos, mocap_quat, qpos):
       model = tasks_lib.apply_instance(env.model, task_params)
@@ -113,9 +112,7 @@ class Generator:
       for _ in range(-(-self.num_steps // self.chunk)):
         state, records = self._chunk(state)
         chunks.append(jax.device_get(records))
-        finished = (state.primitive_index >= self._num_primitives[state.task.task_id]) | \
-            state.diverged
-        if bool(jax.device_get(finished.all())):
+        if not bool(jax.device_get(self.expert.active(state).any())):
           break
       final = jax.device_get(state)
       records = jax.tree_util.tree_map(lambda *x: np.concatenate(x, axis=1), *chunks)

@@ -183,9 +183,7 @@ def main(argv):
         rs = tile_states(rs0, batch)
         s = rs.env
 
-        if batch not in profiled:
-          physics_rate.setdefault(batch, None)
-        elif batch not in physics_rate:
+        if batch in profiled and batch not in physics_rate:
           def physics():
             exe = _compile("physics-only", ("-", "-", batch), physics_program(env, steps), s)
             return batch * steps / _seconds(exe, s, calls=1, repeats=repeats)[0]
@@ -260,7 +258,7 @@ def main(argv):
   if substeps:
     _log("physics steps/s (env-steps/s x {} substeps): ".format(substeps) + ", ".join(
         f"batch {b}: " + ("fail" if r is None else f"{r * substeps:,.0f}")
-        for b, r in physics_rate.items() if b in profiled))
+        for b, r in physics_rate.items()))
   _log("\nCompile seconds (trace + lower + compile, excluded from the rates)")
   _log(bc.markdown_table(["program", "config", "image", "batch", "compile s"],
                          [(*c[:4], f"{c[4]:.1f}") for c in COMPILES]))
