@@ -32,7 +32,9 @@ class EnvConfig:
   substeps: int = 12             # physics steps per control step (physics dt = ctrl_dt / substeps)
   solver_iterations: int = 6
   settle_steps: int = 60         # physics steps at reset before the rest F/T reading
-  max_joint_speed: float = 50.0  # |qvel| above this counts as divergence
+  # |qvel| above this counts as divergence. A squeezed 5 g paperclip (inertia ~4e-8 kg m^2)
+  # chatters at 50-100 rad/s in its pad contacts without diverging; a diverged solver reaches 1e3+.
+  max_joint_speed: float = 500.0
   # Anti-windup: the base, lift and arm position targets stay within this distance (m) of their
   # joints. The servo adds increments to the targets every control step, faster than the joints
   # settle; unbounded, the targets run centimetres ahead and the hand overshoots a keyframe after
@@ -103,6 +105,7 @@ class EnvState:
   time: jax.Array               # () s since reset
   diverged: jax.Array           # () bool, frozen and counted as a failure
   success_timer: jax.Array      # () s the success condition has held
+  press_felt: jax.Array         # () N, largest palm force beyond the object's weight so far
   succeeded: jax.Array          # () bool, latched
 
 
@@ -160,7 +163,8 @@ class StretchEnv:
         controller=controller_lib.ControllerState.init(),
         rest_wrist=sensors.rest_reading(self.model, data),
         time=jp.zeros((), jp.float32), diverged=~self._healthy(data),
-        success_timer=jp.zeros((), jp.float32), succeeded=jp.zeros((), bool))
+        success_timer=jp.zeros((), jp.float32), press_felt=jp.zeros((), jp.float32),
+        succeeded=jp.zeros((), bool))
 
   # ----------------------------------------------------------------------------------- step --
   def _targets(self, ctrl: jax.Array, command: Command, qpos: jax.Array) -> jax.Array:
@@ -186,12 +190,14 @@ class StretchEnv:
     diverged = state.diverged | ~self._healthy(data)
     data = jax.tree_util.tree_map(lambda new, old: jp.where(diverged, old, new), data,
                                   state.data)
+    press = jp.maximum(state.press_felt, tasks.handover_press(state.task, data, self.index))
     done, timer = tasks.success(state.task, data, self.index, state.success_timer,
-                                self.config.ctrl_dt)
+                                self.config.ctrl_dt, press)
     return state.replace(
         data=data, diverged=diverged,
         time=state.time + jp.where(diverged, 0.0, self.config.ctrl_dt),
         success_timer=jp.where(diverged, state.success_timer, timer),
+        press_felt=jp.where(diverged, state.press_felt, press),
         succeeded=(state.succeeded | done) & ~diverged)
 
   def advance_primitive(self, state: EnvState, primitive_done: jax.Array) -> EnvState:

@@ -44,7 +44,7 @@ class ExpertConfig:
   switch_force: float = 5.0     # N, beyond the rocker's ~3 N toggle threshold
   drawer_force: float = 6.0     # N, the slide's friction felt while pulling
   pad_clearance: float = 0.012  # m, pad centre above its flat bottom at the held wrist pitch
-  thin: float = 0.006           # m, objects with a smaller half height are "thin"
+  thin: float = tasks.THIN_HALF_HEIGHT  # m, objects with a smaller half height are "thin"
   open_margin: float = 0.04     # m, aperture beyond the object's width before grasping
   # Widest aperture asked for: the fingers stop at 0.14 m, and a goal beyond it never lets |g|
   # fall below 0.02, so the hand never moves (a large cup across its diagonal is 0.114 m wide).

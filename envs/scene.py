@@ -62,7 +62,8 @@ def scene_index(model: mujoco.MjModel) -> SceneIndex:
   object_joint = [_id(model, obj.mjOBJ_JOINT, name) for name in sc.OBJECTS]
   fixture_body = tuple(_id(model, obj.mjOBJ_BODY, name) for name in sc.FIXTURES)
   sites = sc.FINGERTIP_SITES + sc.PAD_TOUCH_SITES + (sc.WRIST_FT_SITE, sc.GRASP_CENTER_SITE)
-  sensors = (sc.SENSOR_WRIST_FORCE, sc.SENSOR_WRIST_TORQUE) + sc.SENSOR_PAD_TOUCH
+  sensors = (sc.SENSOR_WRIST_FORCE, sc.SENSOR_WRIST_TORQUE, sc.SENSOR_PALM_TOUCH,
+             *sc.SENSOR_PAD_TOUCH)
   return SceneIndex(
       qpos={n: int(model.jnt_qposadr[j]) for n, j in joint_ids.items()},
       dof={n: int(model.jnt_dofadr[j]) for n, j in joint_ids.items()},

@@ -21,6 +21,9 @@ from envs import stretch_constants as sc
 PICK, PLACE, PUSH, PULL = 0, 1, 2, 3
 MAX_PRIMITIVES = 4  # the timestep head's classes
 SPLITS = ("seen", "unseen")
+# Objects with a smaller half height are thin (keys, paperclip): picked by pressing the pads on
+# the table and sliding them under the edges.
+THIN_HALF_HEIGHT = 0.006
 
 
 @dataclasses.dataclass(frozen=True)
@@ -293,7 +296,13 @@ class TaskSampler:
     # Objects: target on the table (pick) or in the hand (place); some others as distractors.
     n = len(sc.OBJECTS)
     d = jax.random.split(keys[5], 4)
-    angle = jax.random.uniform(d[0], (n,), minval=0.0, maxval=2 * jp.pi)
+    # Distractors stay out of the hand's path: the approach comes down at the arm's start and
+    # extends along the arm to the target, so none lies within 75 degrees of that corridor (the
+    # direction yaw + pi/2 from the target). A hand that lands on one feels a force that the
+    # servo reads as the goal's press, or as contact with the target, and stops there.
+    corridor = yaw + jp.pi / 2
+    angle = corridor + jax.random.uniform(d[0], (n,), minval=np.deg2rad(75.0),
+                                          maxval=np.deg2rad(285.0))
     radius = jax.random.uniform(d[1], (n,), minval=0.14, maxval=0.3)
     scatter = jax.random.bernoulli(d[2], 0.5, (n,)) & (kind != PUSH) & (kind != PULL)
     object_yaw = jax.random.uniform(d[3], (n,), minval=-jp.pi, maxval=jp.pi)
@@ -307,6 +316,13 @@ class TaskSampler:
     pos = jp.where((is_target & (kind == PICK))[:, None], pick_pos, pos)
     held_yaw = yaw  # the object's x axis along the fingers' opening axis
     object_yaw = jp.where(is_target & (kind == PLACE), held_yaw, object_yaw)
+    # A thin pick target lies with its long side along the arm (within 0.25 rad), so the pads
+    # close flat on its short sides. Pinched across a diagonal it turns in the grip until its
+    # corners slip off the pads: the wrist yaw is held, not servoed, so it cannot be squared up.
+    thin = half_height < THIN_HALF_HEIGHT
+    along_arm = yaw + jp.pi / 2 + jax.random.uniform(jax.random.fold_in(d[3], 1), (n,),
+                                                     minval=-0.25, maxval=0.25)
+    object_yaw = jp.where(is_target & (kind == PICK) & thin, along_arm, object_yaw)
 
     qpos = jp.asarray(m.qpos0, jp.float32)
     q = idx.qpos
@@ -350,10 +366,25 @@ class TaskSampler:
 
 
 HOLD_SECONDS = np.array([1.0, 0.3, 0.0, 0.0], np.float32)  # per kind: pick held 1 s, ...
+# A hand-over counts only once the person has felt it: the object pressed into the palm with this
+# much beyond its own weight before it is let go. Set down on the palm without a press, it is not
+# taken (the paper's reason for the hand-over's force goal).
+HANDOVER_PRESS = 1.5  # N
 
 
-def success_condition(params: TaskParams, data: mjx.Data, index: scene.SceneIndex) -> jax.Array:
-  """Whether the task's goal state holds now (the env adds the hold time)."""
+def handover_press(params: TaskParams, data: mjx.Data, index: scene.SceneIndex) -> jax.Array:
+  """Normal force on the palm beyond the target object's weight (N); latched by the env."""
+  obj = jp.maximum(params.target_object, 0)
+  weight = params.body_mass[np.array(index.object_body)][obj] * 9.81
+  return data.sensordata[index.sensor_adr[sc.SENSOR_PALM_TOUCH]] - weight
+
+
+def success_condition(params: TaskParams, data: mjx.Data, index: scene.SceneIndex,
+                      press_felt: jax.Array) -> jax.Array:
+  """Whether the task's goal state holds now (the env adds the hold time).
+
+  press_felt: the largest `handover_press` of the episode so far (N).
+  """
   obj = jp.maximum(params.target_object, 0)
   body_pos = data.xpos[np.array(index.object_body)][obj]
   lifted = body_pos[2] - params.object_start[obj, 2] >= 0.05
@@ -377,6 +408,7 @@ def success_condition(params: TaskParams, data: mjx.Data, index: scene.SceneInde
   palm_xy, palm_z = local("human_hand")
   on_palm = (jp.all(jp.abs(palm_xy) < jp.array([0.06, 0.07])) & (palm_z > 0.0)
              & (palm_z < 0.13))
+  on_palm = on_palm & (press_felt >= HANDOVER_PRESS)
   placed = jp.where(params.target_fixture == sc.FIXTURES.index("trash_can"), in_can, on_palm)
   placed = placed & released & resting
 
@@ -387,8 +419,8 @@ def success_condition(params: TaskParams, data: mjx.Data, index: scene.SceneInde
 
 
 def success(params: TaskParams, data: mjx.Data, index: scene.SceneIndex, timer: jax.Array,
-            dt: float) -> Tuple[jax.Array, jax.Array]:
+            dt: float, press_felt: jax.Array) -> Tuple[jax.Array, jax.Array]:
   """(success now, updated timer): the condition must have held for the kind's hold time."""
-  holds = success_condition(params, data, index)
+  holds = success_condition(params, data, index, press_felt)
   timer = jp.where(holds, timer + dt, 0.0)
   return holds & (timer >= jp.asarray(HOLD_SECONDS)[params.kind] - 1e-6), timer

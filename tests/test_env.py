@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from envs import env as env_lib
+from envs import stretch_constants as sc
 from envs import tasks
 
 H, W = 24, 32
@@ -106,7 +107,7 @@ def test_divergence_freezes_only_that_env(env, start, fns):
 
 def test_success_checks_match_task_state(env, start):
   # Force each task's goal state directly into the data and evaluate the condition.
-  cond = jax.vmap(lambda s: tasks.success_condition(s.task, s.data, env.index))
+  cond = jax.vmap(lambda s: tasks.success_condition(s.task, s.data, env.index, s.press_felt))
   assert not np.asarray(cond(start)).any()
   q = np.asarray(start.data.qpos).copy()
   q[:, env.index.qpos["light_switch"]] = 0.2
@@ -119,6 +120,24 @@ def test_success_checks_match_task_state(env, start):
   holds = np.asarray(cond(moved))
   for name in ("pick_apple", "pick_keys", "turn_off_switch", "open_drawer"):
     assert holds[tasks.task_id(name)], name
+
+
+def test_handover_needs_a_felt_press(env, start):
+  # place_in_hand's object at rest just above the palm, pads open: taken only once pressed.
+  from mujoco import mjx
+  i = tasks.task_id("place_in_hand")
+  s = jax.tree_util.tree_map(lambda x: x[i], start)
+  obj = int(s.task.target_object)
+  hand = env.index.fixture_mocap[sc.FIXTURES.index("human_hand")]
+  adr, dof = env.index.object_qpos[obj], env.index.object_dof[obj]
+  qpos = s.data.qpos.at[adr:adr + 3].set(s.data.mocap_pos[hand] + jp.array([0.0, 0.0, 0.04]))
+  touch = [env.index.sensor_adr[n] for n in sc.SENSOR_PAD_TOUCH]
+  data = s.data.replace(qpos=qpos, qvel=s.data.qvel.at[dof:dof + 6].set(0.0),
+                        sensordata=s.data.sensordata.at[jp.asarray(touch)].set(0.0))
+  data = mjx.kinematics(env.model, data)
+  felt = lambda n: bool(tasks.success_condition(s.task, data, env.index, jp.float32(n)))
+  assert not felt(0.0) and not felt(tasks.HANDOVER_PRESS - 0.1)
+  assert felt(tasks.HANDOVER_PRESS + 0.1)
 
 
 def test_bad_config_and_task_raise(env):

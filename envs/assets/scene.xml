@@ -96,6 +96,8 @@
     </body>
     <body name="human_hand" mocap="true" pos="-4 5 0.9" childclass="fixture">
       <geom name="palm" class="support" size="0.045 0.05 0.012" rgba="0.87 0.7 0.58 1"/>
+      <!-- What the person feels: normal force on the palm's top face (the handover's check). -->
+      <site name="palm_touch" type="box" size="0.046 0.051 0.006" pos="0 0 0.012" rgba="0 0 1 0"/>
       <geom name="hand_finger_0" type="capsule" size="0.009 0.03" pos="-0.033 0.08 0.006"
             quat="0.707107 0.707107 0 0" rgba="0.87 0.7 0.58 1"/>
       <geom name="hand_finger_1" type="capsule" size="0.009 0.034" pos="-0.011 0.085 0.006"
@@ -141,4 +143,8 @@
       </body>
     </body>
   </worldbody>
+
+  <sensor>
+    <touch name="palm_touch" site="palm_touch"/>
+  </sensor>
 </mujoco>

@@ -1,7 +1,8 @@
 <!--
   Hello Robot Stretch 3, MJX-friendly: primitive geoms only, no self-collision, gravity-compensated
-  arm, position actuators with finite gains (a target pushed into a surface yields a force that
-  grows with the penetration: lift/arm/base about 1 N per mm).
+  arm and gripper (every moving body, the camera and fingers included), position actuators with
+  finite gains (a target pushed into a surface yields a force that grows with the penetration:
+  lift/arm/base about 1 N per mm).
 
   Dimensions, joint ranges and masses follow the real robot (link offsets of the Stretch 3 proxy:
   lift at (-0.104, 0.135, 0.2), arm 0.28 m out along -y, wrist yaw/pitch/roll offsets, grasp
@@ -33,8 +34,10 @@
     <default class="stretch">
       <geom contype="0" conaffinity="0" group="1" density="0" rgba="0.12 0.12 0.12 1"/>
       <joint armature="0.01"/>
+      <!-- condim 4: rubber pads resist twisting about the squeeze axis, so a thin object held at
+           its edge does not swing out of the grip as the lift starts. -->
       <default class="pad">
-        <geom type="box" contype="4" conaffinity="19" group="1" condim="3" priority="1"
+        <geom type="box" contype="4" conaffinity="19" group="1" condim="4" priority="1"
               friction="1.2 0.02 0.002" solref="0.01 1" solimp="0.95 0.99 0.001"
               rgba="0.2 0.2 0.22 1"/>
       </default>
@@ -81,7 +84,7 @@
                   <site name="wrist_ft" size="0.01" rgba="1 0 0 0"/>
                   <geom name="gripper_housing" type="box" size="0.035 0.022 0.04" pos="0 0 0.05"/>
                   <site name="grasp_center" pos="0 0 0.205" size="0.005" rgba="0 1 0 0"/>
-                  <body name="d405" pos="0 -0.062 0.06">
+                  <body name="d405" pos="0 -0.062 0.06" gravcomp="1">
                     <inertial pos="0 0 -0.011" mass="0.29" diaginertia="8e-5 5.3e-5 5.3e-5"/>
                     <geom name="d405_housing" type="box" size="0.021 0.012 0.012" pos="0 0 -0.014"
                           rgba="0.3 0.3 0.3 1"/>
@@ -90,7 +93,7 @@
                          D405 at 640x480 (fy 430.667). -->
                     <camera name="d405" quat="0.0871557 0.996195 0 0" fovy="58.2"/>
                   </body>
-                  <body name="left_finger_link">
+                  <body name="left_finger_link" gravcomp="1">
                     <joint name="left_finger" type="slide" axis="-1 0 0" range="-0.005 0.07"
                            damping="2"/>
                     <inertial pos="-0.01 0 0.14" mass="0.1" diaginertia="1.5e-4 1.5e-4 5e-6"/>
@@ -109,7 +112,7 @@
                     <site name="left_pad_touch" type="box" size="0.009 0.013 0.023"
                           pos="-0.008 0 0.195" euler="0.3 0 0" rgba="0 0 1 0"/>
                   </body>
-                  <body name="right_finger_link">
+                  <body name="right_finger_link" gravcomp="1">
                     <joint name="right_finger" type="slide" axis="1 0 0" range="-0.005 0.07"
                            damping="2"/>
                     <inertial pos="0.01 0 0.14" mass="0.1" diaginertia="1.5e-4 1.5e-4 5e-6"/>
