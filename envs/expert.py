@@ -40,9 +40,11 @@ GRAVITY = 9.81
 class ExpertConfig:
   press_force: float = 3.0      # N, pads on the table (thin objects) or object on the palm
   grip_force: float = 8.0       # N, squeeze of a picked or held object
-  drawer_grip_force: float = 10.0
+  # The drawer handle is smooth (friction 0.5 on the pads): 14 N of squeeze holds the pull
+  # against the slide's 7 N; closing only to its width leaves 3-6 N, which slips.
+  drawer_grip_force: float = 14.0
   switch_force: float = 5.0     # N, beyond the rocker's ~3 N toggle threshold
-  drawer_force: float = 6.0     # N, the slide's friction felt while pulling
+  drawer_force: float = 7.5     # N, the slide's friction (7 N) and damping felt while pulling
   pad_clearance: float = 0.012  # m, pad centre above its flat bottom at the held wrist pitch
   thin: float = tasks.THIN_HALF_HEIGHT  # m, objects with a smaller half height are "thin"
   open_margin: float = 0.04     # m, aperture beyond the object's width before grasping

@@ -127,15 +127,16 @@
     <body name="drawer_cabinet" mocap="true" pos="-4 7 0.74" childclass="fixture">
       <geom name="cabinet_shell" type="box" size="0.16 0.15 0.09" pos="0 0 0.09"
             rgba="0.55 0.55 0.6 1"/>
-      <!-- Friction on the slide: a grip that only closes to the handle's width slips off. -->
+      <!-- Friction on the slide: a grip that only closes to the handle's width slips off the
+           smooth handle (friction 0.5 against the pads); the 10 N squeeze holds 10 N. -->
       <body name="drawer" pos="0 0 0.09">
         <joint name="drawer" type="slide" axis="0 1 0" range="0 0.25" damping="8"
-               frictionloss="6" armature="0.05"/>
+               frictionloss="7" armature="0.05"/>
         <inertial pos="0 0 0" mass="1" diaginertia="0.01 0.01 0.01"/>
         <geom name="drawer_front" class="finger_fixture" size="0.14 0.008 0.07" pos="0 0.158 0"
               rgba="0.7 0.7 0.75 1"/>
         <geom name="drawer_handle" class="finger_fixture" size="0.006 0.006 0.035"
-              pos="0 0.192 0" rgba="0.1 0.1 0.1 1"/>
+              pos="0 0.192 0" priority="2" friction="0.5 0.01 0.001" rgba="0.1 0.1 0.1 1"/>
         <geom name="drawer_handle_mount" type="box" size="0.004 0.013 0.004" pos="0 0.176 0.03"
               rgba="0.1 0.1 0.1 1"/>
         <geom name="drawer_handle_mount_low" type="box" size="0.004 0.013 0.004"

@@ -153,8 +153,9 @@
     <position name="wrist_yaw" joint="wrist_yaw" kp="20" kv="1" ctrlrange="-1.39 4.42"/>
     <position name="wrist_pitch" joint="wrist_pitch" kp="50" kv="2" ctrlrange="-1.57 0.56"/>
     <position name="wrist_roll" joint="wrist_roll" kp="20" kv="0.5" ctrlrange="-3.14 3.14"/>
-    <!-- Target aperture in m; closing below an object's width squeezes it with ~250 N/m. -->
-    <position name="gripper" tendon="gripper_aperture" kp="250" kv="10" ctrlrange="-0.03 0.14"
+    <!-- Target aperture in m; closing below an object's width squeezes it with ~250 N/m
+         (down to -0.05 m: up to 15 N on the 12 mm drawer handle). -->
+    <position name="gripper" tendon="gripper_aperture" kp="250" kv="10" ctrlrange="-0.05 0.14"
               forcerange="-25 25"/>
   </actuator>
 
