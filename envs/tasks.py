@@ -323,6 +323,11 @@ class TaskSampler:
     along_arm = yaw + jp.pi / 2 + jax.random.uniform(jax.random.fold_in(d[3], 1), (n,),
                                                      minval=-0.25, maxval=0.25)
     object_yaw = jp.where(is_target & (kind == PICK) & thin, along_arm, object_yaw)
+    # Round objects (bottle, cup) collide as a box of their footprint; a cylinder looks the same
+    # at any yaw, so their box is squared to the fingers, which close on its faces as on the
+    # cylinder's sides (not across the box's corners, which turn it in the grip).
+    round_ = jp.asarray([o in sc.OBJECT_VISUAL_GEOMS for o in sc.OBJECTS])
+    object_yaw = jp.where(is_target & (kind == PICK) & round_, held_yaw, object_yaw)
 
     qpos = jp.asarray(m.qpos0, jp.float32)
     q = idx.qpos

@@ -34,10 +34,8 @@
     <default class="stretch">
       <geom contype="0" conaffinity="0" group="1" density="0" rgba="0.12 0.12 0.12 1"/>
       <joint armature="0.01"/>
-      <!-- condim 4: rubber pads resist twisting about the squeeze axis, so a thin object held at
-           its edge does not swing out of the grip as the lift starts. -->
       <default class="pad">
-        <geom type="box" contype="4" conaffinity="19" group="1" condim="4" priority="1"
+        <geom type="box" contype="4" conaffinity="19" group="1" condim="3" priority="1"
               friction="1.2 0.02 0.002" solref="0.01 1" solimp="0.95 0.99 0.001"
               rgba="0.2 0.2 0.22 1"/>
       </default>
