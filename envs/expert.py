@@ -33,8 +33,6 @@ from envs import sensors
 from envs import stretch_constants as sc
 from envs import tasks
 
-GRAVITY = 9.81
-
 
 @dataclasses.dataclass(frozen=True)
 class ExpertConfig:
@@ -133,7 +131,7 @@ class Expert:
     sphere = jp.asarray(self._is_sphere)[obj]
     half_width = _box_extent(axis, obj_rot, half_size, sphere)
     half_height = _box_extent(ez, obj_rot, half_size, sphere)
-    weight = p.body_mass[body] * GRAVITY
+    weight = p.body_mass[body] * sc.GRAVITY
     obj_pos, start = d.xpos[body], p.object_start[obj]
     thin = half_height < c.thin
     # The thin press height is the pads' table contact itself (not below it): the force goal does

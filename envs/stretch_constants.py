@@ -24,6 +24,7 @@ SENSOR_WRIST_FORCE = "wrist_force"
 SENSOR_WRIST_TORQUE = "wrist_torque"
 SENSOR_PAD_TOUCH = ("left_pad_touch", "right_pad_touch")
 SENSOR_PALM_TOUCH = "palm_touch"
+GRAVITY = 9.81  # m/s^2, the scene's (MuJoCo default)
 
 # Geom groups: 0 world/fixtures, 1 robot, 2 objects, 3 collision-only proxies (never rendered).
 RENDER_GEOM_GROUPS = (1, 1, 1, 0, 0, 0)  # mjx.ray geomgroup mask over groups 0..5

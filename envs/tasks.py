@@ -380,7 +380,7 @@ HANDOVER_PRESS = 1.5  # N
 def handover_press(params: TaskParams, data: mjx.Data, index: scene.SceneIndex) -> jax.Array:
   """Normal force on the palm beyond the target object's weight (N); latched by the env."""
   obj = jp.maximum(params.target_object, 0)
-  weight = params.body_mass[np.array(index.object_body)][obj] * 9.81
+  weight = params.body_mass[np.array(index.object_body)][obj] * sc.GRAVITY
   return data.sensordata[index.sensor_adr[sc.SENSOR_PALM_TOUCH]] - weight
 
 

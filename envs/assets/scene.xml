@@ -128,7 +128,7 @@
       <geom name="cabinet_shell" type="box" size="0.16 0.15 0.09" pos="0 0 0.09"
             rgba="0.55 0.55 0.6 1"/>
       <!-- Friction on the slide: a grip that only closes to the handle's width slips off the
-           smooth handle (friction 0.5 against the pads); the 10 N squeeze holds 10 N. -->
+           smooth handle (friction 0.5 against the pads); the expert's 14 N squeeze holds 14 N. -->
       <body name="drawer" pos="0 0 0.09">
         <joint name="drawer" type="slide" axis="0 1 0" range="0 0.25" damping="8"
                frictionloss="7" armature="0.05"/>
