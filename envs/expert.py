@@ -210,12 +210,17 @@ class Expert:
     fields = [x.astype(jp.float32) for x in fields[:4]] + [fields[4].astype(bool)]
     return WorldGoal(*fields)
 
-  def goal(self, state: env_lib.EnvState, reading: jax.Array | None = None) -> ctl.Goal:
+  def goal(self, state: env_lib.EnvState, reading: jax.Array | None = None,
+           goal_offsets: jax.Array | None = None) -> ctl.Goal:
     """The current primitive's keyframe in the current camera frame (controller units).
 
     reading: this step's applied-force reading (camera frame), when the caller has it already.
+    goal_offsets: (max primitives, 3) world offsets added to each primitive's fingertip target
+      (see `goal_height_offsets`); None leaves the keyframe exact.
     """
     w = self.world_goal(state)
+    if goal_offsets is not None:
+      w = w.replace(centroid=w.centroid + goal_offsets[state.primitive_index])
     pos, rot = self.env.camera.camera_pose(state.data)
     axis = rot[:, 0] * jp.array([1.0, 1.0, 0.0])
     axis = axis / jp.maximum(jp.linalg.norm(axis), 1e-6)
@@ -241,14 +246,28 @@ class Expert:
     """Whether a primitive is still running (not all done, not diverged); works on a batch."""
     return (state.primitive_index < self._num_primitives[state.task.task_id]) & ~state.diverged
 
-  def step(self, state: env_lib.EnvState) -> tuple[env_lib.EnvState, StepRecord]:
+  def goal_height_offsets(self, rng: jax.Array, goal_error) -> jax.Array:
+    """(max primitives, 3) world offsets: each primitive's keyframe too high or too low by
+    N(0, goal_error) m, drawn once per episode.
+
+    The exact keyframe puts the pads on the table or the object on the palm, so a position-only
+    goal already succeeds there. A learned model's keyframe is off by centimetres (the paper's
+    average fingertip distance is 3.6 cm); along the press direction the force term of the servo
+    law absorbs such an error (1 cm is 0.9 N of the press at gain 0.011 m/N), a position-only goal
+    stops short of the contact or pushes into it. This models that error for the oracle check.
+    """
+    height = goal_error * jax.random.normal(rng, (int(self.env.num_primitives.max()),))
+    return jp.zeros(height.shape + (3,), jp.float32).at[:, 2].set(height)
+
+  def step(self, state: env_lib.EnvState,
+           goal_offsets: jax.Array | None = None) -> tuple[env_lib.EnvState, StepRecord]:
     """One expert control step: goal, servo command, env step, primitive bookkeeping."""
     d = state.data
     obs = self.observe_state(state)
     pos, rot = self.env.camera.camera_pose(d)
     base_from_cam = ctl.base_from_camera(d.xmat[self._base_body], rot)
     command, ctrl_state, done = ctl.control(state.controller, obs,
-                                            self.goal(state, obs.applied_force),
+                                            self.goal(state, obs.applied_force, goal_offsets),
                                             self.controller, base_from_cam)
     active = self.active(state)
     hold = env_lib.Command.hold(state)
@@ -261,10 +280,17 @@ class Expert:
     state = self.env.step(state.replace(controller=ctrl_state), command)
     return self.env.advance_primitive(state, done), record
 
-  def rollout(self, rng: jax.Array, task_id, split_id, num_steps: int):
-    """reset + `num_steps` expert steps: (final EnvState, StepRecord stacked over time)."""
+  def rollout(self, rng: jax.Array, task_id, split_id, num_steps: int, goal_error=None):
+    """reset + `num_steps` expert steps: (final EnvState, StepRecord stacked over time).
+
+    goal_error: None for exact keyframes, else the std (m, may be traced) of a per-primitive
+    height error of the keyframes (`goal_height_offsets`); the reset does not depend on it, so
+    every value starts from the same initial state.
+    """
     state = self.env.reset(rng, task_id, split_id)
-    return jax.lax.scan(lambda s, _: self.step(s), state, None, length=num_steps)
+    offsets = None if goal_error is None else self.goal_height_offsets(
+        jax.random.fold_in(rng, 1), goal_error)
+    return jax.lax.scan(lambda s, _: self.step(s, offsets), state, None, length=num_steps)
 
 
 def episode_steps(env_config: env_lib.EnvConfig, seconds: float = 14.0) -> int:
@@ -289,15 +315,22 @@ class EpisodeRunner:
     self.expert = Expert(self.env, controller)
     self.num_steps = episode_steps(self.env.config, seconds)
 
-    def run(rngs, task_ids, split_ids):
-      final, _ = jax.vmap(lambda r, t, s: self.expert.rollout(r, t, s, self.num_steps))(
+    def run(rngs, task_ids, split_ids, goal_error):
+      final, _ = jax.vmap(lambda r, t, s: self.expert.rollout(r, t, s, self.num_steps,
+                                                              goal_error))(
           rngs, task_ids, split_ids)
       return EpisodeResult(success=self.env.success(final),
                            primitives_done=final.primitive_index, diverged=final.diverged)
     self._run = jax.jit(run)
 
-  def run(self, seed: int, task_ids, split_ids, episode_ids) -> EpisodeResult:
+  def run(self, seed: int, task_ids, split_ids, episode_ids,
+          goal_error: float = 0.0) -> EpisodeResult:
+    """Episodes `episode_ids` of `seed`; `goal_error` (m) is the keyframes' height-error std
+    (0: exact). One compiled program serves every value (it is an argument, not a constant)."""
+    if not goal_error >= 0:
+      raise ValueError(f"goal_error must be >= 0 m, got {goal_error!r}")
     rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(
         jp.asarray(episode_ids, jp.int32))
     return jax.device_get(self._run(rngs, jp.asarray(task_ids, jp.int32),
-                                    jp.asarray(split_ids, jp.int32)))
+                                    jp.asarray(split_ids, jp.int32),
+                                    jp.asarray(goal_error, jp.float32)))

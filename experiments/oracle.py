@@ -6,8 +6,14 @@ goals and once with them ignored (`use_forces=False`, the paper's "w/o forces"),
 seeds, and print the per-task success rate with 95% Wilson intervals. Forces should matter on the
 contact-critical tasks (paperclip, keys, hand, drawer, switch) and barely elsewhere.
 
-  python -m experiments.oracle --quick          # 2 episodes per task, a couple of minutes on CPU
-  python -m experiments.oracle --episodes=20 --split=test
+Each `--goal_errors` value adds a pair of columns: the expert's keyframes made too high or too low
+by a per-primitive N(0, error) height offset (the same offsets in both arms). The exact keyframes
+(error 0) put the pads on the table and the object on the palm, so a position-only goal succeeds
+where a learned model's goal, off by centimetres, would not; the error columns show what the force
+goals buy against such errors (envs/expert.py, `Expert.goal_height_offsets`).
+
+  python -m experiments.oracle --quick          # 2 episodes per task, exact keyframes only
+  python -m experiments.oracle --episodes=20 --mix_tasks       # exact and 1 cm error; GPU: minutes
 """
 import sys
 import time
@@ -22,8 +28,13 @@ flags.DEFINE_integer("episodes", 10, "Episodes per task.")
 flags.DEFINE_string("tasks", "all", "Comma-separated task names or 'all'.")
 flags.DEFINE_enum("split", "test", ["train", "test"], "Seen (train) or unseen (test) instances.")
 flags.DEFINE_integer("seed", 0, "Seed shared by both arms of the comparison.")
-flags.DEFINE_integer("batch", 0, "Envs per vmapped batch (0 = every episode of a task at once).")
-flags.DEFINE_bool("quick", False, "2 episodes per task: a smoke run of the whole check.")
+flags.DEFINE_integer("batch", 0, "Envs per vmapped batch (0 = every episode of a task at once, or "
+                     "of every task with --mix_tasks).")
+flags.DEFINE_bool("mix_tasks", False, "Batches mix the tasks (one batch of tasks x episodes on a "
+                  "GPU); the scenes are the same as per task.")
+flags.DEFINE_bool("quick", False, "2 episodes per task, exact keyframes: a smoke run.")
+flags.DEFINE_list("goal_errors", ["0", "0.01"], "Keyframe height-error stds (m); each adds a "
+                  "forces / no forces pair of columns (0: the exact keyframes).")
 
 
 def wilson_interval(successes: int, trials: int) -> tuple[float, float]:
@@ -58,32 +69,46 @@ def format_table(results: dict[str, dict[str, tuple[int, int]]]) -> str:
   return "\n".join(lines)
 
 
-def run_oracle(task_names, episodes: int, split: str, seed: int, batch: int = 0):
-  """Returns results[task]['forces' | 'no forces'] = (successes, trials)."""
+def arm_names(goal_error: float) -> tuple[str, str]:
+  """Column names of the forces / no-forces pair at one keyframe height error (m)."""
+  suffix = "" if goal_error == 0 else f", {100 * goal_error:g} cm err"
+  return "forces" + suffix, "no forces" + suffix
+
+
+def run_oracle(task_names, episodes: int, split: str, seed: int, batch: int = 0,
+               goal_errors=(0.0,), mix_tasks: bool = False):
+  """Returns results[task][arm] = (successes, trials), arms as `arm_names` per goal error.
+
+  Episode e of task t is always seed `seed`, episode id 1000 t + e, whatever the batching, so a
+  mixed-task GPU batch and per-task CPU batches run the same scenes.
+  """
   import numpy as np  # pylint: disable=g-import-not-at-top
   from envs import controller as ctl  # pylint: disable=g-import-not-at-top
   from envs import expert  # pylint: disable=g-import-not-at-top
   from envs import tasks as tasks_lib  # pylint: disable=g-import-not-at-top
 
   split_id = 0 if split == "train" else 1
-  results = {}
-  runners = {arm: expert.EpisodeRunner(ctl.ControllerConfig(use_forces=use))
-             for arm, use in (("forces", True), ("no forces", False))}
-  for name in task_names:
-    task_id = tasks_lib.task_id(name)
-    row = {}
-    for arm, runner in runners.items():
-      successes = 0
-      size = batch or episodes
-      for start in range(0, episodes, size):
-        count = min(size, episodes - start)
-        out = runner.run(seed, np.full(count, task_id), np.full(count, split_id),
-                         episode_ids=np.arange(start, start + count) + 1000 * task_id)
-        successes += int(np.asarray(out.success).sum())
-      row[arm] = (successes, episodes)
-    results[name] = row
-    print(f"{name}: " + ", ".join(f"{a} {s}/{n}" for a, (s, n) in row.items()), flush=True)
-  return results
+  plan_task = np.repeat([tasks_lib.task_id(n) for n in task_names], episodes)
+  plan_episode = np.tile(np.arange(episodes), len(task_names)) + 1000 * plan_task
+  groups = ([np.arange(len(plan_task))] if mix_tasks else
+            np.split(np.arange(len(plan_task)), len(task_names)))
+  runners = [expert.EpisodeRunner(ctl.ControllerConfig(use_forces=use)) for use in (True, False)]
+  success = {}
+  for error in goal_errors:
+    for arm, runner in zip(arm_names(error), runners):
+      success[arm] = np.zeros(len(plan_task), bool)
+      for group in groups:
+        for chunk in np.array_split(group, -(-len(group) // (batch or len(group)))):
+          out = runner.run(seed, plan_task[chunk], np.full(len(chunk), split_id),
+                           episode_ids=plan_episode[chunk], goal_error=error)
+          success[arm][chunk] = np.asarray(out.success)
+        if not mix_tasks:
+          name = task_names[int(group[0]) // episodes]
+          print(f"{name}, {arm}: {success[arm][group].sum()}/{len(group)}", flush=True)
+      print(f"{arm}: {success[arm].sum()}/{len(plan_task)}", flush=True)
+  return {name: {arm: (int(ok[i * episodes:(i + 1) * episodes].sum()), episodes)
+                 for arm, ok in success.items()}
+          for i, name in enumerate(task_names)}
 
 
 def main(argv):
@@ -96,8 +121,17 @@ def main(argv):
   unknown = [t for t in names if t not in known]
   if unknown:
     sys.exit(f"unknown task(s) {unknown}; known: {sorted(known)}")
+  if not 1 <= episodes <= 1000 or FLAGS.batch < 0:
+    sys.exit(f"--episodes must be in [1, 1000] and --batch >= 0, got {episodes}, {FLAGS.batch}")
+  try:
+    goal_errors = [0.0] if FLAGS.quick else [float(e) for e in FLAGS.goal_errors]
+  except ValueError:
+    sys.exit(f"--goal_errors must be numbers (m), got {FLAGS.goal_errors}")
+  if not goal_errors or any(not e >= 0 for e in goal_errors):
+    sys.exit(f"--goal_errors must be one or more stds >= 0 m, got {FLAGS.goal_errors}")
   start = time.time()
-  results = run_oracle(names, episodes, FLAGS.split, FLAGS.seed, FLAGS.batch)
+  results = run_oracle(names, episodes, FLAGS.split, FLAGS.seed, FLAGS.batch, goal_errors,
+                       FLAGS.mix_tasks)
   print(f"\nOracle success on the {FLAGS.split} split, {episodes} episodes per task, seed "
         f"{FLAGS.seed} (95% Wilson intervals), {time.time() - start:.0f} s:")
   print(format_table(results))

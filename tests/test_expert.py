@@ -50,3 +50,24 @@ def test_thin_objects_are_pressed_onto_the_table(setup):
     assert world.applied_force[tasks.task_id(name), 2] == 0.0
   # Approach opens wider than the object; the switch is approached with closed fingers.
   assert world.width[tasks.task_id("turn_off_switch")] == pytest.approx(0.01)
+
+
+def test_goal_height_offsets_move_only_the_keyframe_height(setup):
+  env, expert, states = setup
+  rngs = jax.vmap(jax.random.PRNGKey)(jnp.arange(tasks.NUM_TASKS))
+  offsets = jax.vmap(lambda r: expert.goal_height_offsets(r, 0.01))(rngs)
+  assert offsets.shape == (tasks.NUM_TASKS, int(env.num_primitives.max()), 3)
+  np.testing.assert_array_equal(offsets[..., :2], 0.0)
+  assert 0.003 < float(np.std(offsets[..., 2])) < 0.03
+  exact = jax.jit(jax.vmap(expert.goal))(states)
+  zero = jax.jit(jax.vmap(lambda s: expert.goal(s, None, jnp.zeros((offsets.shape[1], 3)))))(states)
+  np.testing.assert_array_equal(zero.fingertips, exact.fingertips)
+  moved = jax.jit(jax.vmap(lambda s, o: expert.goal(s, None, o)))(states, offsets)
+  # Both fingertips move by the current primitive's offset (world +z seen from the camera);
+  # widths and forces are untouched.
+  _, cam_rot = jax.vmap(env.camera.camera_pose)(states.data)
+  shift = np.einsum("bi,bij->bj", np.asarray(offsets[:, 0]), np.asarray(cam_rot))
+  for tip in range(2):
+    np.testing.assert_allclose(moved.fingertips[:, tip] - exact.fingertips[:, tip], shift,
+                               atol=1e-5)
+  np.testing.assert_array_equal(moved.applied_force, exact.applied_force)
