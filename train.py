@@ -48,21 +48,12 @@ _CACHE = flags.DEFINE_string(
 
 
 def closed_loop_summary(config, params, workdir):
-  """Closed-loop success per task from batched MJX rollouts; skipped while envs/rollout.py is absent.
-
-  The hook point for `envs.rollout.closed_loop_summary(config, params, workdir) -> {task: rate}`.
-  """
+  """Closed-loop success per task from batched MJX rollouts (envs.episodes); None when
+  config.eval.rollouts_per_task is 0."""
   if config.eval.rollouts_per_task <= 0:
     return None
-  try:
-    from envs import rollout
-  except ImportError:
-    print("Closed-loop evaluation skipped: envs/rollout.py is not available yet.")
-    return None
-  if not hasattr(rollout, "closed_loop_summary"):
-    print("Closed-loop evaluation skipped: envs.rollout has no closed_loop_summary().")
-    return None
-  return rollout.closed_loop_summary(config, params, workdir)
+  from envs import episodes
+  return episodes.closed_loop_summary(config, params, workdir)
 
 
 def resolve_data_dir(config) -> None:

@@ -8,6 +8,11 @@ warm-up call (compile excluded). Rendering: `jax.vmap(RayCamera.render)` at --im
 the project scene (envs/scene.py at its first keyframe) and
 falls back to the reference Stretch scene while the project's is missing. Results go to stdout as
 a table; paste them into experiments/PERF.md with the date and the machine.
+
+`--expert_batches=10,5` adds the contact-rich rate: task resets (the ten tasks in turn), then the
+scripted expert's 40-step chunks (controller + `EnvConfig.substeps` physics steps each, pads on
+objects and fixtures), as the dataset generator runs them; `--solver_iterations` sets the
+solver's iterations for that table. Compile time is excluded.
 """
 import os
 import pathlib
@@ -24,7 +29,6 @@ import jax  # noqa: E402
 import jax.numpy as jp  # noqa: E402
 import mujoco  # noqa: E402
 from mujoco import mjx  # noqa: E402
-import numpy as np  # noqa: E402
 
 from envs import camera as camera_lib  # noqa: E402
 
@@ -34,6 +38,10 @@ _STEPS = flags.DEFINE_integer("steps", 0, "physics steps per timed call (0: 200 
 _FRAMES = flags.DEFINE_integer("frames", 3, "timed render calls per batch size")
 _IMAGE = flags.DEFINE_integer("image_size", 112, "square render size (pixels)")
 _SCENE = flags.DEFINE_string("scene", "", "MJCF path; '' = the project scene (reference fallback)")
+_EXPERT = flags.DEFINE_string("expert_batches", "", "batch sizes of the scripted-expert table "
+                              "('' = skip it)")
+_ITERATIONS = flags.DEFINE_integer("solver_iterations", 6, "solver iterations (expert table)")
+_CHUNK = 40  # control steps per timed expert call, as envs/generate.py runs them
 
 _REFERENCE = pathlib.Path("/work/shared/reference/stretch3_mjx_scene.xml")
 
@@ -106,6 +114,36 @@ def main(argv):
     frame_time = _timed(render, mx, batch, repeats=_FRAMES.value)
     print(f"{b:>6} {steps / step_time:>16.1f} {b * steps / step_time:>12.1f} "
           f"{b / frame_time:>10.1f} {1e3 * frame_time:>15.2f}", flush=True)
+  if _EXPERT.value:
+    expert_rates([int(b) for b in _EXPERT.value.split(",")], size, _ITERATIONS.value)
+
+
+def expert_rates(batches, image_size: int, iterations: int):
+  """Prints env physics steps/s of scripted-expert episodes (contacts) per batch size."""
+  from envs import env as env_lib  # pylint: disable=g-import-not-at-top
+  from envs import expert as expert_lib  # pylint: disable=g-import-not-at-top
+  from envs import tasks  # pylint: disable=g-import-not-at-top
+  env = env_lib.StretchEnv(env_lib.EnvConfig(image_height=image_size, image_width=image_size,
+                                             solver_iterations=iterations))
+  expert = expert_lib.Expert(env)
+  reset = jax.jit(jax.vmap(env.reset))
+  chunk = jax.jit(jax.vmap(lambda s: jax.lax.scan(lambda s, _: expert.step(s), s, None,
+                                                  length=_CHUNK)[0]))
+  print(f"\nscripted expert, {env.config.substeps} substeps per control step, {iterations} "
+        f"solver iterations")
+  print(f"{'batch':>6} {'s per chunk':>12} {'env physics steps/s':>20}")
+  for b in batches:
+    ids = jp.arange(b)
+    state = reset(jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(0), i))(ids),
+                  ids % tasks.NUM_TASKS, jp.zeros(b, jp.int32))
+    state = jax.block_until_ready(chunk(state))  # compile and the approach
+    start = time.perf_counter()
+    for _ in range(3):
+      state = chunk(state)
+    jax.block_until_ready(state)
+    seconds = (time.perf_counter() - start) / 3
+    print(f"{b:>6} {seconds:>12.2f} {b * _CHUNK * env.config.substeps / seconds:>20.1f}",
+          flush=True)
 
 
 if __name__ == "__main__":

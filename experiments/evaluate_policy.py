@@ -138,7 +138,7 @@ def draw_frame(frames, t: int, env: int, prompt: str, scale: int) -> np.ndarray:
 
 
 class VideoSaver:
-  """`on_frames` callback of rollout.run_episodes: writes the first `count` episodes as mp4."""
+  """`on_frames` callback of episodes.run_episodes: writes the first `count` episodes as mp4."""
 
   def __init__(self, folder: str, count: int, ctrl_dt: float):
     self.folder, self.left, self.fps = folder, count, 1.0 / ctrl_dt
@@ -187,15 +187,15 @@ def evaluate(config, params, out_dir: str, rollout_config, tasks="all", splits=(
   """Runs the closed-loop evaluation; returns (summary, records). `rollout` reuses a compiled one."""
   import dataclasses  # pylint: disable=g-import-not-at-top
   from tqdm import tqdm  # pylint: disable=g-import-not-at-top
+  from envs import episodes as episodes_lib  # pylint: disable=g-import-not-at-top
   from envs import generate  # pylint: disable=g-import-not-at-top
-  from envs import rollout as rollout_lib  # pylint: disable=g-import-not-at-top
   names = generate.parse_tasks(tasks) if isinstance(tasks, str) else list(tasks)
   if videos:
     rollout_config = dataclasses.replace(rollout_config, video_envs=min(videos, num_envs))
   if rollout is None:
-    rollout, _ = rollout_lib.rollout_for(config, rollout_config, encoder)
+    rollout, _ = episodes_lib.rollout_for(config, rollout_config, encoder)
   table = rollout.table
-  plan = rollout_lib.plan_episodes(names, splits, trials)
+  plan = episodes_lib.plan_episodes(names, splits, trials)
   os.makedirs(out_dir, exist_ok=True)
   jsonl = os.path.join(out_dir, "episodes.jsonl")
   open(jsonl, "w").close()
@@ -203,7 +203,7 @@ def evaluate(config, params, out_dir: str, rollout_config, tasks="all", splits=(
   num_envs = min(num_envs, len(plan))
   steps = rollout_config.max_steps * -(-len(plan) // num_envs)
   with tqdm(total=steps, desc="rollout steps", disable=quiet, dynamic_ncols=True) as bar:
-    records = rollout_lib.run_episodes(rollout, params, table.tokens, table.mask, plan, num_envs,
+    records = episodes_lib.run_episodes(rollout, params, table.tokens, table.mask, plan, num_envs,
                                        seed, jsonl, extra, saver if videos else None, bar,
                                        use_forces)
   summary = summarise(records)

@@ -153,6 +153,7 @@ def run(out: str, quick: bool, settings: dict) -> list:
   """The whole table; returns its rows (also written under `out`)."""
   import train  # pylint: disable=g-import-not-at-top
   from envs import generate  # pylint: disable=g-import-not-at-top
+  from envs import episodes as episodes_lib  # pylint: disable=g-import-not-at-top
   from envs import rollout as rollout_lib  # pylint: disable=g-import-not-at-top
   from envs import env as env_lib  # pylint: disable=g-import-not-at-top
   from experiments import evaluate_policy  # pylint: disable=g-import-not-at-top
@@ -197,7 +198,7 @@ def run(out: str, quick: bool, settings: dict) -> list:
       params, _ = train_lib.load_params(workdir, config, "best")
       key = json.dumps(train_lib.config_to_json(config.model), sort_keys=True)
       if key not in rollouts:  # variants with one architecture share the compiled rollout
-        rollouts[key] = rollout_lib.rollout_for(config, rc, encoder)[0]
+        rollouts[key] = episodes_lib.rollout_for(config, rc, encoder)[0]
       print(f"=== {name}: closed loop, {s['trials']} trial(s) x {len(tasks)} task(s)", flush=True)
       summary, records[name] = evaluate_policy.evaluate(
           config, params, os.path.join(out, "closed_loop", name.replace("/", "").replace(" ", "_")),

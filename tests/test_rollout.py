@@ -16,6 +16,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:0] = [REPO, os.path.join(REPO, "tests")]  # train.py and the test data helpers
 import data_fixtures  # noqa: E402
 import train  # noqa: E402
+from envs import episodes as episodes_lib
 from envs import rollout as rollout_lib
 from envs import tasks
 from experiments import evaluate_policy, table2
@@ -47,8 +48,8 @@ def trained(tmp_path_factory):
 def batch(trained, tmp_path_factory):
   """One run of 2 envs (pick_apple seen, open_drawer unseen) with env 0 made to diverge."""
   config, params, _, _ = trained
-  rollout, table = rollout_lib.rollout_for(config, rollout_lib.closed_loop_rollout_config(config))
-  plan = rollout_lib.plan_episodes(["pick_apple"], ["seen"], 1) + rollout_lib.plan_episodes(
+  rollout, table = episodes_lib.rollout_for(config, episodes_lib.closed_loop_rollout_config(config))
+  plan = episodes_lib.plan_episodes(["pick_apple"], ["seen"], 1) + episodes_lib.plan_episodes(
       ["open_drawer"], ["unseen"], 1)
   rngs = jax.vmap(jax.random.PRNGKey)(jnp.asarray([e["episode_id"] for e in plan]))
   rs = rollout.reset(rngs, jnp.asarray([e["task_id"] for e in plan]),
@@ -104,7 +105,7 @@ def test_episodes_written_as_json_lines_and_summarised(trained, batch, tmp_path)
   _, params, _, _ = trained
   rollout, table, plan, _, _, _, _ = batch
   path = os.fspath(tmp_path / "episodes.jsonl")
-  records = rollout_lib.run_episodes(rollout, params, table.tokens, table.mask, plan, 2,
+  records = episodes_lib.run_episodes(rollout, params, table.tokens, table.mask, plan, 2,
                                      jsonl_path=path, extra={"variant": "test"})
   lines = [json.loads(l) for l in open(path)]
   assert lines == records and len(lines) == 2

@@ -1,0 +1,141 @@
+"""Batches of closed-loop episodes: the plan, the runs (JSON lines), and the trainer's summary.
+
+A plan lists one dict per episode; its `episode_id` fixes the initial conditions, so every
+variant of an experiment (Table II's rows, with and without forces) runs the same scenes.
+`run_episodes` runs a plan through an `envs.rollout.Rollout` in padded batches and appends each
+batch's records to a JSON-lines file as soon as it ends, so an interrupted evaluation keeps what
+it finished. `rollout_for` builds (and caches) the rollout of a trained config.
+"""
+from typing import Optional, Sequence
+
+import jax
+import jax.numpy as jp
+import numpy as np
+
+from envs import rollout as rollout_lib
+from envs import tasks as tasks_lib
+
+EPISODE_ID_BASE = 20_000_000  # rollout scenes never reuse a dataset episode's seed
+
+
+def plan_episodes(task_names: Sequence[str], splits: Sequence[str], trials: int) -> list:
+  """One dict per episode; the id fixes its initial conditions (paired across variants)."""
+  if trials < 1:
+    raise ValueError(f"trials must be >= 1, got {trials}")
+  plan = []
+  for split in splits:
+    for name in task_names:
+      t, s = tasks_lib.task_id(name), tasks_lib.split_id(split)
+      for trial in range(trials):
+        plan.append(dict(task=tasks_lib.TASKS[t].name, task_id=t, split=split, split_id=s,
+                         trial=trial, episode_id=EPISODE_ID_BASE + s * 1_000_000 + t * 1000 + trial))
+  return plan
+
+
+def run_episodes(rollout: rollout_lib.Rollout, params, prompt_tokens, prompt_mask, plan: Sequence[dict],
+                 num_envs: int, seed: int = 0, jsonl_path: Optional[str] = None,
+                 extra: Optional[dict] = None, on_frames=None, progress=None,
+                 use_forces: Optional[bool] = None) -> list:
+  """Runs `plan` in batches of `num_envs` (the last one padded); returns one record per episode.
+
+  Each batch's records are appended to `jsonl_path` as soon as it ends. `on_frames(batch_plan,
+  frames)` receives the recorded frames of each batch (when rollout_config.video_envs > 0).
+  """
+  import json  # pylint: disable=g-import-not-at-top
+  if num_envs < 1:
+    raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+  key = jax.random.PRNGKey(seed)
+  records = []
+  for start in range(0, len(plan), num_envs):
+    batch = list(plan[start:start + num_envs])
+    padded = batch + [batch[-1]] * (num_envs - len(batch))  # one compiled batch size
+    ids = jp.asarray([e["episode_id"] for e in padded], jp.int32)
+    rngs = jax.vmap(lambda i: jax.random.fold_in(key, i))(ids)
+    rs = rollout.reset(rngs, jp.asarray([e["task_id"] for e in padded], jp.int32),
+                       jp.asarray([e["split_id"] for e in padded], jp.int32))
+    rs, frames = rollout.run(params, prompt_tokens, prompt_mask, rs, progress, use_forces)
+    stats = rollout_lib.episode_stats(rollout.env, rs)
+    rows = []
+    for i, episode in enumerate(batch):
+      rows.append(dict(episode, **(extra or {}), seed=seed,
+                       success=bool(stats.success[i]), diverged=bool(stats.diverged[i]),
+                       primitives_done=int(stats.primitives_done[i]),
+                       finish_step=int(stats.finish_step[i]), steps=int(stats.steps[i]),
+                       applied_force_se=float(stats.applied_force_se[i]),
+                       grip_force_se=float(stats.grip_force_se[i]),
+                       keyframes=int(stats.keyframes[i]),
+                       low_confidence_steps=int(stats.low_confidence_steps[i])))
+    if jsonl_path:
+      with open(jsonl_path, "a") as f:
+        f.writelines(json.dumps(r) + "\n" for r in rows)
+    if on_frames is not None and frames is not None:
+      on_frames(batch, frames)
+    records += rows
+  return records
+
+
+# ---------------------------------------------------------------------------------------------
+# Compiled rollouts per trained config, and the trainer's closed-loop hook.
+
+_ROLLOUTS = {}  # compiled rollouts by (model config, rollout config, dataset): reused in-process
+
+
+def rollout_for(config, rollout_config: rollout_lib.RolloutConfig, encoder=None):
+  """(Rollout, prompt table) for a trained config; the table covers the dataset's prompts.
+
+  Rollouts are cached per (model config, rollout config, dataset, encoder), so a second call
+  (another variant with the same architecture, the trainer's hook after a test) skips compiling.
+  """
+  import json  # pylint: disable=g-import-not-at-top
+  from fsjax.data import pipeline  # pylint: disable=g-import-not-at-top
+  from fsjax.models import text  # pylint: disable=g-import-not-at-top
+  _, info = pipeline.open_dataset(config)
+  if info.image_size[0] != info.image_size[1]:
+    raise ValueError(f"rollouts render square images; the dataset is {info.image_size}")
+  key = (json.dumps(config.model.to_dict(), sort_keys=True, default=str), rollout_config,
+         info.data_dir, json.dumps(config.text.to_dict(), sort_keys=True), id(encoder))
+  if key not in _ROLLOUTS:
+    prompts, unseen = rollout_lib.prompt_vocabulary(info.prompts)
+    if unseen:
+      print(f"Note: {len(unseen)} rollout prompt(s) never appear in the training data: "
+            f"{unseen[:4]}{'...' if len(unseen) > 4 else ''}")
+    table = text.PromptTable(encoder or text.build_text_encoder(config.text), prompts)
+    _ROLLOUTS[key] = rollout_lib.Rollout(config, rollout_config,
+                                         rollout_lib.prompt_id_grid(table.prompts),
+                                         info.image_size[0], table=table)
+  rollout = _ROLLOUTS[key]
+  return rollout, rollout.table
+
+
+def closed_loop_rollout_config(config) -> rollout_lib.RolloutConfig:
+  """The trainer hook's rollouts: config.eval.max_steps in one scan, 2 envs recorded."""
+  steps = int(config.eval.max_steps)
+  return rollout_lib.RolloutConfig(max_steps=steps, chunk_steps=steps,
+                                   video_envs=min(2, int(config.eval.num_envs)))
+
+
+def closed_loop_summary(config, params, workdir: str) -> Optional[dict]:
+  """Success rate per task on unseen instances, `config.eval.rollouts_per_task` episodes each.
+
+  Quick by design (the trainer's end-of-run check); `experiments.evaluate_policy` is the full
+  evaluation. Episodes go to `<workdir>/closed_loop.jsonl`, the first two as mp4 to
+  `<workdir>/videos/`. None when rollouts_per_task is 0.
+  """
+  import os  # pylint: disable=g-import-not-at-top
+  from experiments import evaluate_policy  # pylint: disable=g-import-not-at-top
+  trials = int(config.eval.rollouts_per_task)
+  if trials <= 0:
+    return None
+  rc = closed_loop_rollout_config(config)
+  rollout, table = rollout_for(config, rc)
+  plan = plan_episodes(tasks_lib.TASK_NAMES, ["unseen"], trials)
+  path = os.path.join(workdir, "closed_loop.jsonl")
+  open(path, "w").close()
+  saver = evaluate_policy.VideoSaver(os.path.join(workdir, "videos"), rc.video_envs,
+                                     rollout.env.config.ctrl_dt)
+  records = run_episodes(rollout, params, table.tokens, table.mask, plan,
+                         num_envs=min(int(config.eval.num_envs), len(plan)), seed=config.seed,
+                         jsonl_path=path, on_frames=saver)
+  rates = {t: float(np.mean([r["success"] for r in records if r["task"] == t]))
+           for t in tasks_lib.TASK_NAMES}
+  return rates | {"all": float(np.mean([r["success"] for r in records]))}
