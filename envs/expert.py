@@ -42,7 +42,10 @@ class ExpertConfig:
   # against the slide's 7 N; closing only to its width leaves 3-6 N, which slips.
   drawer_grip_force: float = 14.0
   switch_force: float = 5.0     # N, beyond the rocker's ~3 N toggle threshold
-  drawer_force: float = 7.5     # N, the slide's friction (7 N) and damping felt while pulling
+  # N along the pull: the slide's 7 N of friction plus its damping at the servo's pace, as felt
+  # (8.5-11 N in traces). With 7.5 N the force term ended the pull at 10.3-10.9 cm of opening,
+  # just past the 10 cm counted as open; with 9 N at 11.6-12.9 cm (CPU traces, 8 episodes).
+  drawer_force: float = 9.0
   pad_clearance: float = 0.012  # m, pad centre above its flat bottom at the held wrist pitch
   thin: float = tasks.THIN_HALF_HEIGHT  # m, objects with a smaller half height are "thin"
   open_margin: float = 0.04     # m, aperture beyond the object's width before grasping
