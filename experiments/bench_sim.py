@@ -41,7 +41,6 @@ _SCENE = flags.DEFINE_string("scene", "", "MJCF path; '' = the project scene (re
 _EXPERT = flags.DEFINE_string("expert_batches", "", "batch sizes of the scripted-expert table "
                               "('' = skip it)")
 _ITERATIONS = flags.DEFINE_integer("solver_iterations", 6, "solver iterations (expert table)")
-_CHUNK = 40  # control steps per timed expert call, as envs/generate.py runs them
 
 _REFERENCE = pathlib.Path("/work/shared/reference/stretch3_mjx_scene.xml")
 
@@ -122,13 +121,15 @@ def expert_rates(batches, image_size: int, iterations: int):
   """Prints env physics steps/s of scripted-expert episodes (contacts) per batch size."""
   from envs import env as env_lib  # pylint: disable=g-import-not-at-top
   from envs import expert as expert_lib  # pylint: disable=g-import-not-at-top
+  from envs import generate  # pylint: disable=g-import-not-at-top
   from envs import tasks  # pylint: disable=g-import-not-at-top
+  steps = generate.CHUNK_STEPS  # control steps per timed call, as the generator runs them
   env = env_lib.StretchEnv(env_lib.EnvConfig(image_height=image_size, image_width=image_size,
                                              solver_iterations=iterations))
   expert = expert_lib.Expert(env)
   reset = jax.jit(jax.vmap(env.reset))
   chunk = jax.jit(jax.vmap(lambda s: jax.lax.scan(lambda s, _: expert.step(s), s, None,
-                                                  length=_CHUNK)[0]))
+                                                  length=steps)[0]))
   print(f"\nscripted expert, {env.config.substeps} substeps per control step, {iterations} "
         f"solver iterations")
   print(f"{'batch':>6} {'s per chunk':>12} {'env physics steps/s':>20}")
@@ -142,7 +143,7 @@ def expert_rates(batches, image_size: int, iterations: int):
       state = chunk(state)
     jax.block_until_ready(state)
     seconds = (time.perf_counter() - start) / 3
-    print(f"{b:>6} {seconds:>12.2f} {b * _CHUNK * env.config.substeps / seconds:>20.1f}",
+    print(f"{b:>6} {seconds:>12.2f} {b * steps * env.config.substeps / seconds:>20.1f}",
           flush=True)
 
 

@@ -90,22 +90,20 @@ def run_oracle(task_names, episodes: int, split: str, seed: int, batch: int = 0,
   split_id = 0 if split == "train" else 1
   plan_task = np.repeat([tasks_lib.task_id(n) for n in task_names], episodes)
   plan_episode = np.tile(np.arange(episodes), len(task_names)) + 1000 * plan_task
-  groups = ([np.arange(len(plan_task))] if mix_tasks else
-            np.split(np.arange(len(plan_task)), len(task_names)))
+  # (progress label, episode indices) per batch group: all tasks at once, or one task each.
+  groups = ([("all tasks", np.arange(len(plan_task)))] if mix_tasks else
+            list(zip(task_names, np.split(np.arange(len(plan_task)), len(task_names)))))
   runners = [expert.EpisodeRunner(ctl.ControllerConfig(use_forces=use)) for use in (True, False)]
   success = {}
   for error in goal_errors:
     for arm, runner in zip(arm_names(error), runners):
       success[arm] = np.zeros(len(plan_task), bool)
-      for group in groups:
+      for label, group in groups:
         for chunk in np.array_split(group, -(-len(group) // (batch or len(group)))):
           out = runner.run(seed, plan_task[chunk], np.full(len(chunk), split_id),
                            episode_ids=plan_episode[chunk], goal_error=error)
           success[arm][chunk] = np.asarray(out.success)
-        if not mix_tasks:
-          name = task_names[int(group[0]) // episodes]
-          print(f"{name}, {arm}: {success[arm][group].sum()}/{len(group)}", flush=True)
-      print(f"{arm}: {success[arm].sum()}/{len(plan_task)}", flush=True)
+        print(f"{label}, {arm}: {success[arm][group].sum()}/{len(group)}", flush=True)
   return {name: {arm: (int(ok[i * episodes:(i + 1) * episodes].sum()), episodes)
                  for arm, ok in success.items()}
           for i, name in enumerate(task_names)}
