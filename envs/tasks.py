@@ -24,6 +24,8 @@ SPLITS = ("seen", "unseen")
 # Objects with a smaller half height are thin (keys, paperclip): picked by pressing the pads on
 # the table and sliding them under the edges.
 THIN_HALF_HEIGHT = 0.006
+# Every fixture's yaw in the world, the same in the model (scene.xml) and in mocap_quat.
+FIXTURE_YAW = np.pi
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,17 +125,17 @@ class TaskParams:
   geom_rgba: jax.Array       # (ngeom, 4)
   body_mass: jax.Array       # (nbody,)
   body_inertia: jax.Array    # (nbody, 3)
-  # Fixture poses as model body poses: MJX's kinematics places a mocap body from mocap_pos but
-  # its children (the drawer, the switch rocker) from the model's body_pos, so both must agree.
+  # Fixture positions as model body positions: MJX's kinematics places a mocap body from
+  # mocap_pos but its children (the drawer, the switch rocker) from the model's body_pos, so both
+  # must agree. Their orientation is the model's FIXTURE_YAW for every env (see sample_task).
   body_pos: jax.Array        # (nbody, 3)
-  body_quat: jax.Array       # (nbody, 4)
 
 
 def apply_instance(model: mjx.Model, params: TaskParams) -> mjx.Model:
   """The model with this env's object instances."""
   return model.replace(geom_size=params.geom_size, geom_rgba=params.geom_rgba,
                        body_mass=params.body_mass, body_inertia=params.body_inertia,
-                       body_pos=params.body_pos, body_quat=params.body_quat)
+                       body_pos=params.body_pos)
 
 
 def _yaw_quat(yaw):
@@ -184,6 +186,10 @@ class TaskSampler:
     self._parked = np.asarray(mj_model.qpos0, np.float32)[
         np.array(index.object_qpos)[:, None] + np.arange(3)]
     self._parked_mocap = np.asarray(mj_model.body_pos[np.array(index.fixture_body)], np.float32)
+    fixture_quat = mj_model.body_quat[np.array(index.fixture_body)]
+    if not np.allclose(fixture_quat, _yaw_quat(np.float32(FIXTURE_YAW)), atol=1e-6):
+      raise ValueError(f"the scene's fixture bodies must have yaw FIXTURE_YAW={FIXTURE_YAW:.4f} "
+                       f"(quat 0 0 0 1), got quats {fixture_quat.tolist()}")
     assert self._scale.shape == (n, 5, 3)
     # Grasp centre and camera in the base frame at lift 0 depend only on pitch (yaw, roll = 0):
     # tabulate them once so sampling needs no kinematics pass.
@@ -254,19 +260,23 @@ class TaskSampler:
     # range (beyond it the target is out of reach and the approach stalls at the stop).
     arm = jax.random.uniform(u[3], (), minval=0.05, maxval=jp.minimum(0.3, 0.46 - ahead))
     lateral = jax.random.uniform(u[4], (), minval=-0.05, maxval=0.05)
-    yaw = jp.pi + jax.random.uniform(u[5], (), minval=-0.35, maxval=0.35)
+    # Heading: +-0.35 rad for picks; for fixture tasks +-0.15 rad about the fixture's fixed
+    # FIXTURE_YAW, the fixture's yaw relative to the robot (a per-env fixture body_quat would
+    # triple the cost of every MJX step).
+    spread = jp.where(kind == PICK, 0.35, 0.15)
+    yaw = FIXTURE_YAW + spread * jax.random.uniform(u[5], (), minval=-1.0, maxval=1.0)
     grasp0 = jp.stack([jp.interp(pitch, jp.asarray(self._pitch_grid),
                                  jp.asarray(self._grasp_at_pitch[:, k])) for k in range(3)])
     grasp0 = grasp0 + jp.array([0.0, -1.0, 0.0]) * arm  # arm extends along -y
 
-    # The action point on the table (fixtures rotate with the robot, front towards it).
+    # The action point on the table (fixtures face the robot, front towards it).
     t = jax.random.split(keys[3], 3)
     table_xy = jp.stack([jax.random.uniform(t[0], (), minval=-0.3, maxval=0.3),
                          jax.random.uniform(t[1], (), minval=-0.2, maxval=0.15)])
     # The fixture's +y (its front) is the base's +y, against the arm's -y extension: it faces the
     # hand. (yaw + pi turned the front away: the hand met the switch plate's back and pushed the
     # drawer open from inside the cabinet shell.)
-    fixture_yaw = yaw + jax.random.uniform(t[2], (), minval=-0.15, maxval=0.15)
+    fixture_yaw = jp.float32(FIXTURE_YAW)
     palm_lift = jax.random.uniform(keys[4], (), minval=sc.PALM_HEIGHT_RANGE[0],
                                    maxval=sc.PALM_HEIGHT_RANGE[1])
     action_local = jp.asarray(_FIXTURE_ACTION_POINT)[jp.maximum(target_fixture, 0)]
@@ -283,15 +293,13 @@ class TaskSampler:
 
     # Fixtures: the target one moves so its action point is the target point; others stay parked.
     mocap_pos = jp.asarray(self._parked_mocap)
-    mocap_quat = jp.tile(jp.array([1.0, 0.0, 0.0, 0.0]), (len(sc.FIXTURES), 1))
+    mocap_quat = jp.tile(_yaw_quat(fixture_yaw), (len(sc.FIXTURES), 1))
     fixture_origin = jp.concatenate([
         table_xy - _rot2(fixture_yaw, action_local[:2]),
         jp.asarray(sc.TABLE_HEIGHT + fixture_height)[None]])
     for j, mocap in enumerate(idx.fixture_mocap):
       chosen = target_fixture == j
       mocap_pos = mocap_pos.at[mocap].set(jp.where(chosen, fixture_origin, mocap_pos[mocap]))
-      mocap_quat = mocap_quat.at[mocap].set(
-          jp.where(chosen, _yaw_quat(fixture_yaw), mocap_quat[mocap]))
 
     # Objects: target on the table (pick) or in the hand (place); some others as distractors.
     n = len(sc.OBJECTS)
@@ -353,9 +361,7 @@ class TaskSampler:
         target_fixture=target_fixture, target_point=target_point, object_start=pos,
         geom_size=geom_size, geom_rgba=geom_rgba, body_mass=body_mass, body_inertia=body_inertia,
         body_pos=jp.asarray(m.body_pos, jp.float32).at[fixture_body].set(
-            mocap_pos[fixture_mocap]),
-        body_quat=jp.asarray(m.body_quat, jp.float32).at[fixture_body].set(
-            mocap_quat[fixture_mocap]))
+            mocap_pos[fixture_mocap]))
     return params, qpos, ctrl, mocap_pos, mocap_quat
 
   def place_held_object(self, params: TaskParams, data: mjx.Data) -> mjx.Data:

@@ -85,8 +85,12 @@
             rgba="0.9 0.9 0.85 1"/>
     </body>
 
-    <!-- Fixtures: mocap bodies. Local frame: origin on the table surface, +y faces the robot. -->
-    <body name="trash_can" mocap="true" pos="-4 4 0.74" childclass="fixture">
+    <!-- Fixtures: mocap bodies. Local frame: origin on the table surface, +y faces the robot.
+         Every fixture is turned by yaw pi (quat 0 0 0 1) in the model and in mocap_quat alike:
+         MJX places a mocap body's children (the drawer, the rocker) from the model's body_quat,
+         and a per-env body_quat makes every physics step about 3x slower, so the robot's heading
+         is what is randomised relative to the fixture (envs/tasks.py). -->
+    <body name="trash_can" mocap="true" pos="-4 4 0.74" quat="0 0 0 1" childclass="fixture">
       <geom name="trash_can_wall_front" class="receptacle" size="0.11 0.005 0.08" pos="0 0.105 0.08"/>
       <geom name="trash_can_wall_back" class="receptacle" size="0.11 0.005 0.08" pos="0 -0.105 0.08"/>
       <geom name="trash_can_wall_left" class="receptacle" size="0.005 0.1 0.08" pos="-0.105 0 0.08"/>
@@ -94,7 +98,7 @@
       <geom name="trash_can_bottom" type="box" size="0.1 0.1 0.002" pos="0 0 0.002"
             rgba="0.2 0.35 0.25 1"/>
     </body>
-    <body name="human_hand" mocap="true" pos="-4 5 0.9" childclass="fixture">
+    <body name="human_hand" mocap="true" pos="-4 5 0.9" quat="0 0 0 1" childclass="fixture">
       <geom name="palm" class="support" size="0.045 0.05 0.012" rgba="0.87 0.7 0.58 1"/>
       <!-- What the person feels: normal force on the palm's top face (the handover's check). -->
       <site name="palm_touch" type="box" size="0.046 0.051 0.006" pos="0 0 0.012" rgba="0 0 1 0"/>
@@ -111,7 +115,7 @@
       <geom name="forearm" type="capsule" size="0.03 0.15" pos="0 -0.2 -0.01"
             quat="0.707107 0.707107 0 0" rgba="0.3 0.35 0.5 1"/>
     </body>
-    <body name="switch_panel" mocap="true" pos="-4 6 0.74" childclass="fixture">
+    <body name="switch_panel" mocap="true" pos="-4 6 0.74" quat="0 0 0 1" childclass="fixture">
       <geom name="switch_stand" type="box" size="0.1 0.01 0.15" pos="0 -0.02 0.15"
             rgba="0.85 0.85 0.8 1"/>
       <geom name="switch_plate" class="finger_fixture" size="0.045 0.006 0.065" pos="0 -0.004 0.2"
@@ -124,7 +128,7 @@
               pos="0 0.003 0" mass="0.02" rgba="0.9 0.9 0.9 1"/>
       </body>
     </body>
-    <body name="drawer_cabinet" mocap="true" pos="-4 7 0.74" childclass="fixture">
+    <body name="drawer_cabinet" mocap="true" pos="-4 7 0.74" quat="0 0 0 1" childclass="fixture">
       <geom name="cabinet_shell" type="box" size="0.16 0.15 0.09" pos="0 0 0.09"
             rgba="0.55 0.55 0.6 1"/>
       <!-- Friction on the slide: a grip that only closes to the handle's width slips off the
