@@ -153,8 +153,13 @@ class StretchEnv:
     model = tasks.apply_instance(self.model, params)
     data = self._data0.replace(qpos=qpos, ctrl=ctrl, mocap_pos=mocap_pos, mocap_quat=mocap_quat)
     data = self.sampler.place_held_object(params, mjx.kinematics(model, data))
-    data = self._physics(model, data, self.config.settle_steps)
-    data = mjx.forward(model, data)
+    # The settled state is what `step` returns too: mjx.step leaves the positions, sensors and
+    # contacts of its last forward pass, one physics step before the integrated qpos. Another
+    # mjx.forward here would compile a second copy of the whole pipeline (35 s on 2 cores).
+    if self.config.settle_steps:
+      data = self._physics(model, data, self.config.settle_steps)
+    else:
+      data = mjx.forward(model, data)
     # The settled pose is the start: objects' rest positions become the lift reference.
     obj_pos = data.xpos[np.array(self.index.object_body)]
     params = params.replace(object_start=obj_pos)

@@ -152,7 +152,10 @@ class Rollout:
     self._base_body = mujoco.mj_name2id(self.env.mj_model, mujoco.mjtObj.mjOBJ_BODY, "base")
     self._num_primitives = jp.asarray(self.env.num_primitives)
     self._intrinsics = self._model_intrinsics()
-    self.reset = jax.jit(self._reset)
+    # The env reset is jitted on its own, as envs.generate jits it: with a persistent compilation
+    # cache, a run that generated its dataset reuses the program (a minute on 2 cores).
+    self._env_reset = jax.jit(jax.vmap(self.env.reset))
+    self._initial = jax.jit(self._initial_state)
     self._scans = {}  # (chunk length, batch size) -> jitted scan
 
   # ----------------------------------------------------------------------------- inputs --
@@ -174,9 +177,12 @@ class Rollout:
     return rgb, depth[:, index[:, None], index[None, :]]
 
   # ------------------------------------------------------------------------------ reset --
-  def _reset(self, rngs, task_ids, split_ids) -> RolloutState:
-    env_state = jax.vmap(self.env.reset)(rngs, task_ids, split_ids)
-    b = task_ids.shape[0]
+  def reset(self, rngs, task_ids, split_ids) -> RolloutState:
+    """Batched initial states: rngs (B, 2) keys, task_ids and split_ids (B,) int32."""
+    return self._initial(self._env_reset(rngs, task_ids, split_ids))
+
+  def _initial_state(self, env_state: env_lib.EnvState) -> RolloutState:
+    b = env_state.primitive_index.shape[0]
     zf, zi = jp.zeros((b,), jp.float32), jp.zeros((b,), jp.int32)
     return RolloutState(
         env=env_state, goal_tips_world=jp.zeros((b, 2, 3)), goal_force_world=jp.zeros((b, 3)),
