@@ -38,7 +38,7 @@ class GenerateConfig:
   seconds: float = 9.6          # episode length, 4 chunks (the slowest tasks may end early)
 
 
-# The default small CPU dataset used by `python train.py` (about 5 minutes on 2 cores).
+# The default small CPU dataset used by `python train.py` (about 4 minutes on 2 cores).
 DEFAULT = GenerateConfig()
 DEFAULT_CACHE = pathlib.Path(os.environ.get("FSJAX_CACHE", "~/.cache/fsjax")).expanduser()
 

@@ -1,15 +1,13 @@
 """The embedded default: a CPU-sized ForceSight at 64x64 on the small simulated dataset.
 
 Command: python train.py            (this config, the default sim dataset, CPU)
-Runtime: about 8 minutes on 2 CPU cores the first time: data generation (about 5, once),
-  training (2), the offline evaluation and a 10-episode closed-loop check. The model's size is the
-  dataset's render size (envs.generate's default, 64 px), so rollouts feed the model what training
-  saw, without resizing.
+Runtime: about 10 minutes on 2 CPU cores the first time: data generation (about 4, once),
+  training (about 3.5), the offline evaluation and a 10-episode closed-loop check. The model's
+  size is the dataset's render size (envs.generate's default, 64 px), so rollouts feed the model
+  what training saw, without resizing.
 Expected: held-out average fingertip distance under half the predict-the-training-mean baseline;
-  measured 0.0424 m vs 0.0912 m (0.46 of it) on 2026-12-15 on the scene of commit c6fa961, fresh
-  cache (2-core CPU; 14 min 19 s end to end while an oracle run shared the cores, so not a timing);
-  closed loop 0/10. On the previous scene, alone: 0.0373 m vs 0.0904 m in 7 min 38 s. With the
-  original's 1 px disc and a constant rate it was 0.0599 m vs 0.0927 m (0.65).
+  measured 0.0414 m vs 0.0929 m (0.45 of it) on 2026-12-16 at commit 4576aeb, fresh clone and
+  cache, alone on a 2-core CPU, 9 min 46 s end to end; closed loop 0/10.
 """
 from fsjax.configs import common
 
