@@ -270,7 +270,7 @@ class TaskSampler:
     grasp0 = grasp0 + jp.array([0.0, -1.0, 0.0]) * arm  # arm extends along -y
 
     # The action point on the table (fixtures face the robot, front towards it).
-    t = jax.random.split(keys[3], 3)
+    t = jax.random.split(keys[3], 3)  # t[2] drew the old fixture yaw; kept, so table_xy is unchanged
     table_xy = jp.stack([jax.random.uniform(t[0], (), minval=-0.3, maxval=0.3),
                          jax.random.uniform(t[1], (), minval=-0.2, maxval=0.15)])
     # The fixture's +y (its front) is the base's +y, against the arm's -y extension: it faces the
