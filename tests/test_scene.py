@@ -111,3 +111,14 @@ def test_task_table_and_keyword_rule():
     tasks.split_id("validation")
   with pytest.raises(ValueError, match="no primitive keyword"):
     tasks.primitives_for_prompt("juggle the apple")
+
+
+def test_task_sampler_rejects_fixtures_with_another_yaw():
+  # MJX places a mocap fixture's children from the model's body pose, so the scene's fixture yaw
+  # and the sampler's mocap_quat must be the same constant.
+  model = scene.load_mj_model()
+  index = scene.scene_index(model)
+  tasks.TaskSampler(model, index)  # the shipped scene agrees with FIXTURE_YAW
+  model.body_quat[index.fixture_body[0]] = (1.0, 0.0, 0.0, 0.0)
+  with pytest.raises(ValueError, match="FIXTURE_YAW"):
+    tasks.TaskSampler(model, index)
