@@ -63,6 +63,11 @@ class ExpertConfig:
   # The pads' bottoms are flat on the table at the held pitch (envs/assets/stretch3.xml), so a
   # thin object is centred between the pad centres.
   thin_lead: float = 0.0        # m, thin object's centre ahead of the pad centroid
+  # A squeezed object moves with the pads, so a grasp keyframe at its centre is out of reach when
+  # the hand stopped off-centre along the fingers (the arm runs up to max_target_lead past the
+  # approach keyframe): the servo drags the object across the table. The pads hold it anywhere
+  # along their 0.022 m half-length, so the grasp keyframe follows the pads within this slack.
+  grasp_slack: float = 0.015    # m along the fingers
 
 
 @struct.dataclass
@@ -151,6 +156,8 @@ class Expert:
     pressing = thin & (near_obj | (prim >= 1))
     grasp_z = jp.maximum(obj_pos[2], table_grip) + jp.where(thin & ~pressing, c.hover, 0.0)
     grasp = jp.concatenate([grasp_xy, grasp_z[None]])
+    along = jp.clip(jp.dot(tips_xy - grasp_xy, forward[:2]), -c.grasp_slack, c.grasp_slack)
+    grasp = grasp + jp.where((prim == 1) & ~thin, along, 0.0) * forward
     lift = jp.concatenate([start[:2], (jp.maximum(start[2], table_grip) + c.lift_height)[None]])
     press = jp.where(pressing, c.press_force, 0.0) * ez
     # A squeeze also loads the wrist (the object's friction on the table); only a thin object's
