@@ -68,9 +68,12 @@
       <geom name="keys" type="box" size="0.028 0.012 0.003" mass="0.04"
             rgba="0.75 0.72 0.5 1"/>
     </body>
+    <!-- 4 mm thick, more than a wire clip: squeezed across its width, the clip rolls about its
+         long axis (the fingers' axis, where the pad contacts line up) unless the side faces it
+         is held by are tall enough; at 2.4 mm it rolled out during the lift in 2 of 10 episodes. -->
     <body name="paperclip" pos="4.9 4.0 0.8" childclass="object">
       <freejoint name="paperclip"/>
-      <geom name="paperclip" type="box" size="0.017 0.005 0.0012" mass="0.005"
+      <geom name="paperclip" type="box" size="0.017 0.005 0.002" mass="0.005"
             rgba="0.75 0.75 0.8 1"/>
     </body>
     <body name="hand_sanitizer" pos="5.2 4.0 0.8" childclass="object">
