@@ -52,6 +52,23 @@ def test_thin_objects_are_pressed_onto_the_table(setup):
   assert world.width[tasks.task_id("turn_off_switch")] == pytest.approx(0.01)
 
 
+def test_grasp_keyframe_follows_the_pads_along_the_fingers(setup):
+  _, expert, states = setup
+  approach = jax.jit(jax.vmap(expert.world_goal))(states)
+  grasp = jax.jit(jax.vmap(expert.world_goal))(
+      states.replace(primitive_index=jnp.ones_like(states.primitive_index)))
+  tips_xy = np.asarray(states.data.site_xpos[:, expert._tips].mean(1)[:, :2])
+  slack = expert.config.grasp_slack
+  for name in ("pick_apple", "pick_cup"):  # tips 0.1-0.3 m away at reset: the slack is used up
+    i = tasks.task_id(name)
+    shift = np.asarray(grasp.centroid[i] - approach.centroid[i])
+    assert np.linalg.norm(shift[:2]) == pytest.approx(slack, abs=1e-5) and shift[2] == 0.0
+    assert np.dot(shift[:2], tips_xy[i] - np.asarray(approach.centroid[i, :2])) > 0
+  for name in ("pick_keys", "pick_paperclip"):  # a thin object is held where it lies
+    i = tasks.task_id(name)
+    np.testing.assert_array_equal(grasp.centroid[i, :2], approach.centroid[i, :2])
+
+
 def test_goal_height_offsets_move_only_the_keyframe_height(setup):
   env, expert, states = setup
   rngs = jax.vmap(jax.random.PRNGKey)(jnp.arange(tasks.NUM_TASKS))
