@@ -25,7 +25,6 @@ import jax.numpy as jp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
 from envs import controller as ctl
 from envs import env as env_lib
