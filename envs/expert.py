@@ -155,8 +155,9 @@ class Expert:
     pressing = thin & (near_obj | (prim >= 1))
     grasp_z = jp.maximum(obj_pos[2], table_grip) + jp.where(thin & ~pressing, c.hover, 0.0)
     grasp = jp.concatenate([grasp_xy, grasp_z[None]])
+    squeezing = (prim == 1) & ~thin  # a grasp that only the grip force holds
     along = jp.clip(jp.dot(tips_xy - grasp_xy, forward[:2]), -c.grasp_slack, c.grasp_slack)
-    grasp = grasp + jp.where((prim == 1) & ~thin, along, 0.0) * forward
+    grasp = grasp + jp.where(squeezing, along, 0.0) * forward
     lift = jp.concatenate([start[:2], (jp.maximum(start[2], table_grip) + c.lift_height)[None]])
     press = jp.where(pressing, c.press_force, 0.0) * ez
     # A squeeze also loads the wrist (the object's friction on the table); only a thin object's
@@ -166,7 +167,7 @@ class Expert:
                        jp.maximum(c.max_aperture, 2 * half_width)),
             jp.where(prim >= 2, -weight * ez, press),
             jp.where(prim == 0, 0.0, c.grip_force),
-            (prim == 1) & ~thin)
+            squeezing)
 
     # Place: the held object over the can (or on the palm, pressed), then open.
     fixture = jp.maximum(p.target_fixture, 0)
