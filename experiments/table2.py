@@ -88,6 +88,17 @@ def shared_text_encoder(encoder):
     text.build_text_encoder = original
 
 
+def rollout_key(config) -> str:
+  """Variants with equal keys (one architecture) share one compiled rollout.
+
+  The initial weights are not part of the architecture: "w/o pre-training" shares ForceSight's.
+  """
+  from fsjax import train_lib  # pylint: disable=g-import-not-at-top
+  model = train_lib.config_to_json(config.model)
+  model.pop("pretrained_npz", None)
+  return json.dumps(model, sort_keys=True)
+
+
 def paired(records_a, records_b) -> dict:
   """Outcome pairs of two arms over the same episode ids."""
   b = {r["episode_id"]: r["success"] for r in records_b}
@@ -183,7 +194,7 @@ def run(out: str, quick: bool, settings: dict) -> list:
   chosen = [v for v in VARIANTS if s["variants"] == "all" or v[0] in s["variants"].split(",")]
   rc = rollout_lib.RolloutConfig(
       max_steps=max(1, int(round(s["max_seconds"] / env_lib.EnvConfig().ctrl_dt))),
-      chunk_steps=0 if quick else 40)
+      chunk_steps=0 if quick else 40, video_envs=min(s["videos"], s["num_envs"]))
   tasks = generate.parse_tasks(s["tasks"])
   rows, reports, rollouts, records = [], {}, {}, {}
   with shared_text_encoder(encoder):
@@ -196,13 +207,14 @@ def run(out: str, quick: bool, settings: dict) -> list:
         reports[workdir_name] = train.train_and_evaluate(config, workdir)
       report = reports[workdir_name]
       params, _ = train_lib.load_params(workdir, config, "best")
-      key = json.dumps(train_lib.config_to_json(config.model), sort_keys=True)
+      key = rollout_key(config)
       if key not in rollouts:  # variants with one architecture share the compiled rollout
         rollouts[key] = episodes_lib.rollout_for(config, rc, encoder)[0]
       print(f"=== {name}: closed loop, {s['trials']} trial(s) x {len(tasks)} task(s)", flush=True)
       summary, records[name] = evaluate_policy.evaluate(
           config, params, os.path.join(out, "closed_loop", name.replace("/", "").replace(" ", "_")),
-          rc, tasks, ("unseen",), s["trials"], s["num_envs"], s["seed"], rollout=rollouts[key],
+          rc, tasks, ("unseen",), s["trials"], s["num_envs"], s["seed"], videos=s["videos"],
+          rollout=rollouts[key],
           extra={"variant": name}, use_forces=name != "w/o forces", quiet=quick)
       init = ("AugReg npz" if config.model.pretrained_npz else "random")
       rows.append(dict(variant=name, offline=report["model"]["all"], init=init,
@@ -253,6 +265,8 @@ def _define_flags():
   flags.DEFINE_integer("num_envs", 50, "Envs per vmapped rollout batch.")
   flags.DEFINE_float("max_seconds", 14.0, "Rollout timeout, simulated seconds.")
   flags.DEFINE_integer("seed", 0, "Seed of the rollouts' initial conditions.")
+  flags.DEFINE_integer("videos", 0, "Episodes per variant saved as mp4 under "
+                       "closed_loop/<variant>/videos (the first envs of each batch).")
   flags.DEFINE_string("pretrained_npz", "", "AugReg .npz for every row but 'w/o pre-training'.")
   flags.DEFINE_string("prompt_embeddings", "", "Precomputed text embeddings (.npz).")
   flags.DEFINE_string("write_prompt_embeddings", "", "Write the embeddings of every prompt to this "
@@ -268,7 +282,7 @@ def main(argv):
   FLAGS = flags.FLAGS
   settings = {k: FLAGS[k].value for k in (
       "model_config", "data_dir", "episodes", "image_size", "steps", "batch_size", "trials", "tasks",
-      "num_envs", "max_seconds", "seed", "pretrained_npz", "prompt_embeddings", "variants")}
+      "num_envs", "max_seconds", "seed", "videos", "pretrained_npz", "prompt_embeddings", "variants")}
   if FLAGS.quick:
     settings.update({k: v for k, v in QUICK.items() if not FLAGS[k].present})
   start = time.time()

@@ -19,3 +19,17 @@ os.environ["JAX_COMPILATION_CACHE_DIR"] = (os.environ.get("FSJAX_TEST_XLA_CACHE"
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="module", autouse=True)
+def fresh_trace_caches():
+  """Each module traces as a fresh process would, so its programs hit the cache above.
+
+  The lowered program of one function depends on what the process traced before it: jax's
+  bounded tracing caches decide which inner functions the module shares, and so its hash. Without
+  this, a rollout compiled by two modules is compiled twice (minutes on CI).
+  """
+  jax.clear_caches()
+  yield

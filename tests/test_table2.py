@@ -11,18 +11,22 @@ import data_fixtures  # noqa: E402
 from experiments import table2
 
 
-# Every row but "w/o text cond.": each architecture costs an MJX rollout compile (minutes on CI);
-# w/o depth keeps a second architecture in the run, the text-free model is covered by test_models.
-QUICK_VARIANTS = ("ForceSight", "w/o forces", "w/o augmentation", "w/o depth", "w/o pre-training")
+# The rows of ForceSight's architecture: a second architecture would cost a second MJX rollout
+# compile (minutes on CI). Which rows share a rollout is checked below; the depth-free and text-free
+# models are covered by test_models.
+QUICK_VARIANTS = ("ForceSight", "w/o forces", "w/o augmentation", "w/o pre-training")
 
 
 @pytest.fixture(scope="module")
 def quick_table(tmp_path_factory):
   root = tmp_path_factory.mktemp("table2")
   data_dir = data_fixtures.write_synthetic_dataset(root / "data", num_examples=12, image_size=32)
-  settings = dict(table2.QUICK, model_config="", data_dir=os.fspath(data_dir), tasks="pick_apple,open_drawer",
-                  steps=4, trials=2, num_envs=4, max_seconds=0.12, seed=0, pretrained_npz="",
-                  prompt_embeddings="", variants=",".join(QUICK_VARIANTS))
+  # Batch size, envs, steps and videos as in test_rollout's checkpoint and closed loop, so that the
+  # train step and the rollout come from the run's compilation cache.
+  settings = dict(table2.QUICK, model_config="", data_dir=os.fspath(data_dir),
+                  tasks="pick_apple,open_drawer", steps=6, batch_size=4, trials=2, num_envs=2,
+                  max_seconds=0.24, seed=0, videos=2, pretrained_npz="", prompt_embeddings="",
+                  variants=",".join(QUICK_VARIANTS))
   out = os.fspath(root / "out")
   rows = table2.run(out, quick=True, settings=settings)
   return out, rows
@@ -45,6 +49,20 @@ def test_every_row_and_column(quick_table):
   assert os.path.getsize(os.path.join(out, "table2.png")) > 1000
   results = json.load(open(os.path.join(out, "results.json")))
   assert results["paired_forces"]["episodes"] == 4
+  videos = os.listdir(os.path.join(out, "closed_loop", "ForceSight", "videos"))
+  assert len([v for v in videos if v.endswith(".mp4")]) == 2
+
+
+def test_rows_of_one_architecture_share_a_rollout():
+  keys = {}
+  for name, _, overrides in table2.VARIANTS:
+    config = table2.base_config("", quick=True)
+    config.model.pretrained_npz = "augreg.npz"  # as in a full run
+    table2.apply_overrides(config, overrides)
+    keys[name] = table2.rollout_key(config)
+  shared = {n for n in keys if keys[n] == keys["ForceSight"]}
+  assert shared == {"ForceSight", "w/o forces", "w/o augmentation", "w/o pre-training"}
+  assert keys["w/o depth"] != keys["w/o text cond."]
 
 
 def test_paired_episodes_share_initial_conditions(quick_table):
