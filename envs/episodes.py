@@ -80,10 +80,18 @@ def run_episodes(rollout: rollout_lib.Rollout, params, prompt_tokens, prompt_mas
 _ROLLOUTS = {}  # compiled rollouts by (model config, rollout config, dataset): reused in-process
 
 
+def architecture_key(model_config) -> str:
+  """The model config without its initial weights: configs with equal keys share one rollout."""
+  import json  # pylint: disable=g-import-not-at-top
+  model = model_config.to_dict()
+  model.pop("pretrained_npz", None)  # weights are an argument of the rollout, not part of it
+  return json.dumps(model, sort_keys=True, default=str)
+
+
 def rollout_for(config, rollout_config: rollout_lib.RolloutConfig, encoder=None):
   """(Rollout, prompt table) for a trained config; the table covers the dataset's prompts.
 
-  Rollouts are cached per (model config, rollout config, dataset, encoder), so a second call
+  Rollouts are cached per (architecture, rollout config, dataset, encoder), so a second call
   (another variant with the same architecture, the trainer's hook after a test) skips compiling.
   """
   import json  # pylint: disable=g-import-not-at-top
@@ -92,7 +100,7 @@ def rollout_for(config, rollout_config: rollout_lib.RolloutConfig, encoder=None)
   _, info = pipeline.open_dataset(config)
   if info.image_size[0] != info.image_size[1]:
     raise ValueError(f"rollouts render square images; the dataset is {info.image_size}")
-  key = (json.dumps(config.model.to_dict(), sort_keys=True, default=str), rollout_config,
+  key = (architecture_key(config.model), rollout_config,
          info.data_dir, json.dumps(config.text.to_dict(), sort_keys=True), id(encoder))
   if key not in _ROLLOUTS:
     prompts, unseen = rollout_lib.prompt_vocabulary(info.prompts)

@@ -88,17 +88,6 @@ def shared_text_encoder(encoder):
     text.build_text_encoder = original
 
 
-def rollout_key(config) -> str:
-  """Variants with equal keys (one architecture) share one compiled rollout.
-
-  The initial weights are not part of the architecture: "w/o pre-training" shares ForceSight's.
-  """
-  from fsjax import train_lib  # pylint: disable=g-import-not-at-top
-  model = train_lib.config_to_json(config.model)
-  model.pop("pretrained_npz", None)
-  return json.dumps(model, sort_keys=True)
-
-
 def paired(records_a, records_b) -> dict:
   """Outcome pairs of two arms over the same episode ids."""
   b = {r["episode_id"]: r["success"] for r in records_b}
@@ -196,7 +185,7 @@ def run(out: str, quick: bool, settings: dict) -> list:
       max_steps=max(1, int(round(s["max_seconds"] / env_lib.EnvConfig().ctrl_dt))),
       chunk_steps=0 if quick else 40, video_envs=min(s["videos"], s["num_envs"]))
   tasks = generate.parse_tasks(s["tasks"])
-  rows, reports, rollouts, records = [], {}, {}, {}
+  rows, reports, records = [], {}, {}
   with shared_text_encoder(encoder):
     for name, workdir_name, overrides in chosen:
       config = base.copy_and_resolve_references()
@@ -207,14 +196,12 @@ def run(out: str, quick: bool, settings: dict) -> list:
         reports[workdir_name] = train.train_and_evaluate(config, workdir)
       report = reports[workdir_name]
       params, _ = train_lib.load_params(workdir, config, "best")
-      key = rollout_key(config)
-      if key not in rollouts:  # variants with one architecture share the compiled rollout
-        rollouts[key] = episodes_lib.rollout_for(config, rc, encoder)[0]
+      rollout = episodes_lib.rollout_for(config, rc, encoder)[0]  # one per architecture
       print(f"=== {name}: closed loop, {s['trials']} trial(s) x {len(tasks)} task(s)", flush=True)
       summary, records[name] = evaluate_policy.evaluate(
           config, params, os.path.join(out, "closed_loop", name.replace("/", "").replace(" ", "_")),
           rc, tasks, ("unseen",), s["trials"], s["num_envs"], s["seed"], videos=s["videos"],
-          rollout=rollouts[key],
+          rollout=rollout,
           extra={"variant": name}, use_forces=name != "w/o forces", quiet=quick)
       init = ("AugReg npz" if config.model.pretrained_npz else "random")
       rows.append(dict(variant=name, offline=report["model"]["all"], init=init,

@@ -54,12 +54,13 @@ def test_every_row_and_column(quick_table):
 
 
 def test_rows_of_one_architecture_share_a_rollout():
+  from envs import episodes as episodes_lib
   keys = {}
   for name, _, overrides in table2.VARIANTS:
     config = table2.base_config("", quick=True)
     config.model.pretrained_npz = "augreg.npz"  # as in a full run
     table2.apply_overrides(config, overrides)
-    keys[name] = table2.rollout_key(config)
+    keys[name] = episodes_lib.architecture_key(config.model)
   shared = {n for n in keys if keys[n] == keys["ForceSight"]}
   assert shared == {"ForceSight", "w/o forces", "w/o augmentation", "w/o pre-training"}
   assert keys["w/o depth"] != keys["w/o text cond."]
