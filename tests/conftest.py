@@ -33,3 +33,27 @@ def fresh_trace_caches():
   """
   jax.clear_caches()
   yield
+
+
+# One env and one reset batch of all ten tasks, shared by test_env and test_expert: each reset
+# program takes a minute or more to compile on CI, and the batch takes seconds to settle.
+ALL_TASKS_IMAGE = (24, 32)  # height, width: not square, so a swapped axis shows
+
+
+@pytest.fixture(scope="session")
+def all_tasks_env():
+  from envs import env as env_lib  # pylint: disable=g-import-not-at-top
+  height, width = ALL_TASKS_IMAGE
+  return env_lib.StretchEnv(env_lib.EnvConfig(image_height=height, image_width=width,
+                                              settle_steps=40))
+
+
+@pytest.fixture(scope="session")
+def all_tasks_start(all_tasks_env):
+  """Task i in env i, seen and unseen instances alternating."""
+  import jax.numpy as jp  # pylint: disable=g-import-not-at-top
+  from envs import tasks  # pylint: disable=g-import-not-at-top
+  n = tasks.NUM_TASKS
+  rngs = jax.random.split(jax.random.PRNGKey(0), n)
+  splits = jp.arange(n, dtype=jp.int32) % 2
+  return jax.jit(jax.vmap(all_tasks_env.reset))(rngs, jp.arange(n, dtype=jp.int32), splits)

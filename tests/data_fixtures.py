@@ -4,6 +4,8 @@
 `num_examples` examples and split 'test' with max(2, num_examples // 3), named 'forcesight_sim'
 (the default `config.data.name`), and returns the dataset folder. `synthetic_example(rng, i, ...)`
 makes one example, so tests can compare what they read with what was written.
+
+`TINY_RUN` is the one tiny train-then-roll-out run that test_rollout and test_table2 both make.
 """
 from __future__ import annotations
 
@@ -17,6 +19,17 @@ TASK_PRIMITIVES = {
     "turn off the light switch": ("approach", "push"),
 }
 DATASET_NAME = "forcesight_sim"
+
+# Dataset, batch, train steps, envs, control steps and videos of the tiny run. Both modules must
+# use exactly these, so that the second one's train step and closed-loop rollout come from the
+# run's compilation cache: each takes one to two minutes to compile on CI.
+TINY_RUN = dict(num_examples=12, image_size=32, batch_size=4, train_steps=6, num_envs=2,
+                rollout_steps=4, videos=2)
+
+
+def write_tiny_run_dataset(directory):
+  return write_synthetic_dataset(directory, num_examples=TINY_RUN["num_examples"],
+                                 image_size=TINY_RUN["image_size"])
 
 
 def synthetic_example(rng: np.random.Generator, index: int, image_size: int) -> dict:

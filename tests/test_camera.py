@@ -108,7 +108,7 @@ def test_depth_matches_opengl_renderer(scene):
 
 def test_vmap_over_envs_with_instance_overrides(scene):
   """Per-env geom sizes and colours (as tasks override them) change each env's image."""
-  mx, dx, render, m = scene["mx"], scene["dx"], scene["render"], scene["mj_model"]
+  mx, dx, m = scene["mx"], scene["dx"], scene["mj_model"]
   ball = m.geom("ball").id
   sizes = jp.stack([mx.geom_size, mx.geom_size.at[ball, 0].set(0.05)])
   rgbas = jp.stack([mx.geom_rgba, mx.geom_rgba.at[ball].set(jp.array([0.1, 0.1, 0.9, 1.0]))])

@@ -1,22 +1,16 @@
-"""Expert keyframes on freshly reset scenes (one jitted reset shared by the tests)."""
+"""Expert keyframes on freshly reset scenes (conftest's batch of all ten tasks)."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs import env as env_lib
 from envs import expert as expert_lib
 from envs import tasks
 
 
 @pytest.fixture(scope="module")
-def setup():
-  env = env_lib.StretchEnv(env_lib.EnvConfig(image_height=16, image_width=16, settle_steps=10))
-  expert = expert_lib.Expert(env)
-  reset = jax.jit(jax.vmap(env.reset))
-  ids = jnp.arange(tasks.NUM_TASKS)
-  states = reset(jax.vmap(jax.random.PRNGKey)(ids), ids, jnp.zeros_like(ids))
-  return env, expert, states
+def setup(all_tasks_env, all_tasks_start):
+  return all_tasks_env, expert_lib.Expert(all_tasks_env), all_tasks_start
 
 
 def test_goals_are_finite_and_consistent(setup):

@@ -26,17 +26,19 @@ from fsjax import train_lib
 def tiny_config(data_dir):
   config = table2.base_config("", quick=True)
   config.data.data_dir = os.fspath(data_dir)
-  config.data.batch_size = 4
-  config.train.num_steps = 6
-  config.train.eval_every = config.train.checkpoint_every = 6
-  config.eval.rollouts_per_task, config.eval.num_envs, config.eval.max_steps = 1, 2, 4
+  run = data_fixtures.TINY_RUN
+  config.data.batch_size = run["batch_size"]
+  config.train.num_steps = run["train_steps"]
+  config.train.eval_every = config.train.checkpoint_every = run["train_steps"]
+  config.eval.rollouts_per_task = 1
+  config.eval.num_envs, config.eval.max_steps = run["num_envs"], run["rollout_steps"]
   return config
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
   root = tmp_path_factory.mktemp("rollout")
-  data_dir = data_fixtures.write_synthetic_dataset(root / "data", num_examples=12, image_size=32)
+  data_dir = data_fixtures.write_tiny_run_dataset(root / "data")
   config = tiny_config(data_dir)
   workdir = os.fspath(root / "run")
   report = train.train_and_evaluate(config, workdir)
@@ -60,7 +62,8 @@ def batch(trained, tmp_path_factory):
   rs = rs.replace(env=rs.env.replace(data=rs.env.data.replace(qvel=qvel)))
   final, frames = rollout.run(params, table.tokens, table.mask, rs)
   out = tmp_path_factory.mktemp("videos")
-  saver = evaluate_policy.VideoSaver(os.fspath(out), 2, rollout.env.config.ctrl_dt)
+  saver = evaluate_policy.VideoSaver(os.fspath(out), data_fixtures.TINY_RUN["videos"],
+                                     rollout.env.config.ctrl_dt)
   saver(plan, frames)
   return rollout, table, plan, start, jax.device_get(final), frames, saver
 

@@ -8,6 +8,7 @@ import pytest
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:0] = [REPO, os.path.join(REPO, "tests")]  # train.py and the test data helpers
 import data_fixtures  # noqa: E402
+from envs import env as env_lib
 from experiments import table2
 
 
@@ -20,12 +21,13 @@ QUICK_VARIANTS = ("ForceSight", "w/o forces", "w/o augmentation", "w/o pre-train
 @pytest.fixture(scope="module")
 def quick_table(tmp_path_factory):
   root = tmp_path_factory.mktemp("table2")
-  data_dir = data_fixtures.write_synthetic_dataset(root / "data", num_examples=12, image_size=32)
-  # Batch size, envs, steps and videos as in test_rollout's checkpoint and closed loop, so that the
-  # train step and the rollout come from the run's compilation cache.
+  data_dir = data_fixtures.write_tiny_run_dataset(root / "data")
+  run = data_fixtures.TINY_RUN  # test_rollout's run: its train step and rollout are in the cache
   settings = dict(table2.QUICK, model_config="", data_dir=os.fspath(data_dir),
-                  tasks="pick_apple,open_drawer", steps=6, batch_size=4, trials=2, num_envs=2,
-                  max_seconds=0.24, seed=0, videos=2, pretrained_npz="", prompt_embeddings="",
+                  tasks="pick_apple,open_drawer", steps=run["train_steps"],
+                  batch_size=run["batch_size"], trials=2, num_envs=run["num_envs"],
+                  max_seconds=run["rollout_steps"] * env_lib.EnvConfig().ctrl_dt, seed=0,
+                  videos=run["videos"], pretrained_npz="", prompt_embeddings="",
                   variants=",".join(QUICK_VARIANTS))
   out = os.fspath(root / "out")
   rows = table2.run(out, quick=True, settings=settings)
