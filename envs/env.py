@@ -41,6 +41,11 @@ class EnvConfig:
   # it is reported reached. The bound still lets a target sink into a contact far enough for the
   # force goals (about kp * lead = 12 N for the lift and arm).
   max_target_lead: float = 0.012
+  # MJX's broad phase: each collision function tests only this many candidate pairs, those with
+  # the nearest bounding spheres (-1: all). Of the scene's 25 box-box pairs (pads, objects, palm,
+  # fixtures) an env has at most 5 in contact at once (an object held in the pads over the palm),
+  # so 8 computes every contact while cutting the contacts solved per step from 132 to 64.
+  max_geom_pairs: int = 8
 
   def __post_init__(self):
     for name in ("image_height", "image_width", "substeps", "solver_iterations"):
@@ -53,6 +58,10 @@ class EnvConfig:
       raise ValueError(f"EnvConfig.ctrl_dt must be > 0 s, got {self.ctrl_dt!r}")
     if not self.max_target_lead > 0:
       raise ValueError(f"EnvConfig.max_target_lead must be > 0 m, got {self.max_target_lead!r}")
+    if not (self.max_geom_pairs == -1 or (isinstance(self.max_geom_pairs, (int, np.integer))
+                                          and self.max_geom_pairs >= 1)):
+      raise ValueError(f"EnvConfig.max_geom_pairs must be -1 (all) or an int >= 1, got "
+                       f"{self.max_geom_pairs!r}")
     if not self.max_joint_speed > 0:
       raise ValueError(f"EnvConfig.max_joint_speed must be > 0, got {self.max_joint_speed!r}")
 
@@ -114,7 +123,8 @@ class StretchEnv:
 
   def __init__(self, config: EnvConfig = EnvConfig()):
     self.config = config
-    self.mj_model = scene.load_mj_model(config.physics_dt, config.solver_iterations)
+    self.mj_model = scene.load_mj_model(config.physics_dt, config.solver_iterations,
+                                        config.max_geom_pairs)
     self.index = scene.scene_index(self.mj_model)
     self.model = mjx.put_model(self.mj_model)
     self.sampler = tasks.TaskSampler(self.mj_model, self.index)

@@ -13,16 +13,22 @@ import numpy as np
 from envs import stretch_constants as sc
 
 
-def load_mj_model(timestep: float = 0.005, solver_iterations: int = 6) -> mujoco.MjModel:
-  """Loads envs/assets/scene.xml with the given physics step and solver iterations."""
+def load_mj_model(timestep: float = 0.005, solver_iterations: int = 6,
+                  max_geom_pairs: int = -1) -> mujoco.MjModel:
+  """Loads envs/assets/scene.xml with the given physics step, solver iterations and MJX broad
+  phase (`max_geom_pairs` nearest candidate pairs per collision function; -1: all of them)."""
   if timestep <= 0.0 or not np.isfinite(timestep):
     raise ValueError(f"timestep must be a positive number of seconds, got {timestep!r}")
   if not 1 <= solver_iterations <= 50:
     raise ValueError(f"solver_iterations must be in [1, 50], got {solver_iterations!r}")
+  if not (max_geom_pairs == -1 or max_geom_pairs >= 1) or int(max_geom_pairs) != max_geom_pairs:
+    raise ValueError(f"max_geom_pairs must be -1 (all pairs) or an int >= 1, got "
+                     f"{max_geom_pairs!r}")
   model = mujoco.MjModel.from_xml_path(str(sc.SCENE_XML))
   model.opt.timestep = timestep
   model.opt.iterations = solver_iterations
   model.opt.ls_iterations = solver_iterations
+  model.numeric_data[_id(model, mujoco.mjtObj.mjOBJ_NUMERIC, "max_geom_pairs")] = max_geom_pairs
   return model
 
 
@@ -86,6 +92,12 @@ def scene_index(model: mujoco.MjModel) -> SceneIndex:
 
 
 def collision_pairs(model: mujoco.MjModel) -> int:
-  """Number of candidate geom pairs MJX checks every step (its cost grows with this)."""
+  """Number of candidate geom pairs of the model (before MJX's broad phase)."""
   from mujoco.mjx._src import collision_driver  # pylint: disable=g-import-not-at-top
   return sum(1 for _ in collision_driver.geom_pairs(model))
+
+
+def contact_slots(model: mujoco.MjModel) -> int:
+  """Contacts MJX computes every step after its broad phase (its cost grows with this)."""
+  from mujoco.mjx._src import collision_driver  # pylint: disable=g-import-not-at-top
+  return len(collision_driver.make_condim(model))

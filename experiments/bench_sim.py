@@ -12,7 +12,8 @@ a table; paste them into experiments/PERF.md with the date and the machine.
 `--expert_batches=10,5` adds the contact-rich rate: task resets (the ten tasks in turn), then the
 scripted expert's 40-step chunks (controller + `EnvConfig.substeps` physics steps each, pads on
 objects and fixtures), as the dataset generator runs them; `--solver_iterations` sets the
-solver's iterations for that table. Compile time is excluded.
+solver's iterations for that table. `--max_geom_pairs` sets MJX's broad phase for both tables
+(default: `EnvConfig.max_geom_pairs`; -1 tests every candidate pair). Compile time is excluded.
 """
 import os
 import pathlib
@@ -41,6 +42,8 @@ _SCENE = flags.DEFINE_string("scene", "", "MJCF path; '' = the project scene (re
 _EXPERT = flags.DEFINE_string("expert_batches", "", "batch sizes of the scripted-expert table "
                               "('' = skip it)")
 _ITERATIONS = flags.DEFINE_integer("solver_iterations", 6, "solver iterations (expert table)")
+_MAX_PAIRS = flags.DEFINE_integer("max_geom_pairs", None, "MJX broad phase: candidate pairs per "
+                                  "collision function (-1: all; default: EnvConfig's)")
 
 _REFERENCE = pathlib.Path("/work/shared/reference/stretch3_mjx_scene.xml")
 
@@ -56,11 +59,23 @@ def load_scene(size: int):
   try:
     from envs import scene
     from envs import stretch_constants as sc
-    return _build(scene.load_mj_model(), "envs/assets/scene.xml", size, sc.CAMERA,
+    model = scene.load_mj_model(max_geom_pairs=max_geom_pairs())
+    return _build(model, "envs/assets/scene.xml", size, sc.CAMERA,
                   dict(geomgroup=sc.RENDER_GEOM_GROUPS, exclude_bodies=sc.CAMERA_EXCLUDE_BODIES))
   except (ImportError, AttributeError, ValueError, KeyError, OSError) as e:
     print(f"project scene unavailable ({type(e).__name__}: {e}); using the reference scene")
   return _build(mujoco.MjModel.from_xml_path(str(_REFERENCE)), str(_REFERENCE), size)
+
+
+def max_geom_pairs() -> int:
+  from envs import env as env_lib  # pylint: disable=g-import-not-at-top
+  return env_lib.EnvConfig().max_geom_pairs if _MAX_PAIRS.value is None else _MAX_PAIRS.value
+
+
+def _contacts(mj_model) -> str:
+  from envs import scene  # pylint: disable=g-import-not-at-top
+  return (f"{scene.collision_pairs(mj_model)} candidate pairs, {scene.contact_slots(mj_model)} "
+          f"contacts computed per step")
 
 
 def _build(mj_model, name, size, camera=None, camera_kwargs=None):
@@ -102,7 +117,7 @@ def main(argv):
 
   device = jax.devices()[0]
   print(f"scene: {scene_name}  ngeom={mj_model.ngeom} nbody={mj_model.nbody} "
-        f"dt={mj_model.opt.timestep}  image {size}x{size}")
+        f"dt={mj_model.opt.timestep}  image {size}x{size}  {_contacts(mj_model)}")
   print(f"device: {device.device_kind} ({jax.default_backend()}), host: {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cpus")
   print(f"{'batch':>6} {'physics steps/s':>16} {'env-steps/s':>12} {'frames/s':>10} "
@@ -125,13 +140,14 @@ def expert_rates(batches, image_size: int, iterations: int):
   from envs import tasks  # pylint: disable=g-import-not-at-top
   steps = generate.CHUNK_STEPS  # control steps per timed call, as the generator runs them
   env = env_lib.StretchEnv(env_lib.EnvConfig(image_height=image_size, image_width=image_size,
-                                             solver_iterations=iterations))
+                                             solver_iterations=iterations,
+                                             max_geom_pairs=max_geom_pairs()))
   expert = expert_lib.Expert(env)
   reset = jax.jit(jax.vmap(env.reset))
   chunk = jax.jit(jax.vmap(lambda s: jax.lax.scan(lambda s, _: expert.step(s), s, None,
                                                   length=steps)[0]))
   print(f"\nscripted expert, {env.config.substeps} substeps per control step, {iterations} "
-        f"solver iterations")
+        f"solver iterations, {_contacts(env.mj_model)}")
   print(f"{'batch':>6} {'s per chunk':>12} {'env physics steps/s':>20}")
   for b in batches:
     ids = jp.arange(b)

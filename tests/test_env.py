@@ -1,4 +1,6 @@
-"""StretchEnv on the CPU: one batch of all ten tasks, reset/step/observe jitted once per module."""
+"""StretchEnv on the CPU: one batch of all ten tasks (conftest's, shared with test_expert)."""
+import functools
+
 import jax
 import jax.numpy as jp
 import numpy as np
@@ -8,26 +10,23 @@ from envs import env as env_lib
 from envs import stretch_constants as sc
 from envs import tasks
 
-H, W = 24, 32
+H, W = 24, 32  # conftest.ALL_TASKS_IMAGE
 
 
 @pytest.fixture(scope="module")
-def env():
-  return env_lib.StretchEnv(env_lib.EnvConfig(image_height=H, image_width=W, settle_steps=40))
+def env(all_tasks_env):
+  assert (all_tasks_env.config.image_height, all_tasks_env.config.image_width) == (H, W)
+  return all_tasks_env
 
 
 @pytest.fixture(scope="module")
 def fns(env):
-  return (jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step)),
-          jax.jit(jax.vmap(env.observe)))
+  return jax.jit(jax.vmap(env.step)), jax.jit(jax.vmap(env.observe))
 
 
 @pytest.fixture(scope="module")
-def start(env, fns):
-  n = tasks.NUM_TASKS
-  rngs = jax.random.split(jax.random.PRNGKey(0), n)
-  splits = jp.arange(n, dtype=jp.int32) % 2  # mix seen and unseen instances
-  return fns[0](rngs, jp.arange(n, dtype=jp.int32), splits)
+def start(all_tasks_start):
+  return all_tasks_start
 
 
 def _hold(state):
@@ -51,7 +50,7 @@ def test_every_task_target_in_view_and_near(env, start):
 
 
 def test_observation_shapes_and_values(env, start, fns):
-  obs = fns[2](start)
+  obs = fns[1](start)
   n = tasks.NUM_TASKS
   assert obs.rgb.shape == (n, H, W, 3) and obs.rgb.dtype == jp.uint8
   assert obs.depth.shape == (n, H, W) and obs.depth.dtype == jp.float32
@@ -72,7 +71,7 @@ def test_observation_shapes_and_values(env, start, fns):
 
 
 def test_commands_move_their_joints(env, start, fns):
-  step = fns[1]
+  step = fns[0]
   index = env.index.qpos
   command = _hold(start).replace(lift=jp.full(tasks.NUM_TASKS, 0.02),
                                  arm=jp.full(tasks.NUM_TASKS, 0.01))
@@ -93,7 +92,7 @@ def test_commands_move_their_joints(env, start, fns):
 
 
 def test_divergence_freezes_only_that_env(env, start, fns):
-  step = fns[1]
+  step = fns[0]
   qvel = start.data.qvel.at[0, 3].set(jp.nan)
   broken = start.replace(data=start.data.replace(qvel=qvel))
   state = step(broken, _hold(broken))
@@ -151,3 +150,31 @@ def test_bad_config_and_task_raise(env):
     env.reset(jax.random.PRNGKey(0), 10, 0)
   with pytest.raises(ValueError, match="split_id must be in"):
     env.reset(jax.random.PRNGKey(0), 0, 2)
+
+
+def test_broad_phase_cap_drops_no_contact(env, start):
+  """The default EnvConfig.max_geom_pairs culls only pairs out of contact: the same contacts as
+  testing every pair, held objects in the pads included (experiments/PERF.md checks whole expert
+  episodes of every task)."""
+  import dataclasses
+  from mujoco import mjx
+  full = env_lib.StretchEnv(dataclasses.replace(env.config, max_geom_pairs=-1))
+  assert env.config.max_geom_pairs > 0
+  assert env.mj_model.numeric_data.tolist() == [env.config.max_geom_pairs]
+
+  def active(model, state):
+    contact = mjx.collision(tasks.apply_instance(model, state.task), state.data)._impl.contact
+    return contact.dist, contact.geom
+
+  capped = jax.device_get(jax.jit(jax.vmap(functools.partial(active, env.model)))(start))
+  every = jax.device_get(jax.jit(jax.vmap(functools.partial(active, full.model)))(start))
+  assert capped[0].shape[1] < every[0].shape[1]
+  pads = {env.mj_model.geom(name).id for name in ("left_pad", "right_pad")}
+  for i in range(tasks.NUM_TASKS):
+    found = [sorted((tuple(g.tolist()), round(float(d), 7)) for d, g in zip(dist[i], geom[i])
+                    if d < 0) for dist, geom in (capped, every)]
+    assert found[0] == found[1], tasks.TASK_NAMES[i]
+    if tasks.TASKS[i].kind == tasks.PLACE:  # the held object is in the pads' contacts
+      in_pads = {g for pair, _ in found[1] if set(pair) & pads for g in pair} - pads
+      assert int(start.task.target_object[i]) in [env.index.object_geom.index(g) for g in in_pads
+                                                  if g in env.index.object_geom]

@@ -49,6 +49,18 @@ def test_bad_physics_options_raise():
     scene.load_mj_model(timestep=0.0)
   with pytest.raises(ValueError, match="solver_iterations"):
     scene.load_mj_model(solver_iterations=0)
+  for bad in (0, -2, 2.5):
+    with pytest.raises(ValueError, match="max_geom_pairs"):
+      scene.load_mj_model(max_geom_pairs=bad)
+
+
+def test_broad_phase_cuts_only_the_box_box_contacts(mj_model):
+  # 25 box-box pairs (4 contacts each), 3 sphere-box (1), 8 with the table plane (4 or 1; the
+  # plane is never culled): 132 contacts, of which a cap of 8 box-box pairs keeps 64.
+  assert scene.collision_pairs(mj_model) == 36 and scene.contact_slots(mj_model) == 132
+  capped = scene.load_mj_model(max_geom_pairs=8)
+  assert scene.collision_pairs(capped) == 36 and scene.contact_slots(capped) == 132 - 17 * 4
+  assert scene.contact_slots(scene.load_mj_model(max_geom_pairs=1)) == 132 - 24 * 4 - 2
 
 
 def _home(mj_model, lift=0.7, pitch=-0.3, aperture=0.08):

@@ -12,6 +12,13 @@
 <mujoco model="stretch3_scene">
   <include file="stretch3.xml"/>
 
+  <!-- MJX's broad phase: each collision function (box-box has 25 candidate pairs here) tests only
+       its N pairs of nearest bounding spheres; -1 tests all. scene.load_mj_model sets it from
+       EnvConfig.max_geom_pairs. -->
+  <custom>
+    <numeric name="max_geom_pairs" data="-1"/>
+  </custom>
+
   <visual>
     <headlight ambient="0.4 0.4 0.4" diffuse="0.6 0.6 0.6"/>
   </visual>
