@@ -43,8 +43,9 @@ class EnvConfig:
   max_target_lead: float = 0.012
   # MJX's broad phase: each collision function tests only this many candidate pairs, those with
   # the nearest bounding spheres (-1: all). Of the scene's 25 box-box pairs (pads, objects, palm,
-  # fixtures) an env has at most 5 in contact at once (an object held in the pads over the palm),
-  # so 8 computes every contact while cutting the contacts solved per step from 132 to 64.
+  # fixtures), whole expert episodes of every task had at most 3 in contact at once, always among
+  # the 4 nearest (experiments/PERF.md); 8 keeps every contact and cuts the contacts solved per
+  # step from 132 to 64 (1.6x faster expert episodes on the CPU).
   max_geom_pairs: int = 8
 
   def __post_init__(self):

@@ -1,10 +1,12 @@
 """StretchEnv on the CPU: one batch of all ten tasks (conftest's, shared with test_expert)."""
+import dataclasses
 import functools
 
 import jax
 import jax.numpy as jp
 import numpy as np
 import pytest
+from mujoco import mjx
 
 from envs import env as env_lib
 from envs import stretch_constants as sc
@@ -114,7 +116,6 @@ def test_success_checks_match_task_state(env, start):
   for i, adr in enumerate(env.index.object_qpos):
     q[:, adr + 2] += 0.08
   moved = start.replace(data=start.data.replace(qpos=jp.asarray(q)))
-  from mujoco import mjx
   moved = moved.replace(data=jax.vmap(mjx.kinematics, in_axes=(None, 0))(env.model, moved.data))
   holds = np.asarray(cond(moved))
   for name in ("pick_apple", "pick_keys", "turn_off_switch", "open_drawer"):
@@ -123,7 +124,6 @@ def test_success_checks_match_task_state(env, start):
 
 def test_handover_needs_a_felt_press(env, start):
   # place_in_hand's object at rest just above the palm, pads open: taken only once pressed.
-  from mujoco import mjx
   i = tasks.task_id("place_in_hand")
   s = jax.tree_util.tree_map(lambda x: x[i], start)
   obj = int(s.task.target_object)
@@ -156,8 +156,6 @@ def test_broad_phase_cap_drops_no_contact(env, start):
   """The default EnvConfig.max_geom_pairs culls only pairs out of contact: the same contacts as
   testing every pair, held objects in the pads included (experiments/PERF.md checks whole expert
   episodes of every task)."""
-  import dataclasses
-  from mujoco import mjx
   full = env_lib.StretchEnv(dataclasses.replace(env.config, max_geom_pairs=-1))
   assert env.config.max_geom_pairs > 0
   assert env.mj_model.numeric_data.tolist() == [env.config.max_geom_pairs]
@@ -166,15 +164,18 @@ def test_broad_phase_cap_drops_no_contact(env, start):
     contact = mjx.collision(tasks.apply_instance(model, state.task), state.data)._impl.contact
     return contact.dist, contact.geom
 
-  capped = jax.device_get(jax.jit(jax.vmap(functools.partial(active, env.model)))(start))
-  every = jax.device_get(jax.jit(jax.vmap(functools.partial(active, full.model)))(start))
+  contacts = lambda e: jax.device_get(jax.jit(jax.vmap(functools.partial(active, e.model)))(start))
+  capped, every = contacts(env), contacts(full)
   assert capped[0].shape[1] < every[0].shape[1]
+  touching = lambda found, i: sorted((tuple(g.tolist()), round(float(d), 7))
+                                     for d, g in zip(found[0][i], found[1][i]) if d < 0)
   pads = {env.mj_model.geom(name).id for name in ("left_pad", "right_pad")}
   for i in range(tasks.NUM_TASKS):
-    found = [sorted((tuple(g.tolist()), round(float(d), 7)) for d, g in zip(dist[i], geom[i])
-                    if d < 0) for dist, geom in (capped, every)]
-    assert found[0] == found[1], tasks.TASK_NAMES[i]
+    assert touching(capped, i) == touching(every, i), tasks.TASK_NAMES[i]
     if tasks.TASKS[i].kind == tasks.PLACE:  # the held object is in the pads' contacts
-      in_pads = {g for pair, _ in found[1] if set(pair) & pads for g in pair} - pads
-      assert int(start.task.target_object[i]) in [env.index.object_geom.index(g) for g in in_pads
-                                                  if g in env.index.object_geom]
+      in_pads = {g for pair, _ in touching(every, i) if set(pair) & pads for g in pair} - pads
+      assert env.index.object_geom[int(start.task.target_object[i])] in in_pads
+  # One pair per collision function is too few: a held object touches both pads.
+  one = contacts(env_lib.StretchEnv(dataclasses.replace(env.config, max_geom_pairs=1)))
+  place = [i for i, t in enumerate(tasks.TASKS) if t.kind == tasks.PLACE]
+  assert all(touching(one, i) != touching(every, i) for i in place)
