@@ -59,10 +59,7 @@ class EnvConfig:
       raise ValueError(f"EnvConfig.ctrl_dt must be > 0 s, got {self.ctrl_dt!r}")
     if not self.max_target_lead > 0:
       raise ValueError(f"EnvConfig.max_target_lead must be > 0 m, got {self.max_target_lead!r}")
-    if not (self.max_geom_pairs == -1 or (isinstance(self.max_geom_pairs, (int, np.integer))
-                                          and self.max_geom_pairs >= 1)):
-      raise ValueError(f"EnvConfig.max_geom_pairs must be -1 (all) or an int >= 1, got "
-                       f"{self.max_geom_pairs!r}")
+    scene.check_max_geom_pairs(self.max_geom_pairs)
     if not self.max_joint_speed > 0:
       raise ValueError(f"EnvConfig.max_joint_speed must be > 0, got {self.max_joint_speed!r}")
 

@@ -21,15 +21,19 @@ def load_mj_model(timestep: float = 0.005, solver_iterations: int = 6,
     raise ValueError(f"timestep must be a positive number of seconds, got {timestep!r}")
   if not 1 <= solver_iterations <= 50:
     raise ValueError(f"solver_iterations must be in [1, 50], got {solver_iterations!r}")
-  if not (max_geom_pairs == -1 or max_geom_pairs >= 1) or int(max_geom_pairs) != max_geom_pairs:
-    raise ValueError(f"max_geom_pairs must be -1 (all pairs) or an int >= 1, got "
-                     f"{max_geom_pairs!r}")
+  check_max_geom_pairs(max_geom_pairs)
   model = mujoco.MjModel.from_xml_path(str(sc.SCENE_XML))
   model.opt.timestep = timestep
   model.opt.iterations = solver_iterations
   model.opt.ls_iterations = solver_iterations
   model.numeric_data[_id(model, mujoco.mjtObj.mjOBJ_NUMERIC, "max_geom_pairs")] = max_geom_pairs
   return model
+
+
+def check_max_geom_pairs(value) -> None:
+  """MJX's broad-phase size: -1 (every candidate pair) or a positive int."""
+  if not isinstance(value, (int, np.integer)) or not (value == -1 or value >= 1):
+    raise ValueError(f"max_geom_pairs must be -1 (all pairs) or an int >= 1, got {value!r}")
 
 
 def _id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:

@@ -76,6 +76,9 @@ def box_box_ranks(mj_model, dist, geom, xpos):
 def main(argv):
   del argv
   cap = env_lib.EnvConfig().max_geom_pairs if _MAX_PAIRS.value is None else _MAX_PAIRS.value
+  if cap < 1:
+    raise app.UsageError(f"--max_geom_pairs must be a cap >= 1 to compare with every pair, "
+                         f"got {cap}")
   n = tasks.NUM_TASKS * _PER_TASK.value
   ids = jp.arange(n)
   rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(_SEED.value), i))(ids)
@@ -95,7 +98,7 @@ def main(argv):
   print(f"worst rank of a pair in contact (0 = nearest): {worst}  "
         f"({'every contact kept' if worst < cap else 'THE CAP CULLED A CONTACT'})")
   print(f"contacts in contact at once, most: {(dist < 0).sum(-1).max()} of {dist.shape[-1]}")
-  success = lambda s: np.asarray(s.succeeded & ~s.diverged)
+  success = lambda state: np.asarray(env.success(state))
   print(f"success: every pair {success(full_state).sum()}/{n}, capped "
         f"{success(capped_state).sum()}/{n}, same episodes: "
         f"{bool((success(full_state) == success(capped_state)).all())}")
