@@ -47,6 +47,11 @@ class EnvConfig:
   # the 4 nearest (experiments/PERF.md); 8 keeps every contact and cuts the contacts solved per
   # step from 132 to 64 (1.6x faster expert episodes on the CPU).
   max_geom_pairs: int = 8
+  # Of the contacts the collision functions compute (64 with the cap above), the solver gets only
+  # this many, the most penetrating (-1: all). Most are parked objects' corners on the table
+  # plane, which no broad phase culls; expert episodes of every task had at most 33 touching at
+  # once (experiments/PERF.md). Fewer rows make the constraint solve cheaper.
+  max_contact_points: int = 40
 
   def __post_init__(self):
     for name in ("image_height", "image_width", "substeps", "solver_iterations"):
@@ -59,7 +64,8 @@ class EnvConfig:
       raise ValueError(f"EnvConfig.ctrl_dt must be > 0 s, got {self.ctrl_dt!r}")
     if not self.max_target_lead > 0:
       raise ValueError(f"EnvConfig.max_target_lead must be > 0 m, got {self.max_target_lead!r}")
-    scene.check_max_geom_pairs(self.max_geom_pairs)
+    scene.check_contact_cap("EnvConfig.max_geom_pairs", self.max_geom_pairs)
+    scene.check_contact_cap("EnvConfig.max_contact_points", self.max_contact_points)
     if not self.max_joint_speed > 0:
       raise ValueError(f"EnvConfig.max_joint_speed must be > 0, got {self.max_joint_speed!r}")
 
@@ -122,7 +128,7 @@ class StretchEnv:
   def __init__(self, config: EnvConfig = EnvConfig()):
     self.config = config
     self.mj_model = scene.load_mj_model(config.physics_dt, config.solver_iterations,
-                                        config.max_geom_pairs)
+                                        config.max_geom_pairs, config.max_contact_points)
     self.index = scene.scene_index(self.mj_model)
     self.model = mjx.put_model(self.mj_model)
     self.sampler = tasks.TaskSampler(self.mj_model, self.index)

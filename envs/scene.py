@@ -14,26 +14,30 @@ from envs import stretch_constants as sc
 
 
 def load_mj_model(timestep: float = 0.005, solver_iterations: int = 6,
-                  max_geom_pairs: int = -1) -> mujoco.MjModel:
-  """Loads envs/assets/scene.xml with the given physics step, solver iterations and MJX broad
-  phase (`max_geom_pairs` nearest candidate pairs per collision function; -1: all of them)."""
+                  max_geom_pairs: int = -1, max_contact_points: int = -1) -> mujoco.MjModel:
+  """Loads envs/assets/scene.xml with the given physics step, solver iterations and MJX contact
+  caps: `max_geom_pairs` nearest candidate pairs per collision function (broad phase) and
+  `max_contact_points` most penetrating contacts kept for the solver; -1: no cap."""
   if timestep <= 0.0 or not np.isfinite(timestep):
     raise ValueError(f"timestep must be a positive number of seconds, got {timestep!r}")
   if not 1 <= solver_iterations <= 50:
     raise ValueError(f"solver_iterations must be in [1, 50], got {solver_iterations!r}")
-  check_max_geom_pairs(max_geom_pairs)
+  caps = {"max_geom_pairs": max_geom_pairs, "max_contact_points": max_contact_points}
+  for name, value in caps.items():
+    check_contact_cap(name, value)
   model = mujoco.MjModel.from_xml_path(str(sc.SCENE_XML))
   model.opt.timestep = timestep
   model.opt.iterations = solver_iterations
   model.opt.ls_iterations = solver_iterations
-  model.numeric_data[_id(model, mujoco.mjtObj.mjOBJ_NUMERIC, "max_geom_pairs")] = max_geom_pairs
+  for name, value in caps.items():
+    model.numeric_data[_id(model, mujoco.mjtObj.mjOBJ_NUMERIC, name)] = value
   return model
 
 
-def check_max_geom_pairs(value) -> None:
-  """MJX's broad-phase size: -1 (every candidate pair) or a positive int."""
+def check_contact_cap(name: str, value) -> None:
+  """An MJX contact cap (`max_geom_pairs`, `max_contact_points`): -1 (no cap) or a positive int."""
   if not isinstance(value, (int, np.integer)) or not (value == -1 or value >= 1):
-    raise ValueError(f"max_geom_pairs must be -1 (all pairs) or an int >= 1, got {value!r}")
+    raise ValueError(f"{name} must be -1 (no cap) or an int >= 1, got {value!r}")
 
 
 def _id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
@@ -102,6 +106,6 @@ def collision_pairs(model: mujoco.MjModel) -> int:
 
 
 def contact_slots(model: mujoco.MjModel) -> int:
-  """Contacts MJX computes every step after its broad phase (its cost grows with this)."""
+  """Contacts MJX passes to the solver every step, after both caps (its cost grows with this)."""
   from mujoco.mjx._src import collision_driver  # pylint: disable=g-import-not-at-top
   return len(collision_driver.make_condim(model))

@@ -12,8 +12,9 @@ a table; paste them into experiments/PERF.md with the date and the machine.
 `--expert_batches=10,5` adds the contact-rich rate: task resets (the ten tasks in turn), then the
 scripted expert's 40-step chunks (controller + `EnvConfig.substeps` physics steps each, pads on
 objects and fixtures), as the dataset generator runs them; `--solver_iterations` sets the
-solver's iterations for that table. `--max_geom_pairs` sets MJX's broad phase for both tables
-(default: `EnvConfig.max_geom_pairs`; -1 tests every candidate pair). Compile time is excluded.
+solver's iterations for that table. `--max_geom_pairs` (MJX's broad phase) and
+`--max_contact_points` (contacts kept for the solver) set the contact caps for both tables
+(default: EnvConfig's; -1: no cap). Compile time is excluded.
 """
 import os
 import pathlib
@@ -44,6 +45,8 @@ _EXPERT = flags.DEFINE_string("expert_batches", "", "batch sizes of the scripted
 _ITERATIONS = flags.DEFINE_integer("solver_iterations", 6, "solver iterations (expert table)")
 _MAX_PAIRS = flags.DEFINE_integer("max_geom_pairs", None, "MJX broad phase: candidate pairs per "
                                   "collision function (-1: all; default: EnvConfig's)")
+_MAX_POINTS = flags.DEFINE_integer("max_contact_points", None, "contacts kept for the solver, the "
+                                   "most penetrating (-1: all; default: EnvConfig's)")
 
 _REFERENCE = pathlib.Path("/work/shared/reference/stretch3_mjx_scene.xml")
 
@@ -59,7 +62,7 @@ def load_scene(size: int):
   try:
     from envs import scene
     from envs import stretch_constants as sc
-    model = scene.load_mj_model(max_geom_pairs=max_geom_pairs())
+    model = scene.load_mj_model(**contact_caps())
     return _build(model, "envs/assets/scene.xml", size, sc.CAMERA,
                   dict(geomgroup=sc.RENDER_GEOM_GROUPS, exclude_bodies=sc.CAMERA_EXCLUDE_BODIES))
   except (ImportError, AttributeError, ValueError, KeyError, OSError) as e:
@@ -67,15 +70,18 @@ def load_scene(size: int):
   return _build(mujoco.MjModel.from_xml_path(str(_REFERENCE)), str(_REFERENCE), size)
 
 
-def max_geom_pairs() -> int:
+def contact_caps() -> dict:
+  """{'max_geom_pairs': .., 'max_contact_points': ..} from the flags, else EnvConfig's."""
   from envs import env as env_lib  # pylint: disable=g-import-not-at-top
-  return env_lib.EnvConfig().max_geom_pairs if _MAX_PAIRS.value is None else _MAX_PAIRS.value
+  default = env_lib.EnvConfig()
+  return {flag.name: getattr(default, flag.name) if flag.value is None else flag.value
+          for flag in (_MAX_PAIRS, _MAX_POINTS)}
 
 
 def _contacts(mj_model) -> str:
   from envs import scene  # pylint: disable=g-import-not-at-top
   return (f"{scene.collision_pairs(mj_model)} candidate pairs, {scene.contact_slots(mj_model)} "
-          f"contacts computed per step")
+          f"contacts solved per step")
 
 
 def _build(mj_model, name, size, camera=None, camera_kwargs=None):
@@ -141,7 +147,7 @@ def expert_rates(batches, image_size: int, iterations: int):
   steps = generate.CHUNK_STEPS  # control steps per timed call, as the generator runs them
   env = env_lib.StretchEnv(env_lib.EnvConfig(image_height=image_size, image_width=image_size,
                                              solver_iterations=iterations,
-                                             max_geom_pairs=max_geom_pairs()))
+                                             **contact_caps()))
   expert = expert_lib.Expert(env)
   reset = jax.jit(jax.vmap(env.reset))
   chunk = jax.jit(jax.vmap(lambda s: jax.lax.scan(lambda s, _: expert.step(s), s, None,

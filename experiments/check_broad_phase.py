@@ -1,14 +1,16 @@
-r"""Does `EnvConfig.max_geom_pairs` ever cull a pair in contact? Expert episodes, both ways.
+r"""Do EnvConfig's contact caps ever cull a contact? Expert episodes, with and without them.
 
   .venv/bin/python experiments/check_broad_phase.py --episodes_per_task=2 --chunks=4   # CPU, ~8 min
 
 Runs the scripted expert on every task (seen and unseen instances alternating) twice from the
-same seeds: with every candidate pair (`max_geom_pairs=-1`) and with the cap (`--max_geom_pairs`,
-default EnvConfig's). From the uncapped run, sampled after every control step, it prints the most
-box-box pairs in contact at once and the worst rank, by MJX's bounding-sphere distance, of a pair
-in contact: the cap keeps every contact while that rank stays below it. Then both runs' success
-and their largest qpos difference (which grows over an episode from solver round-off, as any
-reordering of the contact rows would). Rerun it after changing the scene's geoms.
+same seeds: with no cap (every candidate pair, every contact to the solver) and with the caps
+(`--max_geom_pairs`, `--max_contact_points`, default EnvConfig's). From the uncapped run, sampled
+after every control step, it prints the most box-box pairs in contact at once and the worst rank,
+by MJX's bounding-sphere distance, of a pair in contact (the broad phase keeps every contact while
+that rank stays below `max_geom_pairs`), and the most contacts touching at once (the solver gets
+every one while that stays within `max_contact_points`). Then both runs' success and their
+largest qpos difference (which grows over an episode from solver round-off, as any reordering of
+the contact rows would). Rerun it after changing the scene's geoms.
 """
 import pathlib
 import sys
@@ -31,14 +33,16 @@ from envs import tasks  # noqa: E402
 
 _PER_TASK = flags.DEFINE_integer("episodes_per_task", 2, "episodes of each of the ten tasks")
 _CHUNKS = flags.DEFINE_integer("chunks", 4, f"chunks of {generate.CHUNK_STEPS} control steps")
-_MAX_PAIRS = flags.DEFINE_integer("max_geom_pairs", None, "the cap to check (default EnvConfig's)")
+_MAX_PAIRS = flags.DEFINE_integer("max_geom_pairs", None, "the broad phase to check (default "
+                                  "EnvConfig's)")
+_MAX_POINTS = flags.DEFINE_integer("max_contact_points", None, "the solver's contacts to check "
+                                   "(default EnvConfig's)")
 _SEED = flags.DEFINE_integer("seed", 7, "episode seed")
 
 
-def run_expert(max_geom_pairs: int, rngs, task_ids, split_ids, chunks: int):
+def run_expert(caps: dict, rngs, task_ids, split_ids, chunks: int):
   """(env, final state, per-step contact dist, contact geoms, geom_xpos, qpos) as numpy."""
-  env = env_lib.StretchEnv(env_lib.EnvConfig(image_height=16, image_width=16,
-                                             max_geom_pairs=max_geom_pairs))
+  env = env_lib.StretchEnv(env_lib.EnvConfig(image_height=16, image_width=16, **caps))
   expert = expert_lib.Expert(env)
 
   def chunk(state):
@@ -75,31 +79,37 @@ def box_box_ranks(mj_model, dist, geom, xpos):
 
 def main(argv):
   del argv
-  cap = env_lib.EnvConfig().max_geom_pairs if _MAX_PAIRS.value is None else _MAX_PAIRS.value
-  if cap < 1:
-    raise app.UsageError(f"--max_geom_pairs must be a cap >= 1 to compare with every pair, "
-                         f"got {cap}")
+  default = env_lib.EnvConfig()
+  caps = {flag.name: getattr(default, flag.name) if flag.value is None else flag.value
+          for flag in (_MAX_PAIRS, _MAX_POINTS)}
+  for name, cap in caps.items():
+    if cap < 1:
+      raise app.UsageError(f"--{name} must be a cap >= 1 to compare with no cap, got {cap}")
+  cap = caps["max_geom_pairs"]
   n = tasks.NUM_TASKS * _PER_TASK.value
   ids = jp.arange(n)
   rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(_SEED.value), i))(ids)
   task_ids, split_ids = ids % tasks.NUM_TASKS, (ids // tasks.NUM_TASKS) % 2
-  runs = {}
-  for k in (-1, cap):
+  runs = []
+  for run_caps in ({name: -1 for name in caps}, caps):
     start = time.perf_counter()
-    runs[k] = run_expert(k, rngs, task_ids, split_ids, _CHUNKS.value)
-    print(f"max_geom_pairs={k}: {time.perf_counter() - start:.0f} s with compiles", flush=True)
-  env, full_state, dist, geom, xpos, full_qpos = runs[-1]
-  _, capped_state, _, _, _, capped_qpos = runs[cap]
+    runs.append(run_expert(run_caps, rngs, task_ids, split_ids, _CHUNKS.value))
+    print(f"{run_caps}: {time.perf_counter() - start:.0f} s with compiles", flush=True)
+  env, full_state, dist, geom, xpos, full_qpos = runs[0]
+  _, capped_state, _, _, _, capped_qpos = runs[1]
   num_pairs, touching, ranks = box_box_ranks(env.mj_model, dist, geom, xpos)
   steps = dist.shape[1]
-  print(f"\n{n} episodes x {steps} control steps, {num_pairs} box-box candidate pairs, cap {cap}")
+  print(f"\n{n} episodes x {steps} control steps, {num_pairs} box-box candidate pairs, broad phase {cap}")
   print(f"most box-box pairs in contact at once: {touching.max()}")
   worst = int(ranks.max()) if ranks.size else -1
   print(f"worst rank of a pair in contact (0 = nearest): {worst}  "
         f"({'every contact kept' if worst < cap else 'THE CAP CULLED A CONTACT'})")
-  print(f"contacts in contact at once, most: {(dist < 0).sum(-1).max()} of {dist.shape[-1]}")
+  most = int((dist < 0).sum(-1).max())
+  points = caps["max_contact_points"]
+  print(f"contacts touching at once, most: {most} of {dist.shape[-1]}, cap {points}  "
+        f"({'every contact solved' if most <= points else 'THE CAP DROPPED A CONTACT'})")
   success = lambda state: np.asarray(env.success(state))
-  print(f"success: every pair {success(full_state).sum()}/{n}, capped "
+  print(f"success: no cap {success(full_state).sum()}/{n}, capped "
         f"{success(capped_state).sum()}/{n}, same episodes: "
         f"{bool((success(full_state) == success(capped_state)).all())}")
   gap = np.abs(capped_qpos - full_qpos).max(axis=(0, 2))

@@ -146,19 +146,24 @@ def test_bad_config_and_task_raise(env):
     env_lib.EnvConfig(substeps=2.5)
   with pytest.raises(ValueError, match="ctrl_dt"):
     env_lib.EnvConfig(ctrl_dt=-1.0)
+  with pytest.raises(ValueError, match="EnvConfig.max_contact_points"):
+    env_lib.EnvConfig(max_contact_points=0)
   with pytest.raises(ValueError, match="task_id must be in"):
     env.reset(jax.random.PRNGKey(0), 10, 0)
   with pytest.raises(ValueError, match="split_id must be in"):
     env.reset(jax.random.PRNGKey(0), 0, 2)
 
 
-def test_broad_phase_cap_drops_no_contact(env, start):
-  """The default EnvConfig.max_geom_pairs culls only pairs out of contact: the same contacts as
-  testing every pair, held objects in the pads included (experiments/PERF.md checks whole expert
-  episodes of every task)."""
-  full = env_lib.StretchEnv(dataclasses.replace(env.config, max_geom_pairs=-1))
-  assert env.config.max_geom_pairs > 0
-  assert env.mj_model.numeric_data.tolist() == [env.config.max_geom_pairs]
+def test_contact_caps_drop_no_contact(env, start):
+  """The default EnvConfig.max_geom_pairs and max_contact_points cull only contacts out of touch:
+  the same contacts as testing every pair, held objects in the pads included
+  (experiments/check_broad_phase.py checks whole expert episodes of every task)."""
+  full = env_lib.StretchEnv(dataclasses.replace(env.config, max_geom_pairs=-1,
+                                                max_contact_points=-1))
+  assert env.config.max_geom_pairs > 0 and env.config.max_contact_points > 0
+  numeric = lambda name: env.mj_model.numeric(name).data.tolist()
+  assert numeric("max_geom_pairs") == [env.config.max_geom_pairs]
+  assert numeric("max_contact_points") == [env.config.max_contact_points]
 
   def active(model, state):
     contact = mjx.collision(tasks.apply_instance(model, state.task), state.data)._impl.contact
@@ -166,7 +171,7 @@ def test_broad_phase_cap_drops_no_contact(env, start):
 
   contacts = lambda e: jax.device_get(jax.jit(jax.vmap(functools.partial(active, e.model)))(start))
   capped, every = contacts(env), contacts(full)
-  assert capped[0].shape[1] < every[0].shape[1]
+  assert capped[0].shape[1] == env.config.max_contact_points < every[0].shape[1]
   touching = lambda found, i: sorted((tuple(g.tolist()), round(float(d), 7))
                                      for d, g in zip(found[0][i], found[1][i]) if d < 0)
   pads = {env.mj_model.geom(name).id for name in ("left_pad", "right_pad")}
@@ -175,7 +180,10 @@ def test_broad_phase_cap_drops_no_contact(env, start):
     if tasks.TASKS[i].kind == tasks.PLACE:  # the held object is in the pads' contacts
       in_pads = {g for pair, _ in touching(every, i) if set(pair) & pads for g in pair} - pads
       assert env.index.object_geom[int(start.task.target_object[i])] in in_pads
-  # One pair per collision function is too few: a held object touches both pads.
+  # Each cap can cull: at rest every env has more than 16 contacts touching (objects' corners on
+  # the table), and one pair per collision function misses a held object's second pad.
+  few = contacts(env_lib.StretchEnv(dataclasses.replace(env.config, max_contact_points=16)))
+  assert all(touching(few, i) != touching(every, i) for i in range(tasks.NUM_TASKS))
   one = contacts(env_lib.StretchEnv(dataclasses.replace(env.config, max_geom_pairs=1)))
   place = [i for i, t in enumerate(tasks.TASKS) if t.kind == tasks.PLACE]
   assert all(touching(one, i) != touching(every, i) for i in place)

@@ -50,8 +50,9 @@ def test_bad_physics_options_raise():
   with pytest.raises(ValueError, match="solver_iterations"):
     scene.load_mj_model(solver_iterations=0)
   for bad in (0, -2, 2.5):
-    with pytest.raises(ValueError, match="max_geom_pairs"):
-      scene.load_mj_model(max_geom_pairs=bad)
+    for name in ("max_geom_pairs", "max_contact_points"):
+      with pytest.raises(ValueError, match=name):
+        scene.load_mj_model(**{name: bad})
 
 
 def test_broad_phase_cuts_only_the_box_box_contacts(mj_model):
@@ -61,6 +62,10 @@ def test_broad_phase_cuts_only_the_box_box_contacts(mj_model):
   capped = scene.load_mj_model(max_geom_pairs=8)
   assert scene.collision_pairs(capped) == 36 and scene.contact_slots(capped) == 132 - 17 * 4
   assert scene.contact_slots(scene.load_mj_model(max_geom_pairs=1)) == 132 - 24 * 4 - 2
+  # Every contact has condim 3, so max_contact_points caps the whole list.
+  both = scene.load_mj_model(max_geom_pairs=8, max_contact_points=40)
+  assert scene.contact_slots(both) == 40
+  assert scene.contact_slots(scene.load_mj_model(max_contact_points=200)) == 132
 
 
 def _home(mj_model, lift=0.7, pitch=-0.3, aperture=0.08):

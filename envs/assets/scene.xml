@@ -12,11 +12,13 @@
 <mujoco model="stretch3_scene">
   <include file="stretch3.xml"/>
 
-  <!-- MJX's broad phase: each collision function (box-box has 25 candidate pairs here) tests only
-       its N pairs of nearest bounding spheres; -1 tests all. scene.load_mj_model sets it from
-       EnvConfig.max_geom_pairs. -->
+  <!-- MJX's contact caps (-1: none). max_geom_pairs: the broad phase, each collision function
+       (box-box has 25 candidate pairs here) tests only its N pairs of nearest bounding spheres.
+       max_contact_points: of the contacts computed, only the N most penetrating reach the solver.
+       scene.load_mj_model sets them from EnvConfig. -->
   <custom>
     <numeric name="max_geom_pairs" data="-1"/>
+    <numeric name="max_contact_points" data="-1"/>
   </custom>
 
   <visual>
