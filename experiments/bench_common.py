@@ -46,6 +46,15 @@ def reference_config(config):
                             num_timesteps=m.num_primitives, text_conditioning=m.text_conditioning)
 
 
+def contact_caps(*cap_flags) -> dict:
+  """{name: value} of absl flags named after EnvConfig's contact caps (`max_geom_pairs`,
+  `max_contact_points`), EnvConfig's default where a flag is unset (None)."""
+  from envs import env as env_lib
+  default = env_lib.EnvConfig()
+  return {flag.name: getattr(default, flag.name) if flag.value is None else flag.value
+          for flag in cap_flags}
+
+
 def forward_flops_per_image(config, text_length: int, text_dim: int) -> float:
   """FLOPs of one image's forward pass, counted by hand (a multiply-add = 2 FLOPs).
 

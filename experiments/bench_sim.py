@@ -71,11 +71,8 @@ def load_scene(size: int):
 
 
 def contact_caps() -> dict:
-  """{'max_geom_pairs': .., 'max_contact_points': ..} from the flags, else EnvConfig's."""
-  from envs import env as env_lib  # pylint: disable=g-import-not-at-top
-  default = env_lib.EnvConfig()
-  return {flag.name: getattr(default, flag.name) if flag.value is None else flag.value
-          for flag in (_MAX_PAIRS, _MAX_POINTS)}
+  from experiments import bench_common  # pylint: disable=g-import-not-at-top
+  return bench_common.contact_caps(_MAX_PAIRS, _MAX_POINTS)
 
 
 def _contacts(mj_model) -> str:

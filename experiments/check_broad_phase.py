@@ -30,6 +30,7 @@ from envs import env as env_lib  # noqa: E402
 from envs import expert as expert_lib  # noqa: E402
 from envs import generate  # noqa: E402
 from envs import tasks  # noqa: E402
+from experiments import bench_common  # noqa: E402
 
 _PER_TASK = flags.DEFINE_integer("episodes_per_task", 2, "episodes of each of the ten tasks")
 _CHUNKS = flags.DEFINE_integer("chunks", 4, f"chunks of {generate.CHUNK_STEPS} control steps")
@@ -79,9 +80,7 @@ def box_box_ranks(mj_model, dist, geom, xpos):
 
 def main(argv):
   del argv
-  default = env_lib.EnvConfig()
-  caps = {flag.name: getattr(default, flag.name) if flag.value is None else flag.value
-          for flag in (_MAX_PAIRS, _MAX_POINTS)}
+  caps = bench_common.contact_caps(_MAX_PAIRS, _MAX_POINTS)
   for name, cap in caps.items():
     if cap < 1:
       raise app.UsageError(f"--{name} must be a cap >= 1 to compare with no cap, got {cap}")
@@ -99,7 +98,8 @@ def main(argv):
   _, capped_state, _, _, _, capped_qpos = runs[1]
   num_pairs, touching, ranks = box_box_ranks(env.mj_model, dist, geom, xpos)
   steps = dist.shape[1]
-  print(f"\n{n} episodes x {steps} control steps, {num_pairs} box-box candidate pairs, broad phase {cap}")
+  print(f"\n{n} episodes x {steps} control steps, {num_pairs} box-box candidate pairs, "
+        f"broad phase {cap}")
   print(f"most box-box pairs in contact at once: {touching.max()}")
   worst = int(ranks.max()) if ranks.size else -1
   print(f"worst rank of a pair in contact (0 = nearest): {worst}  "
