@@ -44,7 +44,7 @@ class EnvConfig:
   # MJX's broad phase: each collision function tests only this many candidate pairs, those with
   # the nearest bounding spheres (-1: all). Of the scene's 25 box-box pairs (pads, objects, palm,
   # fixtures), whole expert episodes of every task had at most 3 in contact at once, always among
-  # the 4 nearest (experiments/PERF.md); 8 keeps every contact and cuts the contacts solved per
+  # the 4 nearest (experiments/PERF.md); 8 keeps every contact and cuts the contacts computed per
   # step from 132 to 64 (1.6x faster expert episodes on the CPU).
   max_geom_pairs: int = 8
   # Of the contacts the collision functions compute (64 with the cap above), the solver gets only
