@@ -81,10 +81,10 @@ def box_box_ranks(mj_model, dist, geom, xpos):
 def main(argv):
   del argv
   caps = bench_common.contact_caps(_MAX_PAIRS, _MAX_POINTS)
-  for name, cap in caps.items():
-    if cap < 1:
-      raise app.UsageError(f"--{name} must be a cap >= 1 to compare with no cap, got {cap}")
-  cap = caps["max_geom_pairs"]
+  for name, value in caps.items():
+    if value < 1:
+      raise app.UsageError(f"--{name} must be a cap >= 1 to compare with no cap, got {value}")
+  pairs_cap, points_cap = caps["max_geom_pairs"], caps["max_contact_points"]
   n = tasks.NUM_TASKS * _PER_TASK.value
   ids = jp.arange(n)
   rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(_SEED.value), i))(ids)
@@ -99,22 +99,21 @@ def main(argv):
   num_pairs, touching, ranks = box_box_ranks(env.mj_model, dist, geom, xpos)
   steps = dist.shape[1]
   print(f"\n{n} episodes x {steps} control steps, {num_pairs} box-box candidate pairs, "
-        f"broad phase {cap}")
+        f"broad phase {pairs_cap}")
   print(f"most box-box pairs in contact at once: {touching.max()}")
   worst = int(ranks.max()) if ranks.size else -1
   print(f"worst rank of a pair in contact (0 = nearest): {worst}  "
-        f"({'every contact kept' if worst < cap else 'THE CAP CULLED A CONTACT'})")
+        f"({'every contact kept' if worst < pairs_cap else 'THE CAP CULLED A CONTACT'})")
   most = int((dist < 0).sum(-1).max())
-  points = caps["max_contact_points"]
-  print(f"contacts touching at once, most: {most} of {dist.shape[-1]}, cap {points}  "
-        f"({'every contact solved' if most <= points else 'THE CAP DROPPED A CONTACT'})")
+  print(f"contacts touching at once, most: {most} of {dist.shape[-1]}, cap {points_cap}  "
+        f"({'every contact solved' if most <= points_cap else 'THE CAP DROPPED A CONTACT'})")
   success = lambda state: np.asarray(env.success(state))
   print(f"success: no cap {success(full_state).sum()}/{n}, capped "
         f"{success(capped_state).sum()}/{n}, same episodes: "
         f"{bool((success(full_state) == success(capped_state)).all())}")
   gap = np.abs(capped_qpos - full_qpos).max(axis=(0, 2))
   print("largest qpos difference (m or rad) after control step: " + ", ".join(
-      f"{t}: {gap[t - 1]:.1e}" for t in (1, 10, 40, 80, steps) if t <= steps))
+      f"{t}: {gap[t - 1]:.1e}" for t in sorted({1, 10, 40, 80, steps}) if t <= steps))
 
 
 if __name__ == "__main__":
