@@ -171,6 +171,12 @@ class StretchEnv:
     # contacts of its last forward pass, one physics step before the integrated qpos. Another
     # mjx.forward here would compile a second copy of the whole pipeline (35 s on 2 cores).
     if self.config.settle_steps:
+      # Under vmap, leaves that the task does not sample are unbatched until the first physics
+      # step, so scan's batching rule would trace the settle twice to find its batched carry.
+      # A select on a batched predicate batches every leaf up front: one trace, and lowering the
+      # batch-10 reset drops from 17-18 s to 13 s on 2 cores (same outputs).
+      keep = jp.asarray(task_id) >= 0
+      data = jax.tree_util.tree_map(lambda x: jp.where(keep, x, x), data)
       data = self._physics(model, data, self.config.settle_steps)
     else:
       data = mjx.forward(model, data)

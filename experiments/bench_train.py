@@ -28,6 +28,8 @@ _BATCHES = flags.DEFINE_list("batches", ["8", "32", "64"], "fsjax per-device bat
 _DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "fsjax compute dtypes.")
 _ATTENTION = flags.DEFINE_list("attention", ["xla"], "fsjax attention implementations.")
 _REMAT = flags.DEFINE_bool("remat", False, "Also time nn.scan+remat over blocks.")
+_SCAN = flags.DEFINE_bool("scan_blocks", False, "Plain variants scan over the blocks (no remat): "
+                          "one ViT-L block compiled instead of 24, about a minute less per batch.")
 _DEVICES = flags.DEFINE_list("devices", ["1"], "Device counts (data parallel, fixed per-device batch).")
 _TORCH = flags.DEFINE_bool("torch", True, "Time the PyTorch reference (settings a and b).")
 _STEPS = flags.DEFINE_integer("steps", 10, "Timed steps per window.")
@@ -144,12 +146,14 @@ def main(argv):
       for b in map(int, _BATCHES.value):
         config = copy.deepcopy(base)
         config.model.dtype, config.model.attention_impl = dtype, attention
-        config.model.scan_blocks = config.model.remat = remat
+        config.model.scan_blocks = remat or _SCAN.value
+        config.model.remat = remat
+        layout = " remat" if remat else " scan" if _SCAN.value else ""
+        label = f"c: fsjax {dtype} {attention}{layout}"
         try:
           sec, flops = fsjax_step(config, b, num_devices, _STEPS.value, _WARMUP.value)
         except Exception as e:  # out of memory at a large batch: report, go on
-          rows.append([f"c: fsjax {dtype} {attention}{' remat' if remat else ''}", num_devices, b,
-                       f"failed: {type(e).__name__}", "", "", "", "", ""])
+          rows.append([label, num_devices, b, f"failed: {type(e).__name__}", "", "", "", "", ""])
           print(rows[-1], str(e)[:300], flush=True)
           continue
         img_s = b * num_devices / sec
@@ -157,8 +161,7 @@ def main(argv):
         hand = 3 * b * bc.forward_flops_per_image(config, config.text.max_length,
                                                   forcesight.text_encoder_dim(config))
         mfu = f"{hand / sec / (peak * 1e12):.1%}" if peak else "n/a"
-        rows.append([f"c: fsjax {dtype} {attention}{' remat' if remat else ''}", num_devices, b,
-                     f"{img_s:.1f}", f"{sec * 1e3:.1f}",
+        rows.append([label, num_devices, b, f"{img_s:.1f}", f"{sec * 1e3:.1f}",
                      f"{img_s / ref['a']:.2f}" if "a" in ref else "",
                      f"{img_s / ref['b']:.2f}" if "b" in ref else "",
                      f"{hand / 1e12:.2f} ({flops / 1e12:.2f})", mfu])

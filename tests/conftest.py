@@ -38,22 +38,31 @@ def fresh_trace_caches():
 # One env and one reset batch of all ten tasks, shared by test_env and test_expert: each reset
 # program takes a minute or more to compile on CI, and the batch takes seconds to settle.
 ALL_TASKS_IMAGE = (24, 32)  # height, width: not square, so a swapped axis shows
+# The reset runs in chunks of this many envs: the program of the default EnvConfig at batch 2
+# is also the one that test_generate's generator and test_rollout's and test_table2's two-env
+# rollouts compile (a reset does not render, so the image size leaves its program unchanged).
+# One compile serves all four modules through the persistent cache.
+RESET_CHUNK = 2
 
 
 @pytest.fixture(scope="session")
 def all_tasks_env():
   from envs import env as env_lib  # pylint: disable=g-import-not-at-top
   height, width = ALL_TASKS_IMAGE
-  return env_lib.StretchEnv(env_lib.EnvConfig(image_height=height, image_width=width,
-                                              settle_steps=40))
+  return env_lib.StretchEnv(env_lib.EnvConfig(image_height=height, image_width=width))
 
 
 @pytest.fixture(scope="session")
 def all_tasks_start(all_tasks_env):
   """Task i in env i, seen and unseen instances alternating."""
   import jax.numpy as jp  # pylint: disable=g-import-not-at-top
+  import numpy as np  # pylint: disable=g-import-not-at-top
   from envs import tasks  # pylint: disable=g-import-not-at-top
   n = tasks.NUM_TASKS
+  assert n % RESET_CHUNK == 0, n
   rngs = jax.random.split(jax.random.PRNGKey(0), n)
-  splits = jp.arange(n, dtype=jp.int32) % 2
-  return jax.jit(jax.vmap(all_tasks_env.reset))(rngs, jp.arange(n, dtype=jp.int32), splits)
+  task_ids, splits = np.arange(n, dtype=np.int32), np.arange(n, dtype=np.int32) % 2
+  reset = jax.jit(jax.vmap(all_tasks_env.reset))
+  chunks = [reset(rngs[i:i + RESET_CHUNK], jp.asarray(task_ids[i:i + RESET_CHUNK]),
+                  jp.asarray(splits[i:i + RESET_CHUNK])) for i in range(0, n, RESET_CHUNK)]
+  return jax.tree_util.tree_map(lambda *x: jp.concatenate(x), *chunks)

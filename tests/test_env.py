@@ -75,8 +75,10 @@ def test_observation_shapes_and_values(env, start, fns):
 def test_commands_move_their_joints(env, start, fns):
   step = fns[0]
   index = env.index.qpos
-  command = _hold(start).replace(lift=jp.full(tasks.NUM_TASKS, 0.02),
-                                 arm=jp.full(tasks.NUM_TASKS, 0.01))
+  # float32 fills, not weak-typed Python floats: a weak-typed command would compile a second
+  # step program (45 s here) for the held steps below.
+  command = _hold(start).replace(lift=jp.full(tasks.NUM_TASKS, 0.02, jp.float32),
+                                 arm=jp.full(tasks.NUM_TASKS, 0.01, jp.float32))
   state = step(start, command)
   for _ in range(4):
     state = step(state, _hold(state))

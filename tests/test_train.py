@@ -176,20 +176,25 @@ def test_resume_after_sigkill_matches_an_uninterrupted_run(dataset, env, referen
                                                            tmp_path):
   workdir = tmp_path / "killed"
   args = train_flags(dataset, workdir)
+  # stderr goes to a file: an unread pipe blocks the run once its 64 KiB buffer fills (verbose
+  # jax logging does that well before the kill).
+  stderr_path = tmp_path / "killed_stderr.txt"
+  stderr = stderr_path.open("wb")
   proc = subprocess.Popen([sys.executable, "train.py", *args], cwd=REPO, env=env,
-                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                          stdout=subprocess.DEVNULL, stderr=stderr)
   first_checkpoint = workdir / "checkpoints" / "latest" / str(CHECKPOINT_EVERY)
   deadline = time.time() + 300
   try:
     # Kill once the first checkpoint is committed and a few later steps have run.
     while (max(logged_losses(workdir), default=0) < CHECKPOINT_EVERY + 3
            or not first_checkpoint.is_dir()):
-      assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
+      assert proc.poll() is None, stderr_path.read_text(errors="replace")[-3000:]
       assert time.time() < deadline, "the run to be killed did not get far enough"
       time.sleep(0.02)
   finally:
     proc.send_signal(signal.SIGKILL)
     proc.wait()
+    stderr.close()
   assert max(logged_losses(workdir)) < NUM_STEPS
   resumed = run_train(args, env)
   assert f"Resumed from step {CHECKPOINT_EVERY}" in resumed.stdout
