@@ -33,12 +33,16 @@ _SCAN = flags.DEFINE_bool("scan_blocks", False, "Plain variants scan over the bl
 _DEVICES = flags.DEFINE_list("devices", ["1"], "Device counts (data parallel, fixed per-device batch).")
 _TORCH = flags.DEFINE_bool("torch", True, "Time the PyTorch reference (settings a and b).")
 _STEPS = flags.DEFINE_integer("steps", 10, "Timed steps per window.")
+_PROFILE = flags.DEFINE_list("profile_batches", [], "fsjax batches whose step is also traced "
+                             "(jax.profiler): device time per op and category.")
 _WARMUP = flags.DEFINE_integer("warmup", 3, "Untimed steps first.")
 _NUM_PROMPTS = 16
 
 
-def fsjax_step(config, per_device_batch: int, num_devices: int, steps: int, warmup: int):
-  """(seconds per step, FLOPs per step per device) of the trainer's own jitted step."""
+def fsjax_step(config, per_device_batch: int, num_devices: int, steps: int, warmup: int,
+               profile: bool = False):
+  """(seconds per step, FLOPs per step per device) of the trainer's own jitted step; `profile`
+  also prints where the step's device time goes."""
   import jax
   import numpy as np
   from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -78,6 +82,12 @@ def fsjax_step(config, per_device_batch: int, num_devices: int, steps: int, warm
     jax.block_until_ready(holder["metrics"])
 
   seconds = bc.time_calls(call, sync, steps, warmup)
+  if profile:
+    from experiments import device_profile
+    m = config.model
+    device_profile.print_profile(
+        f"the train step ({m.variant}, {m.image_size}px, {m.dtype}, batch {per_device_batch})",
+        device_profile.profile(call, sync))
   loss = float(holder["metrics"]["train/loss"])
   if not np.isfinite(loss):
     raise FloatingPointError(f"non-finite loss {loss} in the benchmark step")
@@ -151,7 +161,8 @@ def main(argv):
         layout = " remat" if remat else " scan" if _SCAN.value else ""
         label = f"c: fsjax {dtype} {attention}{layout}"
         try:
-          sec, flops = fsjax_step(config, b, num_devices, _STEPS.value, _WARMUP.value)
+          sec, flops = fsjax_step(config, b, num_devices, _STEPS.value, _WARMUP.value,
+                                  profile=str(b) in _PROFILE.value)
         except Exception as e:  # out of memory at a large batch: report, go on
           rows.append([label, num_devices, b, f"failed: {type(e).__name__}", "", "", "", "", ""])
           print(rows[-1], str(e)[:300], flush=True)
