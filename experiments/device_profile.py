@@ -13,13 +13,15 @@ import os
 import tempfile
 from typing import Callable
 
-# Kernel or HLO name fragments -> category, first match wins (lower case).
+# Kernel or HLO name fragments -> category, first match wins (lower case). Convolutions come before
+# matmuls: cuDNN names its convolution kernels "...fprop_implicit_gemm...".
 CATEGORIES = (
     ("collective", ("nccl", "all_reduce", "all-reduce", "all_gather", "all-gather",
                     "reduce_scatter", "reduce-scatter")),
-    ("matmul", ("gemm", "cublas", "xmma", "cutlass", "dot", "matmul", "triton_gemm")),
-    ("convolution", ("conv", "cudnn", "implicit_gemm", "wgrad", "dgrad")),
     ("attention", ("flash", "fmha", "attention")),
+    ("convolution", ("convolution", "conv_", "conv2d", "cudnn", "implicit_gemm", "fprop", "dgrad",
+                     "wgrad")),
+    ("matmul", ("gemm", "cublas", "xmma", "cutlass", "dot", "matmul")),
     ("copy / transpose", ("memcpy", "memset", "copy", "transpose")),
     ("reduction fusion", ("reduce", "reduction", "input_fusion")),
     ("elementwise fusion", ("fusion", "loop_", "ynn")),
@@ -46,20 +48,41 @@ def _events(trace_path: str):
   device = [e for e in timed if "/device:" in processes.get(e["pid"], "")]
   if device:
     return device, "device streams"
-  runtime = [e for e in timed if threads.get((e["pid"], e["tid"]), "").startswith("tf_XLA")]
+  # A runtime thread's "wait for completion" events are idle time, not work.
+  runtime = [e for e in timed if threads.get((e["pid"], e["tid"]), "").startswith("tf_XLA")
+             and "wait for" not in e["name"].lower()]
   return runtime, "XLA runtime threads (no device stream in this trace)"
+
+
+def _self_times(events):
+  """Each event's own time: its duration less that of the events nested in it on its thread
+  (the CPU runtime's executor events enclose its ops; GPU kernels do not nest)."""
+  by_thread = collections.defaultdict(list)
+  for e in events:
+    by_thread[(e["pid"], e["tid"])].append(e)
+  for thread in by_thread.values():
+    thread.sort(key=lambda e: (e["ts"], -e["dur"]))
+    stack = []  # [event, end, self time]
+    for e in thread:
+      while stack and e["ts"] >= stack[-1][1]:
+        yield stack[-1][0], stack.pop()[2]
+      if stack:
+        stack[-1][2] -= min(e["dur"], stack[-1][1] - e["ts"])
+      stack.append([e, e["ts"] + e["dur"], e["dur"]])
+    while stack:
+      yield stack[-1][0], stack.pop()[2]
 
 
 def op_table(trace_path: str, steps: int, top: int = 12):
   """(category rows, top-op rows, source) from one trace of `steps` steps: ms per step, share."""
   events, source = _events(trace_path)
   by_op, by_category = collections.Counter(), collections.Counter()
-  for e in events:
+  for e, own in _self_times(events):
     args = e.get("args") or {}
     op = args.get("hlo_op") or e["name"]
     label = f"{e['name'][:48]} ({op})" if op != e["name"] else e["name"][:60]
-    by_op[label] += e["dur"]
-    by_category[category(f"{e['name']} {op} {args.get('long_name', '')}")] += e["dur"]
+    by_op[label] += own
+    by_category[category(f"{e['name']} {op}")] += own
   total = sum(by_category.values())
   if not total:
     raise RuntimeError(f"the trace {trace_path} holds no timed op")
