@@ -62,6 +62,8 @@ _DTYPE = flags.DEFINE_string("dtype", "", "model compute dtype; '' = the config'
 _SEED = flags.DEFINE_integer("seed", 0, "params and reset seed")
 _PROFILE = flags.DEFINE_string("profile_batches", "", "batches that also get physics-only and the "
                                "stage profile; '' = every batch (each stage is its own compile)")
+_TRACE = flags.DEFINE_string("trace_batches", "", "profiled batches whose physics-only and "
+                             "closed-loop calls are also traced (jax.profiler): device time per op")
 
 HEADER = ["config", "image", "batch", "physics-only env-steps/s", "render ms", "model ms",
           "control+physics ms", "closed-loop env-steps/s",
@@ -88,6 +90,17 @@ def _seconds(fn, *args, calls: int, repeats: int):
   def call():
     out[0] = fn(*args)
   return bc.time_calls(call, lambda: jax.block_until_ready(out[0]), calls, 1, repeats), out[0]
+
+
+def _trace(title, fn, *args):
+  """Prints where one call of `fn(*args)` spends its device time (experiments/device_profile)."""
+  from experiments import device_profile
+  out = [None]
+
+  def call():
+    out[0] = fn(*args)
+  tables = device_profile.profile(call, lambda: jax.block_until_ready(out[0]), steps=1)
+  device_profile.print_profile(f"{title}, one call", tables)
 
 
 def _attempt(what, fn):
@@ -144,6 +157,7 @@ def main(argv):
   batches = [int(v) for v in (_BATCHES.value or ("2" if on_cpu else "64,256,1024")).split(",")]
   steps, repeats, seed = _STEPS.value or (3 if on_cpu else 20), _REPEATS.value, _SEED.value
   profiled = {int(v) for v in _PROFILE.value.split(",")} if _PROFILE.value else set(batches)
+  traced = {int(v) for v in _TRACE.value.split(",")} if _TRACE.value else set()
   dev = jax.devices()[0]
   _log(f"device: {dev.device_kind} ({jax.default_backend()}, {jax.device_count()} device(s)), "
        f"host {platform.machine()}, {os.cpu_count()} cpus, jax {jax.__version__}")
@@ -186,7 +200,11 @@ def main(argv):
         if batch in profiled and batch not in physics_rate:
           def physics():
             exe = _compile("physics-only", ("-", "-", batch), physics_program(env, steps), s)
-            return batch * steps / _seconds(exe, s, calls=1, repeats=repeats)[0]
+            rate = batch * steps / _seconds(exe, s, calls=1, repeats=repeats)[0]
+            if batch in traced:
+              title = f"physics only ({steps} control steps, batch {batch})"
+              _attempt("physics-only trace", lambda: _trace(title, exe, s))
+            return rate
           physics_rate[batch] = _attempt(f"physics-only batch {batch}", physics)
 
         def render():
@@ -228,7 +246,11 @@ def main(argv):
           COMPILES.append(("closed-loop scan", *key, time.perf_counter() - start))
           _log(f"  compiled closed-loop scan {key}: {COMPILES[-1][-1]:.1f} s")
           run = lambda: rollout.run(params, tokens, mask, rs, use_forces=True)[0]
-          return batch * steps / _seconds(run, calls=1, repeats=repeats)[0]
+          rate = batch * steps / _seconds(run, calls=1, repeats=repeats)[0]
+          if batch in traced and batch in profiled:
+            _attempt("closed-loop trace",
+                     lambda: _trace(f"the closed loop ({steps} control steps, {key})", run))
+          return rate
         cells["closed"] = _attempt(f"closed-loop {key}", closed_loop)
 
         skipped = "-" if batch not in profiled else "fail"
