@@ -1,0 +1,102 @@
+"""XLA's cost model of the training step: FLOPs and bytes per step, and the roofline they imply.
+
+Runs on any backend without a device to time on (the step is compiled from abstract shapes, never
+run). On the CPU, XLA counts every op, dots included, so its FLOPs check the hand count that MFU
+uses; its bytes accessed (after the CPU's fusion) estimate the step's memory traffic. Two or more
+batches split the bytes into a fixed part (parameters, gradients, Adam) and a part per image, and
+the roofline time at `--predict_batch` is bytes / bandwidth + hand FLOPs / matmul rate.
+
+  python -m experiments.train_cost --config=forcesight --batches=8,16 --predict_batch=96
+
+About 1.5 min per batch for ViT-L on 2 CPU cores. Keep `--scan_blocks` off: XLA's cost analysis
+counts a loop body once, so a scanned step undercounts by the depth.
+"""
+import copy
+
+from absl import app
+from absl import flags
+import numpy as np
+
+from experiments import bench_common as bc
+
+_CONFIG = flags.DEFINE_string("config", "forcesight", "Config name or file.")
+_BATCHES = flags.DEFINE_list("batches", ["8", "16"], "Batch sizes to compile.")
+_DTYPE = flags.DEFINE_string("dtype", "bfloat16", "Model compute dtype.")
+_SCAN = flags.DEFINE_bool("scan_blocks", False, "nn.scan over the blocks (undercounts, see above).")
+_PREDICT = flags.DEFINE_integer("predict_batch", 96, "Batch of the roofline estimate.")
+_BANDWIDTH = flags.DEFINE_float("bandwidth_tbs", 4.8, "Memory bandwidth, TB/s (H200 datasheet).")
+_MATMUL = flags.DEFINE_float("matmul_tflops", 732.0, "Matmul rate, TFLOP/s (PERF.md, measured).")
+_NUM_PROMPTS = 16
+
+
+def step_cost(config, batch_size: int, compile_step: bool = True) -> dict:
+  """XLA's FLOPs and bytes accessed of one train step, its temp bytes, and the hand FLOPs.
+
+  compile_step=False reads the cost of the lowered (unoptimised) program instead, in seconds
+  rather than a compile: the same FLOPs, but bytes before fusion and no temp size.
+  """
+  import jax
+
+  from fsjax import train_lib
+  from fsjax.models import forcesight
+  tokens, mask = bc.random_text_table(_NUM_PROMPTS, config.text.max_length,
+                                      forcesight.text_encoder_dim(config))
+  optimizer = train_lib.make_optimizer(config)
+  state = jax.eval_shape(lambda: train_lib.create_state(config, optimizer))
+  batch = jax.eval_shape(
+      lambda: train_lib.device_batch(bc.random_batch(config, batch_size, _NUM_PROMPTS), None))
+  step = jax.jit(train_lib.make_train_step(forcesight.build_model(config), optimizer, config,
+                                           tokens, mask), donate_argnums=0)
+  program = step.lower(state, batch)
+  temp = np.nan
+  if compile_step:
+    program = program.compile()
+    temp = float(getattr(program.memory_analysis(), "temp_size_in_bytes", np.nan))
+  cost = program.cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  hand = 3 * batch_size * bc.forward_flops_per_image(config, config.text.max_length,
+                                                     forcesight.text_encoder_dim(config))
+  return {"flops": float(cost.get("flops", np.nan)),
+          "bytes": float(cost.get("bytes accessed", np.nan)), "temp": temp, "hand": hand}
+
+
+def split_bytes(batches, byte_counts):
+  """(fixed bytes per step, bytes per image): a least-squares line through (batch, bytes)."""
+  if len(set(batches)) < 2:
+    raise ValueError("need two or more distinct batches to split fixed and per-image bytes")
+  per_image, fixed = np.polyfit(np.asarray(batches, float), np.asarray(byte_counts, float), 1)
+  return float(fixed), float(per_image)
+
+
+def main(argv):
+  del argv
+  import jax
+  config = copy.deepcopy(bc.load_config(_CONFIG.value))
+  m = config.model
+  m.dtype, m.scan_blocks, m.remat = _DTYPE.value, _SCAN.value, False
+  batches = [int(b) for b in _BATCHES.value]
+  rows, costs = [], []
+  for b in batches:
+    c = step_cost(config, b)
+    costs.append(c)
+    rows.append([b, f"{c['hand'] / 1e9:.4g}", f"{c['flops'] / 1e9:.4g}",
+                 f"{c['flops'] / c['hand']:.3f}", f"{c['bytes'] / 1e9:.4g}",
+                 f"{c['temp'] / 1e9:.4g}"])
+    print(rows[-1], flush=True)
+  print(f"\nTraining step cost model, config={_CONFIG.value} ({config.model.variant}, "
+        f"{config.model.image_size}px, {_DTYPE.value}), backend={jax.default_backend()}")
+  print(bc.markdown_table(["batch", "hand GFLOP", "XLA GFLOP", "XLA / hand", "XLA GB accessed",
+                           "temp GB"], rows))
+  if len(set(batches)) >= 2:
+    fixed, per_image = split_bytes(batches, [c["bytes"] for c in costs])
+    b = _PREDICT.value
+    hand = costs[0]["hand"] / batches[0] * b
+    memory_ms = (fixed + per_image * b) / (_BANDWIDTH.value * 1e12) * 1e3
+    matmul_ms = hand / (_MATMUL.value * 1e12) * 1e3
+    print(f"bytes per step = {fixed / 1e9:.4g} GB + {per_image / 1e9:.4g} GB x batch; at batch "
+          f"{b}: memory {memory_ms:.3g} ms at {_BANDWIDTH.value} TB/s + matmul {matmul_ms:.3g} ms "
+          f"at {_MATMUL.value:.0f} TFLOP/s = {memory_ms + matmul_ms:.3g} ms per step, no overlap")
+
+
+if __name__ == "__main__":
+  app.run(main)

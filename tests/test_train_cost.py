@@ -1,0 +1,24 @@
+"""The training step's cost model: the hand FLOP count that MFU uses agrees with XLA's."""
+import copy
+
+import numpy as np
+import pytest
+
+from experiments import bench_common, train_cost
+
+
+def test_split_bytes_recovers_a_line():
+  fixed, per_image = train_cost.split_bytes([8, 16, 32], [10e9 + 8 * 2e9, 10e9 + 16 * 2e9,
+                                                          10e9 + 32 * 2e9])
+  np.testing.assert_allclose([fixed, per_image], [10e9, 2e9], rtol=1e-9)
+  with pytest.raises(ValueError, match="two or more distinct batches"):
+    train_cost.split_bytes([8, 8], [1.0, 2.0])
+
+
+def test_hand_flops_match_xla_on_the_cpu():
+  config = copy.deepcopy(bench_common.load_config("tiny"))
+  config.model.dtype, config.model.scan_blocks = "bfloat16", False
+  cost = train_cost.step_cost(config, 4, compile_step=False)  # a compile counts the same FLOPs
+  # XLA also counts the elementwise ops, norms and Adam that the hand count leaves out.
+  assert 1.0 <= cost["flops"] / cost["hand"] < 1.1, cost
+  assert cost["bytes"] > 0 and np.isnan(cost["temp"])
