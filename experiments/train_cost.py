@@ -19,13 +19,6 @@ import numpy as np
 
 from experiments import bench_common as bc
 
-_CONFIG = flags.DEFINE_string("config", "forcesight", "Config name or file.")
-_BATCHES = flags.DEFINE_list("batches", ["8", "16"], "Batch sizes to compile.")
-_DTYPE = flags.DEFINE_string("dtype", "bfloat16", "Model compute dtype.")
-_SCAN = flags.DEFINE_bool("scan_blocks", False, "nn.scan over the blocks (undercounts, see above).")
-_PREDICT = flags.DEFINE_integer("predict_batch", 96, "Batch of the roofline estimate.")
-_BANDWIDTH = flags.DEFINE_float("bandwidth_tbs", 4.8, "Memory bandwidth, TB/s (H200 datasheet).")
-_MATMUL = flags.DEFINE_float("matmul_tflops", 732.0, "Matmul rate, TFLOP/s (PERF.md, measured).")
 _NUM_PROMPTS = 16
 
 
@@ -68,13 +61,25 @@ def split_bytes(batches, byte_counts):
   return float(fixed), float(per_image)
 
 
+def _define_flags():
+  """Flags live here, not at import: tests import this module beside train.py's flags."""
+  flags.DEFINE_string("config", "forcesight", "Config name or file.")
+  flags.DEFINE_list("batches", ["8", "16"], "Batch sizes to compile.")
+  flags.DEFINE_string("dtype", "bfloat16", "Model compute dtype.")
+  flags.DEFINE_bool("scan_blocks", False, "nn.scan over the blocks (undercounts, see above).")
+  flags.DEFINE_integer("predict_batch", 96, "Batch of the roofline estimate.")
+  flags.DEFINE_float("bandwidth_tbs", 4.8, "Memory bandwidth, TB/s (H200 datasheet).")
+  flags.DEFINE_float("matmul_tflops", 732.0, "Matmul rate, TFLOP/s (PERF.md, measured).")
+
+
 def main(argv):
   del argv
   import jax
-  config = copy.deepcopy(bc.load_config(_CONFIG.value))
+  opts = flags.FLAGS
+  config = copy.deepcopy(bc.load_config(opts.config))
   m = config.model
-  m.dtype, m.scan_blocks, m.remat = _DTYPE.value, _SCAN.value, False
-  batches = [int(b) for b in _BATCHES.value]
+  m.dtype, m.scan_blocks, m.remat = opts.dtype, opts.scan_blocks, False
+  batches = [int(b) for b in opts.batches]
   rows, costs = [], []
   for b in batches:
     c = step_cost(config, b)
@@ -83,20 +88,21 @@ def main(argv):
                  f"{c['flops'] / c['hand']:.3f}", f"{c['bytes'] / 1e9:.4g}",
                  f"{c['temp'] / 1e9:.4g}"])
     print(rows[-1], flush=True)
-  print(f"\nTraining step cost model, config={_CONFIG.value} ({config.model.variant}, "
-        f"{config.model.image_size}px, {_DTYPE.value}), backend={jax.default_backend()}")
+  print(f"\nTraining step cost model, config={opts.config} ({config.model.variant}, "
+        f"{config.model.image_size}px, {opts.dtype}), backend={jax.default_backend()}")
   print(bc.markdown_table(["batch", "hand GFLOP", "XLA GFLOP", "XLA / hand", "XLA GB accessed",
                            "temp GB"], rows))
   if len(set(batches)) >= 2:
     fixed, per_image = split_bytes(batches, [c["bytes"] for c in costs])
-    b = _PREDICT.value
+    b = opts.predict_batch
     hand = costs[0]["hand"] / batches[0] * b
-    memory_ms = (fixed + per_image * b) / (_BANDWIDTH.value * 1e12) * 1e3
-    matmul_ms = hand / (_MATMUL.value * 1e12) * 1e3
+    memory_ms = (fixed + per_image * b) / (opts.bandwidth_tbs * 1e12) * 1e3
+    matmul_ms = hand / (opts.matmul_tflops * 1e12) * 1e3
     print(f"bytes per step = {fixed / 1e9:.4g} GB + {per_image / 1e9:.4g} GB x batch; at batch "
-          f"{b}: memory {memory_ms:.3g} ms at {_BANDWIDTH.value} TB/s + matmul {matmul_ms:.3g} ms "
-          f"at {_MATMUL.value:.0f} TFLOP/s = {memory_ms + matmul_ms:.3g} ms per step, no overlap")
+          f"{b}: memory {memory_ms:.3g} ms at {opts.bandwidth_tbs} TB/s + matmul {matmul_ms:.3g} ms "
+          f"at {opts.matmul_tflops:.0f} TFLOP/s = {memory_ms + matmul_ms:.3g} ms per step, no overlap")
 
 
 if __name__ == "__main__":
+  _define_flags()
   app.run(main)
