@@ -86,6 +86,19 @@ def forward_flops_per_image(config, text_length: int, text_dim: int) -> float:
   return float(flops)
 
 
+def train_flops_per_step(config, batch_size: int) -> float:
+  """Hand FLOPs of one training step: forward + two backward matmuls per forward matmul = 3x."""
+  from fsjax.models import forcesight
+  return 3 * batch_size * forward_flops_per_image(config, config.text.max_length,
+                                                  forcesight.text_encoder_dim(config))
+
+
+def xla_cost(program) -> dict:
+  """XLA's cost analysis of a lowered or compiled program (some jax versions wrap it in a list)."""
+  cost = program.cost_analysis()
+  return cost[0] if isinstance(cost, (list, tuple)) else cost
+
+
 def random_batch(config, batch_size: int, num_prompts: int, seed: int = 0) -> dict:
   """A host batch in the pipeline's layout, with goals that project inside the image."""
   rng = np.random.default_rng(seed)

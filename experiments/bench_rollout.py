@@ -83,24 +83,26 @@ def _compile(label, key, fn, *args):
   return exe
 
 
-def _seconds(fn, *args, calls: int, repeats: int):
-  """(median seconds per call, last output): warm-up call first, sync at the end of each window."""
+def _call_and_sync(fn, *args):
+  """(call, sync, out): `call()` runs `fn(*args)` into out[0]; `sync()` waits for it."""
   out = [None]
 
   def call():
     out[0] = fn(*args)
-  return bc.time_calls(call, lambda: jax.block_until_ready(out[0]), calls, 1, repeats), out[0]
+  return call, lambda: jax.block_until_ready(out[0]), out
+
+
+def _seconds(fn, *args, calls: int, repeats: int):
+  """(median seconds per call, last output): warm-up call first, sync at the end of each window."""
+  call, sync, out = _call_and_sync(fn, *args)
+  return bc.time_calls(call, sync, calls, 1, repeats), out[0]
 
 
 def _trace(title, fn, *args):
   """Prints where one call of `fn(*args)` spends its device time (experiments/device_profile)."""
   from experiments import device_profile
-  out = [None]
-
-  def call():
-    out[0] = fn(*args)
-  tables = device_profile.profile(call, lambda: jax.block_until_ready(out[0]), steps=1)
-  device_profile.print_profile(f"{title}, one call", tables)
+  call, sync, _ = _call_and_sync(fn, *args)
+  device_profile.print_profile(f"{title}, one call", device_profile.profile(call, sync, steps=1))
 
 
 def _attempt(what, fn):

@@ -70,9 +70,7 @@ def fsjax_step(config, per_device_batch: int, num_devices: int, steps: int, warm
   batch = train_lib.device_batch(
       bc.random_batch(config, per_device_batch * num_devices, _NUM_PROMPTS), data_sharding)
   compiled = step.lower(state, batch).compile()
-  cost = compiled.cost_analysis()
-  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-  flops = float(cost.get("flops", float("nan")))
+  flops = float(bc.xla_cost(compiled).get("flops", float("nan")))
   holder = {"state": state, "metrics": None}
 
   def call():
@@ -168,9 +166,7 @@ def main(argv):
           print(rows[-1], str(e)[:300], flush=True)
           continue
         img_s = b * num_devices / sec
-        from fsjax.models import forcesight
-        hand = 3 * b * bc.forward_flops_per_image(config, config.text.max_length,
-                                                  forcesight.text_encoder_dim(config))
+        hand = bc.train_flops_per_step(config, b)
         mfu = f"{hand / sec / (peak * 1e12):.1%}" if peak else "n/a"
         rows.append([label, num_devices, b, f"{img_s:.1f}", f"{sec * 1e3:.1f}",
                      f"{img_s / ref['a']:.2f}" if "a" in ref else "",

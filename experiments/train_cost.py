@@ -45,10 +45,8 @@ def step_cost(config, batch_size: int, compile_step: bool = True) -> dict:
   if compile_step:
     program = program.compile()
     temp = float(getattr(program.memory_analysis(), "temp_size_in_bytes", np.nan))
-  cost = program.cost_analysis()
-  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-  hand = 3 * batch_size * bc.forward_flops_per_image(config, config.text.max_length,
-                                                     forcesight.text_encoder_dim(config))
+  cost = bc.xla_cost(program)
+  hand = bc.train_flops_per_step(config, batch_size)
   return {"flops": float(cost.get("flops", np.nan)),
           "bytes": float(cost.get("bytes accessed", np.nan)), "temp": temp, "hand": hand}
 
