@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The open GPU runs of PERF.md, in the order of what they settle, each under its own time limit
 # and with its whole log kept (stdout and stderr) in $OUT (default perf_logs/). From the root:
-#   OUT=perf_logs bash experiments/run_gpu_benchmarks.sh [first-run-number]
+#   OUT=perf_logs bash experiments/run_gpu_benchmarks.sh [first-run-number [last-run-number]]
 # Runs 1-2 take about 6 minutes of one 10-minute device call; pass a run number to start from it
 # in a later call.
 # The device image lacks MuJoCo, MJX, tfds and grain: install the wheels of ../shared/device/
@@ -23,9 +23,11 @@ runs=(
   "300 infer python3 -m experiments.bench_infer --config=forcesight --dtypes=float32,bfloat16 --scan_blocks"
 )
 first=${1:-1}
+last=${2:-${#runs[@]}}
 for i in "${!runs[@]}"; do
   n=$((i + 1))
   [ "$n" -lt "$first" ] && continue
+  [ "$n" -gt "$last" ] && break
   read -r limit name cmd <<< "${runs[$i]}"
   echo "== run $n ($name), limit ${limit} s: $cmd"
   start=$(date +%s)
