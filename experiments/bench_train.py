@@ -92,6 +92,31 @@ def fsjax_step(config, per_device_batch: int, num_devices: int, steps: int, warm
   return seconds, flops
 
 
+def check_cudnn_attention(batch: int = 8, tokens: int = 197, heads: int = 16, head_dim: int = 64):
+  """The cuDNN attention path against XLA's, forward and gradients, at ViT-L/16 224's shapes in
+  bf16; raises if they disagree beyond bf16 tolerance, so its timings are of the same function."""
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+
+  from fsjax.models import vit
+
+  q, k, v = (jax.random.normal(key, (batch, tokens, heads, head_dim), jnp.bfloat16)
+             for key in jax.random.split(jax.random.PRNGKey(0), 3))
+  cot = jax.random.normal(jax.random.PRNGKey(1), q.shape, jnp.bfloat16)
+
+  def outputs(impl):
+    out, vjp = jax.vjp(lambda q, k, v: vit.dot_product_attention(q, k, v, impl), q, k, v)
+    return [np.asarray(x, np.float32) for x in (out, *vjp(cot))]
+
+  errors = {name: float(np.abs(a - b).max() / (np.abs(b).max() + 1e-6)) for name, a, b in
+            zip(("out", "dq", "dk", "dv"), outputs("cudnn"), outputs("xla"))}
+  print("cuDNN vs XLA attention, max abs error / max abs value:",
+        {n: f"{e:.2e}" for n, e in errors.items()}, flush=True)
+  if max(errors.values()) > 0.02:
+    raise AssertionError(f"cuDNN attention disagrees with XLA's: {errors}")
+
+
 def torch_step(config, batch_size: int, best: bool, steps: int, warmup: int) -> float:
   """Seconds per training step of the original architecture in PyTorch on CUDA."""
   import torch
@@ -146,6 +171,8 @@ def main(argv):
       ref[name[0]] = b / sec
       rows.append([name, 1, b, f"{b / sec:.1f}", f"{sec * 1e3:.1f}", "", "", "", ""])
       print(rows[-1], flush=True)
+  if "cudnn" in _ATTENTION.value:
+    check_cudnn_attention()
   variants = [(d, a, False) for d in _DTYPES.value for a in _ATTENTION.value]
   if _REMAT.value:
     variants += [(d, a, True) for d in _DTYPES.value for a in _ATTENTION.value]

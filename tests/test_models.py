@@ -166,6 +166,23 @@ def test_self_attention_matches_a_numpy_reference():
     vit.dot_product_attention(jq, jk, jv, "flash")
 
 
+def test_padded_attention_equals_attention_over_the_unpadded_tokens():
+  # The cuDNN path's padding and masking, checked with XLA's kernel (cuDNN needs a GPU); an odd
+  # token count as ViT's patches + CLS (13 here, padded to 16).
+  q, k, v = (jax.random.normal(key, (2, 13, 3, 8)) for key in jax.random.split(
+      jax.random.PRNGKey(0), 3))
+  padded = jax.jit(lambda q, k, v: vit.padded_dot_product_attention(q, k, v, implementation="xla"))
+  plain = jax.jit(lambda q, k, v: vit.dot_product_attention(q, k, v, "xla"))
+  np.testing.assert_allclose(padded(q, k, v), plain(q, k, v), rtol=1e-5, atol=1e-5)
+  loss = lambda f: lambda *a: jnp.sum(jnp.sin(f(*a)))
+  grads = lambda f: jax.jit(jax.grad(loss(f), (0, 1, 2)))(q, k, v)  # one program, not op by op
+  for got, want in zip(grads(padded), grads(plain)):
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+  even = q[:, :8]  # a multiple already: no padding, no lengths
+  np.testing.assert_allclose(vit.padded_dot_product_attention(even, even, even, implementation="xla"),
+                             plain(even, even, even), rtol=1e-5, atol=1e-5)
+
+
 def _layer_norm(x, p, eps):
   mu, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
   return (x - mu) / np.sqrt(var + eps) * p["scale"] + p["bias"]

@@ -57,15 +57,39 @@ def rgbd_kernel_init(base_init=nn.initializers.lecun_normal()):
   return init
 
 
+# cuDNN's fused attention runs with the tokens padded to a multiple of this and the padding masked
+# by sequence lengths. jax (0.10-0.11) passes an empty placeholder bias to the cuDNN training rule,
+# whose check then rejects odd lengths as if there were a bias ("Unsupported sequence length Q 197,
+# KV 197" for ViT's 196 patches + CLS); a padding mask adds no bias.
+CUDNN_TOKEN_MULTIPLE = 8
+
+
+def padded_dot_product_attention(q, k, v, multiple: int = CUDNN_TOKEN_MULTIPLE,
+                                 implementation: Optional[str] = "cudnn"):
+  """`jax.nn.dot_product_attention` over tokens padded to `multiple`; the padded keys are masked
+  (sequence lengths) and the padded queries sliced off, so it equals attention over the T tokens."""
+  b, t = q.shape[:2]
+  pad = -t % multiple
+  if not pad:
+    return jax.nn.dot_product_attention(q, k, v, implementation=implementation)
+  widths = ((0, 0), (0, pad), (0, 0), (0, 0))
+  q, k, v = (jnp.pad(x, widths) for x in (q, k, v))
+  lengths = jnp.full((b,), t, jnp.int32)
+  out = jax.nn.dot_product_attention(q, k, v, query_seq_lengths=lengths,
+                                     key_value_seq_lengths=lengths, implementation=implementation)
+  return out[:, :t]
+
+
 def dot_product_attention(q, k, v, impl: str = "xla"):
-  """Softmax attention over (B, T, H, D) tensors; 'xla' is a plain einsum with an fp32 softmax."""
+  """Softmax attention over (B, T, H, D) tensors; 'xla' is a plain einsum with an fp32 softmax,
+  'cudnn' the fused kernel (bf16/fp16 only, on a GPU)."""
   if impl == "xla":
     scale = q.shape[-1] ** -0.5
     logits = jnp.einsum("bqhd,bkhd->bhqk", q * scale, k)
     weights = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
     return jnp.einsum("bhqk,bkhd->bqhd", weights, v)
   if impl == "cudnn":
-    return jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
+    return padded_dot_product_attention(q, k, v)
   raise ValueError(f"model.attention_impl must be one of {ATTENTION_IMPLS}, got {impl!r}")
 
 
