@@ -31,6 +31,7 @@ class EnvConfig:
   ctrl_dt: float = 0.06          # s per control step (the original loop runs at ~16 Hz)
   substeps: int = 12             # physics steps per control step (physics dt = ctrl_dt / substeps)
   solver_iterations: int = 6
+  ls_iterations: int = 0         # line-search iterations per solver iteration (0: as many)
   settle_steps: int = 60         # physics steps at reset before the rest F/T reading
   # |qvel| above this counts as divergence. A squeezed 5 g paperclip (inertia ~4e-8 kg m^2)
   # chatters at 50-100 rad/s in its pad contacts without diverging; a diverged solver reaches 1e3+.
@@ -58,6 +59,8 @@ class EnvConfig:
       value = getattr(self, name)
       if not isinstance(value, (int, np.integer)) or value <= 0:
         raise ValueError(f"EnvConfig.{name} must be a positive int, got {value!r}")
+    if not isinstance(self.ls_iterations, (int, np.integer)) or self.ls_iterations < 0:
+      raise ValueError(f"EnvConfig.ls_iterations must be an int >= 0, got {self.ls_iterations!r}")
     if not isinstance(self.settle_steps, (int, np.integer)) or self.settle_steps < 0:
       raise ValueError(f"EnvConfig.settle_steps must be an int >= 0, got {self.settle_steps!r}")
     if not self.ctrl_dt > 0:
@@ -128,7 +131,8 @@ class StretchEnv:
   def __init__(self, config: EnvConfig = EnvConfig()):
     self.config = config
     self.mj_model = scene.load_mj_model(config.physics_dt, config.solver_iterations,
-                                        config.max_geom_pairs, config.max_contact_points)
+                                        config.max_geom_pairs, config.max_contact_points,
+                                        config.ls_iterations)
     self.index = scene.scene_index(self.mj_model)
     self.model = mjx.put_model(self.mj_model)
     self.sampler = tasks.TaskSampler(self.mj_model, self.index)

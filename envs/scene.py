@@ -14,21 +14,30 @@ from envs import stretch_constants as sc
 
 
 def load_mj_model(timestep: float = 0.005, solver_iterations: int = 6,
-                  max_geom_pairs: int = -1, max_contact_points: int = -1) -> mujoco.MjModel:
+                  max_geom_pairs: int = -1, max_contact_points: int = -1,
+                  ls_iterations: int = 0) -> mujoco.MjModel:
   """Loads envs/assets/scene.xml with the given physics step, solver iterations and MJX contact
   caps: `max_geom_pairs` nearest candidate pairs per collision function (broad phase) and
-  `max_contact_points` most penetrating contacts kept for the solver; -1: no cap."""
+  `max_contact_points` most penetrating contacts kept for the solver; -1: no cap.
+
+  `ls_iterations` (0: as many as `solver_iterations`) bounds each solver iteration's line search.
+  Batched, MJX runs all of them whatever converges: its line search is a fixed-length scan whose
+  early exit becomes a select under `vmap`, so a step costs iterations x ls_iterations searches.
+  """
   if timestep <= 0.0 or not np.isfinite(timestep):
     raise ValueError(f"timestep must be a positive number of seconds, got {timestep!r}")
   if not 1 <= solver_iterations <= 50:
     raise ValueError(f"solver_iterations must be in [1, 50], got {solver_iterations!r}")
+  if not isinstance(ls_iterations, (int, np.integer)) or not 0 <= ls_iterations <= 50:
+    raise ValueError(f"ls_iterations must be an int in [0, 50] (0: solver_iterations), got "
+                     f"{ls_iterations!r}")
   caps = {"max_geom_pairs": max_geom_pairs, "max_contact_points": max_contact_points}
   for name, value in caps.items():
     check_contact_cap(name, value)
   model = mujoco.MjModel.from_xml_path(str(sc.SCENE_XML))
   model.opt.timestep = timestep
   model.opt.iterations = solver_iterations
-  model.opt.ls_iterations = solver_iterations
+  model.opt.ls_iterations = ls_iterations or solver_iterations
   for name, value in caps.items():
     model.numeric_data[_id(model, mujoco.mjtObj.mjOBJ_NUMERIC, name)] = value
   return model

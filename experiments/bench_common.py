@@ -55,6 +55,48 @@ def contact_caps(*cap_flags) -> dict:
           for flag in cap_flags}
 
 
+def parse_solvers(values) -> list:
+  """['6:6', '3:2'] -> [(6, 6), (3, 2)]: MJX solver `iterations:ls_iterations` pairs, each >= 1."""
+  pairs = []
+  for value in values:
+    try:
+      iterations, ls_iterations = (int(v) for v in value.split(":"))
+    except ValueError as e:
+      raise ValueError(f"want iterations:ls_iterations pairs, got {value!r}") from e
+    if iterations < 1 or ls_iterations < 1:
+      raise ValueError(f"both solver counts must be >= 1, got {value!r}")
+    pairs.append((iterations, ls_iterations))
+  return pairs
+
+
+def record_expert_episodes(env_overrides: dict, rngs, task_ids, split_ids, chunks: int):
+  """Scripted-expert episodes, `chunks` x generate.CHUNK_STEPS control steps, on an env of
+  EnvConfig(**env_overrides) with 16 px renders: (env, final state, and per control step the
+  contact dist, contact geoms, geom_xpos and qpos), as numpy."""
+  import jax
+  from envs import env as env_lib
+  from envs import expert as expert_lib
+  from envs import generate
+  env = env_lib.StretchEnv(env_lib.EnvConfig(image_height=16, image_width=16, **env_overrides))
+  expert = expert_lib.Expert(env)
+
+  def chunk(state):
+    def body(s, _):
+      s, _ = expert.step(s)
+      contact = s.data._impl.contact  # pylint: disable=protected-access
+      return s, (contact.dist, contact.geom, s.data.geom_xpos, s.data.qpos)
+    return jax.lax.scan(body, state, None, length=generate.CHUNK_STEPS)
+
+  chunk = jax.jit(jax.vmap(chunk))
+  state = jax.jit(jax.vmap(env.reset))(rngs, task_ids, split_ids)
+  records = []
+  for _ in range(chunks):
+    state, record = chunk(state)
+    records.append(jax.device_get(record))
+  stacked = [np.concatenate([r[i] for r in records], axis=1) for i in range(4)]
+  return env, jax.device_get(state), *stacked
+
+
 def forward_flops_per_image(config, text_length: int, text_dim: int) -> float:
   """FLOPs of one image's forward pass, counted by hand (a multiply-add = 2 FLOPs).
 

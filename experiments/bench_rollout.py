@@ -34,6 +34,7 @@ import pathlib
 import platform
 import sys
 import time
+import traceback
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 from fsjax import _platform  # noqa: E402,F401  (XLA flags before jax)
@@ -110,6 +111,7 @@ def _attempt(what, fn):
     return fn()
   except Exception as e:  # pylint: disable=broad-except  (OOM and friends: report, go on)
     _log(f"  FAILED {what}: {type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}")
+    _log(traceback.format_exc()[-4000:])  # the whole cause in the log, not only its first line
     return None
 
 

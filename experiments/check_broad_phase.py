@@ -26,8 +26,6 @@ import jax.numpy as jp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from envs import env as env_lib  # noqa: E402
-from envs import expert as expert_lib  # noqa: E402
 from envs import generate  # noqa: E402
 from envs import tasks  # noqa: E402
 from experiments import bench_common  # noqa: E402
@@ -39,28 +37,6 @@ _MAX_PAIRS = flags.DEFINE_integer("max_geom_pairs", None, "the broad phase to ch
 _MAX_POINTS = flags.DEFINE_integer("max_contact_points", None, "the solver's contacts to check "
                                    "(default EnvConfig's)")
 _SEED = flags.DEFINE_integer("seed", 7, "episode seed")
-
-
-def run_expert(caps: dict, rngs, task_ids, split_ids, chunks: int):
-  """(env, final state, per-step contact dist, contact geoms, geom_xpos, qpos) as numpy."""
-  env = env_lib.StretchEnv(env_lib.EnvConfig(image_height=16, image_width=16, **caps))
-  expert = expert_lib.Expert(env)
-
-  def chunk(state):
-    def body(s, _):
-      s, _ = expert.step(s)
-      contact = s.data._impl.contact  # pylint: disable=protected-access
-      return s, (contact.dist, contact.geom, s.data.geom_xpos, s.data.qpos)
-    return jax.lax.scan(body, state, None, length=generate.CHUNK_STEPS)
-
-  chunk = jax.jit(jax.vmap(chunk))
-  state = jax.jit(jax.vmap(env.reset))(rngs, task_ids, split_ids)
-  records = []
-  for _ in range(chunks):
-    state, record = chunk(state)
-    records.append(jax.device_get(record))
-  stacked = [np.concatenate([r[i] for r in records], axis=1) for i in range(4)]
-  return env, jax.device_get(state), *stacked
 
 
 def box_box_ranks(mj_model, dist, geom, xpos):
@@ -92,7 +68,8 @@ def main(argv):
   runs = []
   for run_caps in ({name: -1 for name in caps}, caps):
     start = time.perf_counter()
-    runs.append(run_expert(run_caps, rngs, task_ids, split_ids, _CHUNKS.value))
+    runs.append(bench_common.record_expert_episodes(run_caps, rngs, task_ids, split_ids,
+                                                    _CHUNKS.value))
     print(f"{run_caps}: {time.perf_counter() - start:.0f} s with compiles", flush=True)
   env, full_state, dist, geom, xpos, full_qpos = runs[0]
   _, capped_state, _, _, _, capped_qpos = runs[1]

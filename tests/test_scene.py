@@ -49,6 +49,11 @@ def test_bad_physics_options_raise():
     scene.load_mj_model(timestep=0.0)
   with pytest.raises(ValueError, match="solver_iterations"):
     scene.load_mj_model(solver_iterations=0)
+  for bad in (-1, 51, 2.5):
+    with pytest.raises(ValueError, match="ls_iterations"):
+      scene.load_mj_model(ls_iterations=bad)
+  assert scene.load_mj_model(solver_iterations=4).opt.ls_iterations == 4
+  assert scene.load_mj_model(solver_iterations=4, ls_iterations=2).opt.ls_iterations == 2
   for bad in (0, -2, 2.5):
     for name in ("max_geom_pairs", "max_contact_points"):
       with pytest.raises(ValueError, match=name):

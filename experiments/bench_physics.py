@@ -1,0 +1,115 @@
+r"""Physics-only throughput of the task scene against batch size and the solver's iteration caps.
+
+GPU:        python experiments/bench_physics.py --batches=4096,8192 --solvers=6:6,6:3,3:3,2:4
+CPU smoke:  .venv/bin/python experiments/bench_physics.py --batches=4 --solvers=6:6,2:2 --steps=2
+
+One env-step is `env.step` with `Command.hold` (the env's `EnvConfig.substeps` physics steps), as
+bench_rollout's physics-only stage; physics steps/s = env-steps/s x substeps. The states are the
+ten tasks' reset states (seen split, settled with the default solver), tiled to each batch, so
+parked objects rest on the table and held objects are in the pads, as in a rollout.
+
+`--solvers` lists `iterations:ls_iterations` pairs (EnvConfig.solver_iterations and
+ls_iterations). Under `vmap` MJX's solver loop runs until the slowest env of the batch has
+converged, and each iteration's line search runs all its `ls_iterations` (a scan whose early exit
+becomes a select), so on a large batch both caps are costs. Each pair's program starts from the
+same states; the table gives its largest qpos difference from the first pair's after the same
+steps (a fidelity hint only: `experiments/check_solver.py` runs whole expert episodes).
+"""
+import os
+import pathlib
+import platform
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+from fsjax import _platform  # noqa: E402,F401  (XLA flags before jax)
+
+from absl import app  # noqa: E402
+from absl import flags  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from envs import env as env_lib  # noqa: E402
+from envs import tasks  # noqa: E402
+from experiments import bench_common as bc  # noqa: E402
+
+_BATCHES = flags.DEFINE_list("batches", ["1024", "4096", "8192"], "env batch sizes")
+_SOLVERS = flags.DEFINE_list("solvers", ["6:6", "6:3", "3:3"],
+                             "iterations:ls_iterations pairs; the first is the reference")
+_STEPS = flags.DEFINE_integer("steps", 20, "env-steps per timed scan")
+_REPEATS = flags.DEFINE_integer("repeats", 3, "timed windows (median)")
+_TRACE = flags.DEFINE_list("trace_batches", [], "batches whose programs are also traced "
+                           "(jax.profiler): device time per op and category")
+_SEED = flags.DEFINE_integer("seed", 0, "reset seed")
+
+
+def task_states(env, seed: int):
+  """The ten tasks' reset states (seen split), one per task."""
+  n = tasks.NUM_TASKS
+  rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jp.arange(n))
+  return jax.jit(jax.vmap(env.reset))(rngs, jp.arange(n, dtype=jp.int32), jp.zeros(n, jp.int32))
+
+
+def tile(tree, batch: int):
+  index = jp.asarray(np.arange(batch) % tasks.NUM_TASKS)
+  return jax.tree.map(lambda x: x[index], tree)
+
+
+def physics_program(env, steps: int):
+  def physics(s):
+    def body(s, _):
+      return jax.vmap(env.step)(s, jax.vmap(env_lib.Command.hold)(s)), None
+    return jax.lax.scan(body, s, None, length=steps)[0]
+  return jax.jit(physics)
+
+
+def main(argv):
+  del argv
+  batches = [int(b) for b in _BATCHES.value]
+  try:
+    solvers = bc.parse_solvers(_SOLVERS.value)
+  except ValueError as e:
+    raise app.UsageError(f"--solvers: {e}") from e
+  dev = jax.devices()[0]
+  print(f"device: {dev.device_kind} ({jax.default_backend()}), host {platform.machine()}, "
+        f"{os.cpu_count()} cpus, jax {jax.__version__}", flush=True)
+  envs = {pair: env_lib.StretchEnv(env_lib.EnvConfig(
+      image_height=16, image_width=16, solver_iterations=pair[0], ls_iterations=pair[1]))
+          for pair in solvers}
+  substeps = envs[solvers[0]].config.substeps
+  states = jax.block_until_ready(task_states(env_lib.StretchEnv(env_lib.EnvConfig(
+      image_height=16, image_width=16)), _SEED.value))
+  rows = []
+  for batch in batches:
+    s0, reference = tile(states, batch), None
+    for pair in solvers:
+      exe = physics_program(envs[pair], _STEPS.value).lower(s0).compile()
+      holder = [None]
+
+      def call(exe=exe):
+        holder[0] = exe(s0)
+
+      sync = lambda: jax.block_until_ready(holder[0])
+      seconds = bc.time_calls(call, sync, 1, 1, _REPEATS.value)
+      qpos = np.asarray(holder[0].data.qpos)
+      finite = bool(np.isfinite(qpos).all())
+      reference = qpos if reference is None else reference
+      rate = batch * _STEPS.value / seconds
+      rows.append([batch, f"{pair[0]}:{pair[1]}", f"{rate:,.0f}", f"{rate * substeps:,.0f}",
+                   f"{1e3 * seconds / (_STEPS.value * substeps):.2f}",
+                   f"{np.abs(qpos - reference).max():.1e}" if finite else "non-finite"])
+      print("| " + " | ".join(map(str, rows[-1])) + " |", flush=True)
+      if str(batch) in _TRACE.value:
+        from experiments import device_profile  # pylint: disable=g-import-not-at-top
+        device_profile.print_profile(
+            f"physics only, batch {batch}, solver {pair[0]}:{pair[1]}, {_STEPS.value} env-steps",
+            device_profile.profile(call, sync, steps=1))
+      del exe
+  print(f"\nPhysics only ({substeps} physics steps per env-step, {_STEPS.value} env-steps per "
+        f"call), card={bc.card_name()} ({dev.device_kind})")
+  print(bc.markdown_table(["batch", "iterations:ls", "env-steps/s", "physics steps/s",
+                           "ms per physics step", "max |qpos - first row's|"], rows))
+
+
+if __name__ == "__main__":
+  app.run(main)
