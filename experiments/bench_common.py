@@ -64,7 +64,7 @@ def parse_solvers(values) -> list:
     except ValueError as e:
       raise ValueError(f"want iterations:ls_iterations pairs, got {value!r}") from e
     if iterations < 1 or ls_iterations < 1:
-      raise ValueError(f"both solver counts must be >= 1, got {value!r}")
+      raise ValueError(f"iterations and ls_iterations must be >= 1, got {value!r}")
     pairs.append((iterations, ls_iterations))
   return pairs
 

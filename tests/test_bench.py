@@ -31,3 +31,10 @@ def test_random_batch_goals_project_inside_the_image():
   size = config.model.image_size
   assert np.all((pixel >= 0) & (pixel <= size - 1))
   assert batch["rgb"].dtype == np.uint8 and batch["rgb"].shape == (64, size, size, 3)
+
+
+def test_solver_pairs_parse_and_bad_ones_raise():
+  assert bench_common.parse_solvers(["6:6", "2:4"]) == [(6, 6), (2, 4)]
+  for bad in ("6", "6:x", "0:3", "3:0", "1:2:3"):
+    with pytest.raises(ValueError, match="iterations"):
+      bench_common.parse_solvers([bad])
