@@ -103,7 +103,7 @@ def main(argv):
         from experiments import device_profile  # pylint: disable=g-import-not-at-top
         device_profile.print_profile(
             f"physics only, batch {batch}, solver {pair[0]}:{pair[1]}, {_STEPS.value} env-steps",
-            device_profile.profile(call, sync, steps=1))
+            device_profile.profile(call, sync, steps=1, hlo_text=exe.as_text()))
       del exe
   print(f"\nPhysics only ({substeps} physics steps per env-step, {_STEPS.value} env-steps per "
         f"call), card={bc.card_name()} ({dev.device_kind})")

@@ -99,11 +99,13 @@ def _seconds(fn, *args, calls: int, repeats: int):
   return bc.time_calls(call, sync, calls, 1, repeats), out[0]
 
 
-def _trace(title, fn, *args):
-  """Prints where one call of `fn(*args)` spends its device time (experiments/device_profile)."""
+def _trace(title, fn, *args, hlo_text: str = ""):
+  """Prints where one call of `fn(*args)` spends its device time (experiments/device_profile);
+  `hlo_text`, the compiled program's, adds time per model scope."""
   from experiments import device_profile
   call, sync, _ = _call_and_sync(fn, *args)
-  device_profile.print_profile(f"{title}, one call", device_profile.profile(call, sync, steps=1))
+  device_profile.print_profile(f"{title}, one call",
+                               device_profile.profile(call, sync, steps=1, hlo_text=hlo_text))
 
 
 def _attempt(what, fn):
@@ -207,7 +209,8 @@ def main(argv):
             rate = batch * steps / _seconds(exe, s, calls=1, repeats=repeats)[0]
             if batch in traced:
               title = f"physics only ({steps} control steps, batch {batch})"
-              _attempt("physics-only trace", lambda: _trace(title, exe, s))
+              _attempt("physics-only trace",
+                       lambda: _trace(title, exe, s, hlo_text=exe.as_text()))
             return rate
           physics_rate[batch] = _attempt(f"physics-only batch {batch}", physics)
 
@@ -253,7 +256,8 @@ def main(argv):
           rate = batch * steps / _seconds(run, calls=1, repeats=repeats)[0]
           if batch in traced and batch in profiled:
             _attempt("closed-loop trace",
-                     lambda: _trace(f"the closed loop ({steps} control steps, {key})", run))
+                     lambda: _trace(f"the closed loop ({steps} control steps, {key})", run,
+                                    hlo_text=scans[(steps, batch)].as_text()))
           return rate
         cells["closed"] = _attempt(f"closed-loop {key}", closed_loop)
 

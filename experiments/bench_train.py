@@ -27,6 +27,8 @@ _CONFIG = flags.DEFINE_string("config", "forcesight", "Config name or file.")
 _BATCHES = flags.DEFINE_list("batches", ["8", "32", "64"], "fsjax per-device batch sizes.")
 _DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "fsjax compute dtypes.")
 _ATTENTION = flags.DEFINE_list("attention", ["xla"], "fsjax attention implementations.")
+_DECODERS = flags.DEFINE_list("decoders", ["conv_transpose"], "fsjax decoder implementations "
+                               "(conv_transpose, subpixel: the same maps as matmuls).")
 _REMAT = flags.DEFINE_bool("remat", False, "Also time nn.scan+remat over blocks.")
 _SCAN = flags.DEFINE_bool("scan_blocks", False, "Plain variants scan over the blocks (no remat): "
                           "one ViT-L block compiled instead of 24, about a minute less per batch.")
@@ -85,7 +87,7 @@ def fsjax_step(config, per_device_batch: int, num_devices: int, steps: int, warm
     m = config.model
     device_profile.print_profile(
         f"the train step ({m.variant}, {m.image_size}px, {m.dtype}, batch {per_device_batch})",
-        device_profile.profile(call, sync))
+        device_profile.profile(call, sync, hlo_text=compiled.as_text()))
   loss = float(holder["metrics"]["train/loss"])
   if not np.isfinite(loss):
     raise FloatingPointError(f"non-finite loss {loss} in the benchmark step")
@@ -173,18 +175,20 @@ def main(argv):
       print(rows[-1], flush=True)
   if "cudnn" in _ATTENTION.value:
     check_cudnn_attention()
-  variants = [(d, a, False) for d in _DTYPES.value for a in _ATTENTION.value]
+  variants = [(d, a, dec, False) for d in _DTYPES.value for a in _ATTENTION.value
+              for dec in _DECODERS.value]
   if _REMAT.value:
-    variants += [(d, a, True) for d in _DTYPES.value for a in _ATTENTION.value]
+    variants += [(d, a, dec, True) for d, a, dec, _ in variants]
   for num_devices in map(int, _DEVICES.value):
-    for dtype, attention, remat in variants:
+    for dtype, attention, decoder, remat in variants:
       for b in map(int, _BATCHES.value):
         config = copy.deepcopy(base)
         config.model.dtype, config.model.attention_impl = dtype, attention
+        config.model.decoder_impl = decoder
         config.model.scan_blocks = remat or _SCAN.value
         config.model.remat = remat
         layout = " remat" if remat else " scan" if _SCAN.value else ""
-        label = f"c: fsjax {dtype} {attention}{layout}"
+        label = f"c: fsjax {dtype} {attention} {decoder}{layout}"
         try:
           sec, flops = fsjax_step(config, b, num_devices, _STEPS.value, _WARMUP.value,
                                   profile=str(b) in _PROFILE.value)

@@ -3,15 +3,19 @@
 The benchmarks' stage tables say which stage dominates; this says which kernels inside one step
 do, from the trace that `jax.profiler.trace` writes (its Perfetto JSON, so no TensorBoard plugin
 is needed on the device machine). On a GPU the events are the device streams' kernels; on the
-CPU, where there is no device stream, they are the XLA runtime threads' ops.
+CPU, where there is no device stream, they are the XLA runtime threads' ops. Given the compiled
+program's text, each kernel's HLO instruction is traced back to the model scope that emitted it
+(its `op_name` metadata: `Transformer/encoderblock/MlpBlock_0`, `affordance_decoder/...`), forward
+and backward apart.
 """
 import collections
 import glob
 import gzip
 import json
 import os
+import re
 import tempfile
-from typing import Callable
+from typing import Callable, NamedTuple
 
 # Kernel or HLO name fragments -> category, first match wins (lower case). Convolutions come before
 # matmuls: cuDNN names its convolution kernels "...fprop_implicit_gemm...".
@@ -26,6 +30,37 @@ CATEGORIES = (
     ("reduction fusion", ("reduce", "reduction", "input_fusion")),
     ("elementwise fusion", ("fusion", "loop_", "ynn")),
 )
+
+
+# Path parts of an op_name that are transformations or control flow, not model scopes.
+_WRAPPERS = ("while", "body", "cond", "closed_call", "checkpoint", "remat", "rematted_computation",
+             "scan", "branch")
+_INSTRUCTION = re.compile(
+    r'^\s*(?:ROOT )?%?([\w.\-]+) = [^\n]*?metadata=\{[^}\n]*?op_name="([^"]+)"', re.M)
+
+
+class Profile(NamedTuple):
+  categories: list  # [category, ms/step, share]
+  ops: list         # [op (HLO op), category, ms/step, share], the `top` largest
+  source: str       # which trace events were summed
+  scopes: list      # [model scope, ms/step, share]; empty without the program's text
+
+
+def scope(op_name: str, depth: int = 4) -> str:
+  """'jit(step)/transpose(jvp(Net))/Transformer/encoderblock/MlpBlock_0/Dense_0/dot_general' ->
+  'Transformer/encoderblock/MlpBlock_0/Dense_0 (backward)': the module path, at most `depth`
+  modules deep."""
+  parts = [p for p in op_name.split("/")
+           if p and "(" not in p and p not in _WRAPPERS]
+  modules = parts[:-1][:depth]
+  label = "/".join(modules) if modules else "(outside the model: loss, optimizer, inputs)"
+  return label + (" (backward)" if "transpose(" in op_name else "")
+
+
+def hlo_scopes(hlo_text: str, depth: int = 4) -> dict:
+  """{HLO instruction name: `scope` of its op_name} for every instruction of a compiled program's
+  text (`compiled.as_text()`) that carries op_name metadata."""
+  return {m.group(1): scope(m.group(2), depth) for m in _INSTRUCTION.finditer(hlo_text)}
 
 
 def category(name: str) -> str:
@@ -73,29 +108,33 @@ def _self_times(events):
       yield stack[-1][0], stack.pop()[2]
 
 
-def op_table(trace_path: str, steps: int, top: int = 12):
-  """(category rows, top-op rows, source) from one trace of `steps` steps: ms per step, share."""
+def op_table(trace_path: str, steps: int, top: int = 12, scopes: dict = None) -> Profile:
+  """The trace of `steps` steps summed per category, per op and (given `hlo_scopes` of the
+  program) per model scope: ms per step and share."""
   events, source = _events(trace_path)
-  by_op, by_category = collections.Counter(), collections.Counter()
+  by_op, by_category, by_scope = (collections.Counter() for _ in range(3))
   for e, own in _self_times(events):
     args = e.get("args") or {}
     op = args.get("hlo_op") or e["name"]
     label = f"{e['name'][:48]} ({op})" if op != e["name"] else e["name"][:60]
     by_op[label] += own
     by_category[category(f"{e['name']} {op}")] += own
+    if scopes:
+      by_scope[scopes.get(op) or scopes.get(e["name"]) or "(no HLO instruction named)"] += own
   total = sum(by_category.values())
   if not total:
     raise RuntimeError(f"the trace {trace_path} holds no timed op")
   per_step = lambda us: f"{us / 1e3 / steps:.2f}"
   share = lambda us: f"{100 * us / total:.1f}%"
-  categories = [[c, per_step(us), share(us)] for c, us in by_category.most_common()]
+  rows = lambda counter, n=None: [[k, per_step(us), share(us)] for k, us in counter.most_common(n)]
   ops = [[name, category(name), per_step(us), share(us)] for name, us in by_op.most_common(top)]
-  return categories, ops, source
+  return Profile(rows(by_category), ops, source, rows(by_scope, 2 * top))
 
 
 def profile(call: Callable[[], None], sync: Callable[[], None], steps: int = 3,
-            log_dir: str = "", top: int = 12):
-  """Traces `steps` calls (warm them up first) and returns `op_table` of the trace."""
+            log_dir: str = "", top: int = 12, hlo_text: str = "") -> Profile:
+  """Traces `steps` calls (warm them up first) and returns `op_table` of the trace; `hlo_text`
+  (the compiled program's `as_text()`) adds the per-scope table."""
   import jax
   log_dir = log_dir or tempfile.mkdtemp(prefix="fsjax-profile-")
   with jax.profiler.trace(log_dir, create_perfetto_trace=True):
@@ -106,12 +145,14 @@ def profile(call: Callable[[], None], sync: Callable[[], None], steps: int = 3,
                  key=os.path.getmtime)
   if not paths:
     raise RuntimeError(f"jax.profiler wrote no perfetto_trace.json.gz under {log_dir}")
-  return op_table(paths[-1], steps, top)
+  return op_table(paths[-1], steps, top, hlo_scopes(hlo_text) if hlo_text else None)
 
 
-def print_profile(title: str, tables) -> None:
+def print_profile(title: str, tables: Profile) -> None:
   from experiments import bench_common as bc
-  categories, ops, source = tables
-  print(f"\nDevice time of {title}, from {source}, ms per step")
-  print(bc.markdown_table(["category", "ms/step", "share"], categories))
-  print(bc.markdown_table(["op (HLO op)", "category", "ms/step", "share"], ops), flush=True)
+  print(f"\nDevice time of {title}, from {tables.source}, ms per step")
+  print(bc.markdown_table(["category", "ms/step", "share"], tables.categories))
+  print(bc.markdown_table(["op (HLO op)", "category", "ms/step", "share"], tables.ops))
+  if tables.scopes:
+    print(bc.markdown_table(["model scope (from op_name)", "ms/step", "share"], tables.scopes))
+  print(end="", flush=True)

@@ -375,12 +375,19 @@ def load_params(workdir: str, config: ml_collections.ConfigDict, which: str = "b
   return state.params, step
 
 
+# Model keys that pick how the same function of the same params is computed: a checkpoint serves
+# any of their values (and one saved before a key existed).
+IMPLEMENTATION_KEYS = ("attention_impl", "decoder_impl", "remat")
+
+
 def model_config_mismatch(saved: ml_collections.ConfigDict,
                           requested: ml_collections.ConfigDict) -> str:
-  """'' when equal, else 'key: saved vs requested' for each differing model key."""
+  """'' when equal, else 'key: saved vs requested' for each differing model key (other than
+  IMPLEMENTATION_KEYS)."""
   a, b = config_to_json(saved), config_to_json(requested)
   diffs = [f"model.{k}: checkpoint {a.get(k)!r} vs requested {b.get(k)!r}"
-           for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+           for k in sorted(set(a) | set(b))
+           if a.get(k) != b.get(k) and k not in IMPLEMENTATION_KEYS]
   return "; ".join(diffs)
 
 

@@ -34,7 +34,8 @@ def test_device_events_are_summed_per_step(tmp_path):
                        "dur": 1000.0}
   host = {"ph": "X", "pid": 2, "tid": 3, "name": "PjitFunction(step)", "ts": 0.0, "dur": 99999.0}
   _write_trace(path, [gemm(0.0), gemm(5000.0), fusion(3000.0), fusion(9000.0), host])
-  categories, ops, source = device_profile.op_table(str(path), steps=2)
+  categories, ops, source, scopes = device_profile.op_table(str(path), steps=2)
+  assert scopes == []  # no program text given
   assert source == "device streams"  # the host's dispatch event is not device time
   assert categories == [["matmul", "3.00", "75.0%"], ["elementwise fusion", "1.00", "25.0%"]]
   assert ops[0] == ["sm90_xmma_gemm (dot.1)", "matmul", "3.00", "75.0%"]
@@ -51,7 +52,7 @@ def test_nested_events_count_only_their_own_time(tmp_path):
              "dur": 2000.0}
   with gzip.open(path, "wt") as f:
     json.dump({"traceEvents": meta + [executor, conv, convert]}, f)
-  categories, _, source = device_profile.op_table(str(path), steps=1)
+  categories, _, source, _ = device_profile.op_table(str(path), steps=1)
   assert source.startswith("XLA runtime threads")
   assert dict((c, ms) for c, ms, _ in categories) == {"convolution": "6.00",
                                                       "elementwise fusion": "2.00",
@@ -65,16 +66,35 @@ def test_a_trace_without_ops_is_a_clear_error(tmp_path):
     device_profile.op_table(str(path), steps=1)
 
 
+def test_op_names_map_to_model_scopes():
+  name = "jit(step)/transpose(jvp(Net))/Transformer/encoderblock/while/body/MlpBlock_0/Dense_0/dot"
+  assert device_profile.scope(name, depth=3) == "Transformer/encoderblock/MlpBlock_0 (backward)"
+  assert device_profile.scope("jit(step)/jvp(Net)/head/Dense_0/add", depth=1) == "head"
+  assert device_profile.scope("jit(step)/add").startswith("(outside the model")
+  text = """ENTRY %main {
+  %p = f32[2]{0} parameter(0)
+  ROOT %loop_add_fusion.3 = f32[2]{0} fusion(%p), kind=kLoop, metadata={op_name="jit(f)/jvp(Net)/dec/ConvTranspose_1/add" source_file="x.py"}
+}"""
+  assert device_profile.hlo_scopes(text) == {"loop_add_fusion.3": "dec/ConvTranspose_1"}
+
+
 def test_a_real_cpu_trace_is_summarised(tmp_path):
-  f = jax.jit(lambda a: jax.nn.gelu(a @ a).sum())
+  import flax.linen as nn
+
+  model = nn.Dense(256, name="head")
   a = jp.ones((256, 256))
-  out = [f(a)]
+  params = model.init(jax.random.PRNGKey(0), a)
+  f = jax.jit(lambda p, a: jax.nn.gelu(model.apply(p, a)))  # one fusion, rooted in the Dense
+  compiled = f.lower(params, a).compile()
+  out = [compiled(params, a)]
 
   def call():
-    out[0] = f(a)
+    out[0] = compiled(params, a)
   call()
-  categories, ops, _ = device_profile.profile(call, lambda: jax.block_until_ready(out[0]),
-                                              steps=2, log_dir=str(tmp_path))
-  assert ops and categories
-  assert abs(sum(float(c[2].rstrip("%")) for c in categories) - 100) < 0.5
-  assert all(float(c[1]) >= 0 for c in categories)
+  tables = device_profile.profile(call, lambda: jax.block_until_ready(out[0]), steps=2,
+                                  log_dir=str(tmp_path), hlo_text=compiled.as_text())
+  assert tables.ops and tables.categories
+  for rows in (tables.categories, tables.scopes):
+    assert abs(sum(float(r[-1].rstrip("%")) for r in rows) - 100) < 0.5
+    assert all(float(r[1]) >= 0 for r in rows)
+  assert "head" in [r[0] for r in tables.scopes]  # the Dense's own kernels, traced to its scope

@@ -314,3 +314,26 @@ def test_summary_cli_prints_the_total_last():
                        check=True, cwd=REPO, env=dict(os.environ, JAX_PLATFORMS="cpu")).stdout
   total = sum(n for _, n in summary.parameter_table(summary.param_shapes(tiny.get_config())))
   assert out.strip().splitlines()[-1] == f"params: {total}"
+
+
+def test_subpixel_decoder_is_the_conv_transpose_decoder():
+  # Same params (names, shapes, init), same map and gradients: a checkpoint serves either.
+  tokens = jax.random.normal(jax.random.PRNGKey(1), (2, 16, 8))
+  plain, subpixel = (heads.ConvDecoder((6, 4), impl=impl) for impl in heads.DECODER_IMPLS)
+  params = plain.init(jax.random.PRNGKey(2), tokens)
+  same = jax.tree.map(np.array_equal, params, subpixel.init(jax.random.PRNGKey(2), tokens))
+  assert all(jax.tree.leaves(same))
+  run = lambda module: jax.jit(jax.value_and_grad(
+      lambda p: jnp.sum(jnp.tanh(module.apply(p, tokens)) ** 2)))(params)
+  (want, want_grads), (got, got_grads) = run(plain), run(subpixel)
+  np.testing.assert_allclose(got, want, rtol=1e-5)
+  for g, w in zip(jax.tree.leaves(got_grads), jax.tree.leaves(want_grads)):
+    np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5)
+  maps = [jax.jit(m.apply)(params, tokens) for m in (plain, subpixel)]
+  assert maps[0].shape == (2, 32, 32)
+  np.testing.assert_allclose(maps[1], maps[0], rtol=1e-5, atol=1e-6)
+  bf16 = [jax.jit(heads.ConvDecoder((6, 4), jnp.bfloat16, impl).apply)(params, tokens)
+          for impl in heads.DECODER_IMPLS]
+  np.testing.assert_allclose(bf16[1], bf16[0], atol=0.05 * float(jnp.abs(bf16[0]).max()))
+  with pytest.raises(ValueError, match="decoder_impl"):
+    heads.ConvDecoder((6, 4), impl="deconv").init(jax.random.PRNGKey(0), tokens)

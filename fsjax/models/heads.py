@@ -5,11 +5,21 @@ doubles the grid. In lax terms that is a stride-dilated input padded by (k-1-p, 
 and a spatially flipped kernel with in/out swapped, i.e. flax `ConvTranspose(padding=((1, 2),
 (1, 2)), transpose_kernel=True)`. Its kernel is (kh, kw, out, in): a PyTorch weight (in, out, kh, kw)
 converts with `transpose(2, 3, 1, 0)`, no flip.
+
+`model.decoder_impl = "subpixel"` computes the same map without a transposed convolution: output
+pixel (2m + a, 2n + b) of phase (a, b) sums the input at (m, n) and its +1 neighbours through the
+kernel taps that reach it (PyTorch: o = 2i - 1 + k, so even rows take tap 1 at i = m, odd rows tap
+2 at i = m and tap 0 at i = m + 1). That is one matmul of the four shifted inputs (4 Cin) against a
+(4 Cin, 4 Cout) matrix of the taps, then a depth-to-space. It has the same parameters, so
+checkpoints load either way; it exists because the lhs-dilated convolution a ConvT lowers to is a
+cuDNN special case, while this is a dense matmul.
 """
 from typing import Any, Sequence
 
 import flax.linen as nn
 import jax.numpy as jnp
+
+DECODER_IMPLS = ("conv_transpose", "subpixel")
 
 # PyTorch padding=1, output_padding=1 for kernel 3, stride 2 (see the module docstring).
 TORCH_CONVT_PADDING = ((1, 2), (1, 2))
@@ -21,10 +31,54 @@ def torch_conv_transpose(features: int, dtype: Any = jnp.float32, name: str = No
                           transpose_kernel=True, dtype=dtype, name=name)
 
 
+# Per axis, the kernel tap that takes output phase a (row 2m + a) from input row m + offset.
+_SUBPIXEL_TAPS = {(0, 0): 1, (1, 0): 2, (1, 1): 0}
+
+
+def subpixel_conv_transpose(x, kernel, bias=None):
+  """`torch_conv_transpose` of x (B, H, W, Cin) with a flax kernel (3, 3, Cout, Cin) as one matmul.
+
+  Returns (B, 2H, 2W, Cout), equal to the ConvT up to float summation order.
+  """
+  b, h, w, cin = x.shape
+  cout = kernel.shape[2]
+  padded = jnp.pad(x, ((0, 0), (0, 1), (0, 1), (0, 0)))
+  shifted = jnp.concatenate([padded[:, dy:dy + h, dx:dx + w] for dy in (0, 1) for dx in (0, 1)],
+                            axis=-1)                                       # (B, H, W, 4 Cin)
+  zero = jnp.zeros((cin, cout), kernel.dtype)
+
+  def tap(a, dy, b_, dx):
+    if (a, dy) not in _SUBPIXEL_TAPS or (b_, dx) not in _SUBPIXEL_TAPS:
+      return zero
+    return kernel[_SUBPIXEL_TAPS[(a, dy)], _SUBPIXEL_TAPS[(b_, dx)]].T     # (Cin, Cout)
+
+  rows = [jnp.concatenate([tap(a, dy, b_, dx) for a in (0, 1) for b_ in (0, 1)], axis=-1)
+          for dy in (0, 1) for dx in (0, 1)]
+  matrix = jnp.concatenate(rows, axis=0)                                    # (4 Cin, 4 Cout)
+  y = jnp.einsum("bhwi,io->bhwo", shifted, matrix).reshape(b, h, w, 2, 2, cout)
+  y = y.transpose(0, 1, 3, 2, 4, 5).reshape(b, 2 * h, 2 * w, cout)
+  return y if bias is None else y + bias
+
+
+class SubpixelConvTranspose(nn.Module):
+  """`torch_conv_transpose` with the same params (`kernel` (3, 3, out, in), `bias`), as a matmul."""
+  features: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    kernel = self.param("kernel", nn.initializers.lecun_normal(),
+                        (3, 3, self.features, x.shape[-1]), jnp.float32)
+    bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+    x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+    return subpixel_conv_transpose(x, kernel, bias)
+
+
 class ConvDecoder(nn.Module):
   """Patch tokens (B, N, C) -> a (B, H, W) map via ConvT/ReLU stages and a final 1-channel ConvT."""
   channels: Sequence[int]
   dtype: Any = jnp.float32
+  impl: str = "conv_transpose"  # or "subpixel": the same function and params as matmuls
 
   @nn.compact
   def __call__(self, tokens):
@@ -32,10 +86,14 @@ class ConvDecoder(nn.Module):
     g = int(round(n ** 0.5))
     if g * g != n:
       raise ValueError(f"{n} patch tokens do not form a square grid")
+    if self.impl not in DECODER_IMPLS:
+      raise ValueError(f"model.decoder_impl must be one of {DECODER_IMPLS}, got {self.impl!r}")
+    layer = torch_conv_transpose if self.impl == "conv_transpose" else (
+        lambda features, dtype, name: SubpixelConvTranspose(features, dtype, name=name))
     x = tokens.reshape(b, g, g, c)  # row-major, as the original's view(B, C, g, g) of token order
     for i, features in enumerate(self.channels):
-      x = nn.relu(torch_conv_transpose(features, self.dtype, name=f"ConvTranspose_{i}")(x))
-    x = torch_conv_transpose(1, self.dtype, name=f"ConvTranspose_{len(self.channels)}")(x)
+      x = nn.relu(layer(features, self.dtype, name=f"ConvTranspose_{i}")(x))
+    x = layer(1, self.dtype, name=f"ConvTranspose_{len(self.channels)}")(x)
     return x[..., 0].astype(jnp.float32)
 
 
