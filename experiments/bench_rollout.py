@@ -60,6 +60,7 @@ _STEPS = flags.DEFINE_integer("steps", 0, "control steps per scan, calls per sta
                               "(0: 20 on GPU, 3 on CPU)")
 _REPEATS = flags.DEFINE_integer("repeats", 3, "timed windows (the median is reported)")
 _DTYPE = flags.DEFINE_string("dtype", "", "model compute dtype; '' = the config's")
+_CONV = flags.DEFINE_string("conv_impl", "", "model.conv_impl (lax, matmul); '' = the config's")
 _SEED = flags.DEFINE_integer("seed", 0, "params and reset seed")
 _PROFILE = flags.DEFINE_string("profile_batches", "", "batches that also get physics-only and the "
                                "stage profile; '' = every batch (each stage is its own compile)")
@@ -178,6 +179,8 @@ def main(argv):
     base = bc.load_config(name)
     if _DTYPE.value:
       base.model.dtype = _DTYPE.value
+    if _CONV.value:
+      base.model.conv_impl = _CONV.value
     tokens, mask = bc.random_text_table(len(prompts), base.text.max_length,
                                         forcesight.text_encoder_dim(base))
     tokens, mask = jax.device_put(tokens), jax.device_put(mask)

@@ -27,8 +27,8 @@ _CONFIG = flags.DEFINE_string("config", "forcesight", "Config name or file.")
 _BATCHES = flags.DEFINE_list("batches", ["8", "32", "64"], "fsjax per-device batch sizes.")
 _DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "fsjax compute dtypes.")
 _ATTENTION = flags.DEFINE_list("attention", ["xla"], "fsjax attention implementations.")
-_DECODERS = flags.DEFINE_list("decoders", ["conv_transpose"], "fsjax decoder implementations "
-                               "(conv_transpose, subpixel: the same maps as matmuls).")
+_CONVS = flags.DEFINE_list("conv_impls", ["lax"], "fsjax model.conv_impl values (lax, matmul: "
+                           "patch embedding and decoders as matmuls, the same function).")
 _REMAT = flags.DEFINE_bool("remat", False, "Also time nn.scan+remat over blocks.")
 _SCAN = flags.DEFINE_bool("scan_blocks", False, "Plain variants scan over the blocks (no remat): "
                           "one ViT-L block compiled instead of 24, about a minute less per batch.")
@@ -175,20 +175,20 @@ def main(argv):
       print(rows[-1], flush=True)
   if "cudnn" in _ATTENTION.value:
     check_cudnn_attention()
-  variants = [(d, a, dec, False) for d in _DTYPES.value for a in _ATTENTION.value
-              for dec in _DECODERS.value]
+  variants = [(d, a, conv, False) for d in _DTYPES.value for a in _ATTENTION.value
+              for conv in _CONVS.value]
   if _REMAT.value:
-    variants += [(d, a, dec, True) for d, a, dec, _ in variants]
+    variants += [(d, a, conv, True) for d, a, conv, _ in variants]
   for num_devices in map(int, _DEVICES.value):
-    for dtype, attention, decoder, remat in variants:
+    for dtype, attention, conv, remat in variants:
       for b in map(int, _BATCHES.value):
         config = copy.deepcopy(base)
         config.model.dtype, config.model.attention_impl = dtype, attention
-        config.model.decoder_impl = decoder
+        config.model.conv_impl = conv
         config.model.scan_blocks = remat or _SCAN.value
         config.model.remat = remat
         layout = " remat" if remat else " scan" if _SCAN.value else ""
-        label = f"c: fsjax {dtype} {attention} {decoder}{layout}"
+        label = f"c: fsjax {dtype} {attention} {conv}{layout}"
         try:
           sec, flops = fsjax_step(config, b, num_devices, _STEPS.value, _WARMUP.value,
                                   profile=str(b) in _PROFILE.value)

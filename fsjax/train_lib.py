@@ -377,7 +377,7 @@ def load_params(workdir: str, config: ml_collections.ConfigDict, which: str = "b
 
 # Model keys that pick how the same function of the same params is computed: a checkpoint serves
 # any of their values (and one saved before a key existed).
-IMPLEMENTATION_KEYS = ("attention_impl", "decoder_impl", "remat")
+IMPLEMENTATION_KEYS = ("attention_impl", "conv_impl", "remat")
 
 
 def model_config_mismatch(saved: ml_collections.ConfigDict,

@@ -316,10 +316,10 @@ def test_summary_cli_prints_the_total_last():
   assert out.strip().splitlines()[-1] == f"params: {total}"
 
 
-def test_subpixel_decoder_is_the_conv_transpose_decoder():
+def test_matmul_decoder_is_the_conv_transpose_decoder():
   # Same params (names, shapes, init), same map and gradients: a checkpoint serves either.
   tokens = jax.random.normal(jax.random.PRNGKey(1), (2, 16, 8))
-  plain, subpixel = (heads.ConvDecoder((6, 4), impl=impl) for impl in heads.DECODER_IMPLS)
+  plain, subpixel = (heads.ConvDecoder((6, 4), impl=impl) for impl in heads.CONV_IMPLS)
   params = plain.init(jax.random.PRNGKey(2), tokens)
   same = jax.tree.map(np.array_equal, params, subpixel.init(jax.random.PRNGKey(2), tokens))
   assert all(jax.tree.leaves(same))
@@ -333,7 +333,24 @@ def test_subpixel_decoder_is_the_conv_transpose_decoder():
   assert maps[0].shape == (2, 32, 32)
   np.testing.assert_allclose(maps[1], maps[0], rtol=1e-5, atol=1e-6)
   bf16 = [jax.jit(heads.ConvDecoder((6, 4), jnp.bfloat16, impl).apply)(params, tokens)
-          for impl in heads.DECODER_IMPLS]
+          for impl in heads.CONV_IMPLS]
   np.testing.assert_allclose(bf16[1], bf16[0], atol=0.05 * float(jnp.abs(bf16[0]).max()))
-  with pytest.raises(ValueError, match="decoder_impl"):
+  with pytest.raises(ValueError, match="conv_impl"):
     heads.ConvDecoder((6, 4), impl="deconv").init(jax.random.PRNGKey(0), tokens)
+
+
+def test_matmul_patch_embedding_is_the_convolution():
+  image = jax.random.normal(jax.random.PRNGKey(3), (2, 32, 48, 4))
+  kwargs = dict(width=16, depth=1, mlp_dim=32, num_heads=2, patch_size=16)
+  plain, matmul = (vit.ViT(**kwargs, conv_impl=impl) for impl in heads.CONV_IMPLS)
+  params = plain.init(jax.random.PRNGKey(0), image)
+  same = jax.tree.map(np.array_equal, params, matmul.init(jax.random.PRNGKey(0), image))
+  assert all(jax.tree.leaves(same))
+  run = lambda module: jax.jit(jax.value_and_grad(
+      lambda p: jnp.sum(jnp.tanh(module.apply(p, image)) ** 2)))(params)
+  (want, want_grads), (got, got_grads) = run(plain), run(matmul)
+  np.testing.assert_allclose(got, want, rtol=1e-5)
+  for g, w in zip(jax.tree.leaves(got_grads), jax.tree.leaves(want_grads)):
+    np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5)
+  with pytest.raises(ValueError, match="conv_impl"):
+    vit.ViT(**kwargs, conv_impl="fft").init(jax.random.PRNGKey(0), image)

@@ -265,9 +265,9 @@ def test_checkpoints_serve_any_implementation_of_their_model():
   from fsjax.configs import tiny
   saved = tiny.get_config().model
   requested = copy.deepcopy(saved)
-  requested.attention_impl, requested.decoder_impl, requested.remat = "cudnn", "subpixel", True
+  requested.attention_impl, requested.conv_impl, requested.remat = "cudnn", "matmul", True
   assert train_lib.model_config_mismatch(saved, requested) == ""
-  del saved.decoder_impl  # a checkpoint saved before the key existed
+  del saved.conv_impl  # a checkpoint saved before the key existed
   assert train_lib.model_config_mismatch(saved, requested) == ""
   requested.decoder_channels = (8, 4, 2)
   assert "decoder_channels" in train_lib.model_config_mismatch(saved, requested)

@@ -37,7 +37,7 @@ def base_config() -> ml_collections.ConfigDict:
   m.depth_output_scale = 1.0       # depth head output = ray distance in m * this (original: 1/6.5535)
   m.dtype = "float32"              # compute dtype: 'float32' or 'bfloat16' (params stay fp32)
   m.attention_impl = "xla"         # 'xla' or 'cudnn' (jax.nn.dot_product_attention)
-  m.decoder_impl = "conv_transpose"  # or 'subpixel': the same decoders as matmuls (models/heads)
+  m.conv_impl = "lax"              # or 'matmul': patch embedding and decoders as matmuls, same params
   m.scan_blocks = False
   m.remat = False
   m.pretrained_npz = ""            # AugReg .npz path; '' = random init ("w/o pre-training")

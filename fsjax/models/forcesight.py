@@ -71,7 +71,7 @@ class ForceSight(nn.Module):
     patches = tokens[:, 1:]
     pooled = patches.mean(axis=1)
     decoder = lambda name: heads.ConvDecoder(tuple(c.decoder_channels), dtype,
-                                             c.get("decoder_impl", "conv_transpose"), name=name)
+                                             c.get("conv_impl", "lax"), name=name)
     head = lambda out, name: heads.MlpHead(c.head_hidden, out, dtype, name=name)(pooled)
     return ForceSightOutputs(
         affordance_logits=decoder("affordance_decoder")(patches),

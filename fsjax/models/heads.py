@@ -6,7 +6,7 @@ and a spatially flipped kernel with in/out swapped, i.e. flax `ConvTranspose(pad
 (1, 2)), transpose_kernel=True)`. Its kernel is (kh, kw, out, in): a PyTorch weight (in, out, kh, kw)
 converts with `transpose(2, 3, 1, 0)`, no flip.
 
-`model.decoder_impl = "subpixel"` computes the same map without a transposed convolution: output
+`model.conv_impl = "matmul"` computes the same map without a transposed convolution: output
 pixel (2m + a, 2n + b) of phase (a, b) sums the input at (m, n) and its +1 neighbours through the
 kernel taps that reach it (PyTorch: o = 2i - 1 + k, so even rows take tap 1 at i = m, odd rows tap
 2 at i = m and tap 0 at i = m + 1). That is one matmul of the four shifted inputs (4 Cin) against a
@@ -19,7 +19,7 @@ from typing import Any, Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-DECODER_IMPLS = ("conv_transpose", "subpixel")
+CONV_IMPLS = ("lax", "matmul")  # model.conv_impl: lax convolutions (cuDNN on a GPU) or matmuls
 
 # PyTorch padding=1, output_padding=1 for kernel 3, stride 2 (see the module docstring).
 TORCH_CONVT_PADDING = ((1, 2), (1, 2))
@@ -78,7 +78,7 @@ class ConvDecoder(nn.Module):
   """Patch tokens (B, N, C) -> a (B, H, W) map via ConvT/ReLU stages and a final 1-channel ConvT."""
   channels: Sequence[int]
   dtype: Any = jnp.float32
-  impl: str = "conv_transpose"  # or "subpixel": the same function and params as matmuls
+  impl: str = "lax"  # or "matmul": the same function and params, as sub-pixel matmuls
 
   @nn.compact
   def __call__(self, tokens):
@@ -86,9 +86,9 @@ class ConvDecoder(nn.Module):
     g = int(round(n ** 0.5))
     if g * g != n:
       raise ValueError(f"{n} patch tokens do not form a square grid")
-    if self.impl not in DECODER_IMPLS:
-      raise ValueError(f"model.decoder_impl must be one of {DECODER_IMPLS}, got {self.impl!r}")
-    layer = torch_conv_transpose if self.impl == "conv_transpose" else (
+    if self.impl not in CONV_IMPLS:
+      raise ValueError(f"model.conv_impl must be one of {CONV_IMPLS}, got {self.impl!r}")
+    layer = torch_conv_transpose if self.impl == "lax" else (
         lambda features, dtype, name: SubpixelConvTranspose(features, dtype, name=name))
     x = tokens.reshape(b, g, g, c)  # row-major, as the original's view(B, C, g, g) of token order
     for i, features in enumerate(self.channels):

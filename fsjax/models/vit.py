@@ -150,6 +150,23 @@ class Encoder1DBlock(nn.Module):
     return x, None
 
 
+class PatchEmbedding(nn.Module):
+  """The patch embedding `nn.Conv(width, (p, p), strides=p, use_bias=False)` as a patchify and one
+  matmul: the same `kernel` (p, p, C, width) and map. Convolutions of a 4-channel input are a
+  poor fit for cuDNN's kernels; this is a dense (B N, p p C) x (p p C, width) matmul."""
+  width: int
+  patch_size: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, image):
+    p, (b, h, w, c) = self.patch_size, image.shape
+    kernel = self.param("kernel", rgbd_kernel_init(), (p, p, c, self.width), jnp.float32)
+    patches = image.reshape(b, h // p, p, w // p, p, c).transpose(0, 1, 3, 2, 4, 5)
+    patches, kernel = nn.dtypes.promote_dtype(patches, kernel, dtype=self.dtype)
+    return jnp.einsum("bijyxc,yxcd->bijd", patches, kernel)  # (B, H/p, W/p, width)
+
+
 class AddPositionEmbs(nn.Module):
   @nn.compact
   def __call__(self, x):
@@ -202,15 +219,21 @@ class ViT(nn.Module):
   cross_attn_head_dim: int = 64
   scan: bool = False
   remat: bool = False
+  conv_impl: str = "lax"  # or "matmul": the patch embedding as `PatchEmbedding`
 
   @nn.compact
   def __call__(self, image, context=None, context_mask=None):
     p = self.patch_size
     if image.shape[1] % p or image.shape[2] % p:
       raise ValueError(f"image size {image.shape[1:3]} is not a multiple of the patch size {p}")
-    x = nn.Conv(self.width, (p, p), strides=(p, p), padding="VALID", use_bias=False,
-                kernel_init=rgbd_kernel_init(), dtype=self.dtype, name="embedding")(
-                    image.astype(self.dtype))
+    if self.conv_impl == "matmul":
+      x = PatchEmbedding(self.width, p, self.dtype, name="embedding")(image.astype(self.dtype))
+    elif self.conv_impl == "lax":
+      x = nn.Conv(self.width, (p, p), strides=(p, p), padding="VALID", use_bias=False,
+                  kernel_init=rgbd_kernel_init(), dtype=self.dtype, name="embedding")(
+                      image.astype(self.dtype))
+    else:
+      raise ValueError(f"model.conv_impl must be 'lax' or 'matmul', got {self.conv_impl!r}")
     b, gh, gw, c = x.shape
     x = x.reshape(b, gh * gw, c)  # row-major patch order, as timm's flatten(2)
     cls = self.param("cls", nn.initializers.zeros, (1, 1, c))
@@ -243,7 +266,8 @@ def vit_from_config(model_config, cross_attention_enabled: Optional[bool] = None
   enabled = m.text_conditioning if cross_attention_enabled is None else cross_attention_enabled
   kwargs = dict(parse_variant(m.variant), dtype=compute_dtype(m.dtype),
                 attention_impl=m.attention_impl, cross_attn_heads=m.cross_attn_heads if enabled else 0,
-                cross_attn_head_dim=m.cross_attn_head_dim, scan=m.scan_blocks, remat=m.remat)
+                cross_attn_head_dim=m.cross_attn_head_dim, scan=m.scan_blocks, remat=m.remat,
+                conv_impl=m.get("conv_impl", "lax"))
   if m.attention_impl not in ATTENTION_IMPLS:
     raise ValueError(f"model.attention_impl must be one of {ATTENTION_IMPLS}, got {m.attention_impl!r}")
   kwargs.update(overrides)
