@@ -1,7 +1,7 @@
 r"""Physics-only throughput of the task scene against batch size and the solver's iteration caps.
 
-GPU:        python experiments/bench_physics.py --batches=4096,8192 --solvers=6:6,6:3,3:3,2:4
-CPU smoke:  .venv/bin/python experiments/bench_physics.py --batches=4 --solvers=6:6,2:2 --steps=2
+GPU:        python experiments/bench_physics.py --batches=4096,8192 --solvers=6:6,6:4,6:3,6:2
+CPU smoke:  .venv/bin/python experiments/bench_physics.py --batches=4 --solvers=6:6,6:2 --steps=2
 
 One env-step is `env.step` with `Command.hold` (the env's `EnvConfig.substeps` physics steps), as
 bench_rollout's physics-only stage; physics steps/s = env-steps/s x substeps. The states are the
@@ -34,7 +34,7 @@ from envs import tasks  # noqa: E402
 from experiments import bench_common as bc  # noqa: E402
 
 _BATCHES = flags.DEFINE_list("batches", ["1024", "4096", "8192"], "env batch sizes")
-_SOLVERS = flags.DEFINE_list("solvers", ["6:6", "6:3", "3:3"],
+_SOLVERS = flags.DEFINE_list("solvers", ["6:6", "6:4", "6:3"],
                              "iterations:ls_iterations pairs; the first is the reference")
 _STEPS = flags.DEFINE_integer("steps", 20, "env-steps per timed scan")
 _REPEATS = flags.DEFINE_integer("repeats", 3, "timed windows (median)")
