@@ -132,6 +132,15 @@ def test_scan_and_remat_give_the_plain_outputs(tiny_model, scan, remat):
     assert shapes(back) == shapes(tiny_model[1]["vit"])
 
 
+def test_matmul_convolutions_give_the_plain_outputs(tiny_model):
+  c, params, inputs, out = tiny_model
+  variant = tiny_config(conv_impl="matmul")
+  assert shapes(params) == param_shapes(variant)
+  got = jax.jit(forcesight.build_model(variant).apply)({"params": params}, *inputs)
+  for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(out)):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
 def test_bfloat16_compute_is_close_to_float32(tiny_model):
   c, params, inputs, out = tiny_model
   got = jax.jit(forcesight.build_model(tiny_config(dtype="bfloat16")).apply)(
