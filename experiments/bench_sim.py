@@ -11,10 +11,10 @@ a table; paste them into experiments/PERF.md with the date and the machine.
 
 `--expert_batches=10,5` adds the contact-rich rate: task resets (the ten tasks in turn), then the
 scripted expert's 40-step chunks (controller + `EnvConfig.substeps` physics steps each, pads on
-objects and fixtures), as the dataset generator runs them; `--solver_iterations` sets the
-solver's iterations for that table. `--max_geom_pairs` (MJX's broad phase) and
-`--max_contact_points` (contacts kept for the solver) set the contact caps for both tables
-(default: EnvConfig's; -1: no cap). Compile time is excluded.
+objects and fixtures), as the dataset generator runs them; `--solver_iterations` and
+`--ls_iterations` set the solver's iterations for that table. `--max_geom_pairs` (MJX's broad
+phase) and `--max_contact_points` (contacts kept for the solver) set the contact caps for both
+tables (default: EnvConfig's; -1: no cap). Compile time is excluded.
 """
 import os
 import pathlib
@@ -43,6 +43,8 @@ _SCENE = flags.DEFINE_string("scene", "", "MJCF path; '' = the project scene (re
 _EXPERT = flags.DEFINE_string("expert_batches", "", "batch sizes of the scripted-expert table "
                               "('' = skip it)")
 _ITERATIONS = flags.DEFINE_integer("solver_iterations", 6, "solver iterations (expert table)")
+_LS_ITERATIONS = flags.DEFINE_integer("ls_iterations", 0, "line-search iterations per solver "
+                                      "iteration (expert table; 0: as many)")
 _MAX_PAIRS = flags.DEFINE_integer("max_geom_pairs", None, "MJX broad phase: candidate pairs per "
                                   "collision function (-1: all; default: EnvConfig's)")
 _MAX_POINTS = flags.DEFINE_integer("max_contact_points", None, "contacts kept for the solver, the "
@@ -132,10 +134,11 @@ def main(argv):
     print(f"{b:>6} {steps / step_time:>16.1f} {b * steps / step_time:>12.1f} "
           f"{b / frame_time:>10.1f} {1e3 * frame_time:>15.2f}", flush=True)
   if _EXPERT.value:
-    expert_rates([int(b) for b in _EXPERT.value.split(",")], size, _ITERATIONS.value)
+    expert_rates([int(b) for b in _EXPERT.value.split(",")], size, _ITERATIONS.value,
+                 _LS_ITERATIONS.value)
 
 
-def expert_rates(batches, image_size: int, iterations: int):
+def expert_rates(batches, image_size: int, iterations: int, ls_iterations: int = 0):
   """Prints env physics steps/s of scripted-expert episodes (contacts) per batch size."""
   from envs import env as env_lib  # pylint: disable=g-import-not-at-top
   from envs import expert as expert_lib  # pylint: disable=g-import-not-at-top
@@ -144,13 +147,15 @@ def expert_rates(batches, image_size: int, iterations: int):
   steps = generate.CHUNK_STEPS  # control steps per timed call, as the generator runs them
   env = env_lib.StretchEnv(env_lib.EnvConfig(image_height=image_size, image_width=image_size,
                                              solver_iterations=iterations,
+                                             ls_iterations=ls_iterations,
                                              **contact_caps()))
   expert = expert_lib.Expert(env)
   reset = jax.jit(jax.vmap(env.reset))
   chunk = jax.jit(jax.vmap(lambda s: jax.lax.scan(lambda s, _: expert.step(s), s, None,
                                                   length=steps)[0]))
   print(f"\nscripted expert, {env.config.substeps} substeps per control step, {iterations} "
-        f"solver iterations, {_contacts(env.mj_model)}")
+        f"solver iterations x {env.mj_model.opt.ls_iterations} line-search iterations, "
+        f"{_contacts(env.mj_model)}")
   print(f"{'batch':>6} {'s per chunk':>12} {'env physics steps/s':>20}")
   for b in batches:
     ids = jp.arange(b)
