@@ -152,8 +152,9 @@ class Encoder1DBlock(nn.Module):
 
 class PatchEmbedding(nn.Module):
   """The patch embedding `nn.Conv(width, (p, p), strides=p, use_bias=False)` as a patchify and one
-  matmul: the same `kernel` (p, p, C, width) and map. Convolutions of a 4-channel input are a
-  poor fit for cuDNN's kernels; this is a dense (B N, p p C) x (p p C, width) matmul."""
+  matmul: the same `kernel` (p, p, C, width) and map. A 4-channel input is an odd shape for
+  cuDNN's convolution kernels (PERF.md measures both); this is a dense (B N, p p C) x
+  (p p C, width) matmul."""
   width: int
   patch_size: int
   dtype: Any = jnp.float32
