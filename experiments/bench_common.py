@@ -69,6 +69,19 @@ def parse_solvers(values) -> list:
   return pairs
 
 
+def hold_physics_program(env, steps: int):
+  """`steps` env-steps of `jax.vmap(env.step)` under `Command.hold` (physics only, no render or
+  model): the physics-only program of bench_rollout and bench_physics, not jitted."""
+  import jax
+  from envs import env as env_lib
+
+  def physics(s):
+    def body(s, _):
+      return jax.vmap(env.step)(s, jax.vmap(env_lib.Command.hold)(s)), None
+    return jax.lax.scan(body, s, None, length=steps)[0]
+  return physics
+
+
 def record_expert_episodes(env_overrides: dict, rngs, task_ids, split_ids, chunks: int):
   """Scripted-expert episodes, `chunks` x generate.CHUNK_STEPS control steps, on an env of
   EnvConfig(**env_overrides) with 16 px renders: (env, final state, and per control step the

@@ -55,14 +55,6 @@ def tile(tree, batch: int):
   return jax.tree.map(lambda x: x[index], tree)
 
 
-def physics_program(env, steps: int):
-  def physics(s):
-    def body(s, _):
-      return jax.vmap(env.step)(s, jax.vmap(env_lib.Command.hold)(s)), None
-    return jax.lax.scan(body, s, None, length=steps)[0]
-  return jax.jit(physics)
-
-
 def main(argv):
   del argv
   batches = [int(b) for b in _BATCHES.value]
@@ -83,7 +75,7 @@ def main(argv):
   for batch in batches:
     s0, reference = tile(states, batch), None
     for pair in solvers:
-      exe = physics_program(envs[pair], _STEPS.value).lower(s0).compile()
+      exe = jax.jit(bc.hold_physics_program(envs[pair], _STEPS.value)).lower(s0).compile()
       holder = [None]
 
       def call(exe=exe):

@@ -135,14 +135,6 @@ def tile_states(rs0, batch: int):
                         if f.name != "step"})
 
 
-def physics_program(env, steps: int):
-  def physics(s):
-    def body(s, _):
-      return jax.vmap(env.step)(s, jax.vmap(env_lib.Command.hold)(s)), None
-    return jax.lax.scan(body, s, None, length=steps)[0]
-  return physics
-
-
 def control_physics_program(env, controller_config):
   """The rollout step's controller part (camera-frame goal -> command) and the physics."""
   base_body = mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_BODY, "base")
@@ -208,7 +200,7 @@ def main(argv):
 
         if batch in profiled and batch not in physics_rate:
           def physics():
-            exe = _compile("physics-only", ("-", "-", batch), physics_program(env, steps), s)
+            exe = _compile("physics-only", ("-", "-", batch), bc.hold_physics_program(env, steps), s)
             rate = batch * steps / _seconds(exe, s, calls=1, repeats=repeats)[0]
             if batch in traced:
               title = f"physics only ({steps} control steps, batch {batch})"

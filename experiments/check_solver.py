@@ -1,6 +1,6 @@
 r"""Do fewer solver iterations change what the expert achieves? Expert episodes at two solver caps.
 
-  .venv/bin/python experiments/check_solver.py --solver=3:3 --episodes_per_task=2 --chunks=4   # CPU, ~8 min
+  .venv/bin/python experiments/check_solver.py --solver=6:2 --episodes_per_task=2 --chunks=4   # CPU, ~8 min
 
 Runs the scripted expert on every task (seen and unseen instances alternating) from the same seeds
 twice: with EnvConfig's solver (`solver_iterations`, `ls_iterations`, default 6:6) and with
@@ -28,7 +28,7 @@ from envs import generate  # noqa: E402
 from envs import tasks  # noqa: E402
 from experiments import bench_common  # noqa: E402
 
-_SOLVER = flags.DEFINE_string("solver", "3:3", "iterations:ls_iterations to check")
+_SOLVER = flags.DEFINE_string("solver", "6:2", "iterations:ls_iterations to check")
 _PER_TASK = flags.DEFINE_integer("episodes_per_task", 2, "episodes of each of the ten tasks")
 _CHUNKS = flags.DEFINE_integer("chunks", 4, f"chunks of {generate.CHUNK_STEPS} control steps")
 _SEED = flags.DEFINE_integer("seed", 7, "episode seed")

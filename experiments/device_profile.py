@@ -14,6 +14,7 @@ import gzip
 import json
 import os
 import re
+import sys
 import tempfile
 from typing import Callable, NamedTuple
 
@@ -155,4 +156,4 @@ def print_profile(title: str, tables: Profile) -> None:
   print(bc.markdown_table(["op (HLO op)", "category", "ms/step", "share"], tables.ops))
   if tables.scopes:
     print(bc.markdown_table(["model scope (from op_name)", "ms/step", "share"], tables.scopes))
-  print(end="", flush=True)
+  sys.stdout.flush()

@@ -325,19 +325,24 @@ def test_summary_cli_prints_the_total_last():
   assert out.strip().splitlines()[-1] == f"params: {total}"
 
 
-def test_matmul_decoder_is_the_conv_transpose_decoder():
-  # Same params (names, shapes, init), same map and gradients: a checkpoint serves either.
-  tokens = jax.random.normal(jax.random.PRNGKey(1), (2, 16, 8))
-  plain, subpixel = (heads.ConvDecoder((6, 4), impl=impl) for impl in heads.CONV_IMPLS)
-  params = plain.init(jax.random.PRNGKey(2), tokens)
-  same = jax.tree.map(np.array_equal, params, subpixel.init(jax.random.PRNGKey(2), tokens))
-  assert all(jax.tree.leaves(same))
+def _assert_same_function(plain, other, x, key):
+  """Same params (names, shapes, init), same loss and gradients: a checkpoint serves either.
+  Returns the params."""
+  params = plain.init(key, x)
+  assert all(jax.tree.leaves(jax.tree.map(np.array_equal, params, other.init(key, x))))
   run = lambda module: jax.jit(jax.value_and_grad(
-      lambda p: jnp.sum(jnp.tanh(module.apply(p, tokens)) ** 2)))(params)
-  (want, want_grads), (got, got_grads) = run(plain), run(subpixel)
+      lambda p: jnp.sum(jnp.tanh(module.apply(p, x)) ** 2)))(params)
+  (want, want_grads), (got, got_grads) = run(plain), run(other)
   np.testing.assert_allclose(got, want, rtol=1e-5)
   for g, w in zip(jax.tree.leaves(got_grads), jax.tree.leaves(want_grads)):
     np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5)
+  return params
+
+
+def test_matmul_decoder_is_the_conv_transpose_decoder():
+  tokens = jax.random.normal(jax.random.PRNGKey(1), (2, 16, 8))
+  plain, subpixel = (heads.ConvDecoder((6, 4), impl=impl) for impl in heads.CONV_IMPLS)
+  params = _assert_same_function(plain, subpixel, tokens, jax.random.PRNGKey(2))
   maps = [jax.jit(m.apply)(params, tokens) for m in (plain, subpixel)]
   assert maps[0].shape == (2, 32, 32)
   np.testing.assert_allclose(maps[1], maps[0], rtol=1e-5, atol=1e-6)
@@ -352,14 +357,6 @@ def test_matmul_patch_embedding_is_the_convolution():
   image = jax.random.normal(jax.random.PRNGKey(3), (2, 32, 48, 4))
   kwargs = dict(width=16, depth=1, mlp_dim=32, num_heads=2, patch_size=16)
   plain, matmul = (vit.ViT(**kwargs, conv_impl=impl) for impl in heads.CONV_IMPLS)
-  params = plain.init(jax.random.PRNGKey(0), image)
-  same = jax.tree.map(np.array_equal, params, matmul.init(jax.random.PRNGKey(0), image))
-  assert all(jax.tree.leaves(same))
-  run = lambda module: jax.jit(jax.value_and_grad(
-      lambda p: jnp.sum(jnp.tanh(module.apply(p, image)) ** 2)))(params)
-  (want, want_grads), (got, got_grads) = run(plain), run(matmul)
-  np.testing.assert_allclose(got, want, rtol=1e-5)
-  for g, w in zip(jax.tree.leaves(got_grads), jax.tree.leaves(want_grads)):
-    np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5)
+  _assert_same_function(plain, matmul, image, jax.random.PRNGKey(0))
   with pytest.raises(ValueError, match="conv_impl"):
     vit.ViT(**kwargs, conv_impl="fft").init(jax.random.PRNGKey(0), image)
