@@ -2,8 +2,9 @@
 # The open GPU runs of PERF.md, in the order of what they settle, each under its own time limit
 # and with its whole log kept (stdout and stderr) in $OUT (default perf_logs/). From the root:
 #   OUT=perf_logs bash experiments/run_gpu_benchmarks.sh [first-run-number [last-run-number]]
-# Runs 1-2 take about 8 minutes of one 10-minute device call; pass a run number to start from it
-# in a later call.
+#   OUT=perf_logs bash experiments/run_gpu_benchmarks.sh 1,3     (a comma list: just those runs)
+# Runs 1 and 3 (the two profiles the unmet targets need) fit one 10-minute device call, as do
+# runs 1-2; pass run numbers to go on from there in a later call.
 # The device image lacks MuJoCo, MJX, tfds and grain: install the wheels of ../shared/device/
 # wheels.sh first (its printed prelude).
 set -uo pipefail
@@ -16,19 +17,24 @@ date -u >> "$out/card.txt"
 runs=(
   "300 train_profile python3 -m experiments.bench_train --batches=64 --dtypes=bfloat16 --attention=xla,cudnn --conv_impls=lax,matmul --scan_blocks --notorch --profile_batches=64"
   "200 rollout_bf16 python3 experiments/bench_rollout.py --image_sizes=112 --batches=4096 --profile_batches=4096 --trace_batches=4096 --dtype=bfloat16 --conv_impl=matmul"
-  "300 physics_solvers python3 experiments/bench_physics.py --batches=4096,8192 --solvers=6:6,6:4,6:3,6:2 --trace_batches=4096"
+  "240 physics_solvers python3 experiments/bench_physics.py --batches=4096,8192 --solvers=6:6,6:2,6:4 --trace_batches=4096"
   "240 train_remat python3 -m experiments.bench_train --batches=128,192 --dtypes=bfloat16 --scan_blocks --remat --notorch"
   "200 sim_caps python3 experiments/bench_sim.py --batches=1024,4096 --steps=100"
   "200 sim_nocaps python3 experiments/bench_sim.py --batches=1024,4096 --steps=100 --max_geom_pairs=-1 --max_contact_points=-1"
   "300 rollout_224 python3 experiments/bench_rollout.py --image_sizes=224 --batches=64,256 --profile_batches=256"
   "300 infer python3 -m experiments.bench_infer --config=forcesight --dtypes=float32,bfloat16 --scan_blocks"
 )
-first=${1:-1}
-last=${2:-${#runs[@]}}
+if [[ "${1:-}" == *,* ]]; then
+  wanted=",$1,"
+else
+  first=${1:-1}
+  last=${2:-${#runs[@]}}
+  wanted=","
+  for ((n = first; n <= last; n++)); do wanted+="$n,"; done
+fi
 for i in "${!runs[@]}"; do
   n=$((i + 1))
-  [ "$n" -lt "$first" ] && continue
-  [ "$n" -gt "$last" ] && break
+  [[ "$wanted" == *",$n,"* ]] || continue
   read -r limit name cmd <<< "${runs[$i]}"
   echo "== run $n ($name), limit ${limit} s: $cmd"
   start=$(date +%s)
