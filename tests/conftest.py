@@ -11,9 +11,10 @@ import tempfile  # noqa: E402
 import jax  # noqa: E402
 
 # Identical programs compiled by several test modules (an env's reset or step, a tiny model's
-# train step) are compiled once per run: MJX programs take tens of seconds to compile here.
-# A fresh cache per run keeps every run honest about its compile time.
-# Subprocesses (train.py runs) inherit it through JAX_COMPILATION_CACHE_DIR.
+# train step) are compiled once per process: MJX programs take tens of seconds to compile here.
+# A fresh cache per run keeps every run honest about its compile time. Each pytest-xdist worker
+# makes its own (jax's cache reads and writes without a lock unless eviction is on), and its
+# subprocesses (train.py runs) inherit it through JAX_COMPILATION_CACHE_DIR.
 os.environ["JAX_COMPILATION_CACHE_DIR"] = (os.environ.get("FSJAX_TEST_XLA_CACHE")
                                            or tempfile.mkdtemp(prefix="fsjax-xla-"))
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
