@@ -15,8 +15,10 @@ import jax  # noqa: E402
 # A fresh cache per run keeps every run honest about its compile time. Each pytest-xdist worker
 # makes its own (jax's cache reads and writes without a lock unless eviction is on), and its
 # subprocesses (train.py runs) inherit it through JAX_COMPILATION_CACHE_DIR.
-os.environ["JAX_COMPILATION_CACHE_DIR"] = (os.environ.get("FSJAX_TEST_XLA_CACHE")
-                                           or tempfile.mkdtemp(prefix="fsjax-xla-"))
+_KEPT_CACHE = os.environ.get("FSJAX_TEST_XLA_CACHE")  # a folder to reuse across runs
+os.environ["JAX_COMPILATION_CACHE_DIR"] = (
+    os.path.join(_KEPT_CACHE, os.environ.get("PYTEST_XDIST_WORKER", "main")) if _KEPT_CACHE
+    else tempfile.mkdtemp(prefix="fsjax-xla-"))
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
