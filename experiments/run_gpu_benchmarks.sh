@@ -2,7 +2,7 @@
 # The open GPU runs of PERF.md, in the order of what they settle, each under its own time limit
 # and with its whole log kept (stdout and stderr) in $OUT (default perf_logs/). From the root:
 #   OUT=perf_logs bash experiments/run_gpu_benchmarks.sh [first-run-number [last-run-number]]
-#   OUT=perf_logs bash experiments/run_gpu_benchmarks.sh 1,3     (a comma list: just those runs)
+#   OUT=perf_logs bash experiments/run_gpu_benchmarks.sh 3,1     (a comma list: those runs, in that order)
 # Runs 1 and 3 (the two profiles the unmet targets need) fit one 10-minute device call, as do
 # runs 1-2; pass run numbers to go on from there in a later call.
 # The device image lacks MuJoCo, MJX, tfds and grain: install the wheels of ../shared/device/
@@ -25,16 +25,19 @@ runs=(
   "300 infer python3 -m experiments.bench_infer --config=forcesight --dtypes=float32,bfloat16 --scan_blocks"
 )
 if [[ "${1:-}" == *,* ]]; then
-  wanted=",$1,"
+  IFS=, read -r -a order <<< "$1"
 else
-  first=${1:-1}
-  last=${2:-${#runs[@]}}
-  wanted=","
-  for ((n = first; n <= last; n++)); do wanted+="$n,"; done
+  order=()
+  for ((n = ${1:-1}; n <= ${2:-${#runs[@]}}; n++)); do order+=("$n"); done
 fi
-for i in "${!runs[@]}"; do
-  n=$((i + 1))
-  [[ "$wanted" == *",$n,"* ]] || continue
+for n in "${order[@]}"; do  # every number checked before anything runs
+  if ! [[ "$n" =~ ^[0-9]+$ ]] || [ "$n" -lt 1 ] || [ "$n" -gt "${#runs[@]}" ]; then
+    echo "no run $n (runs are 1-${#runs[@]})" >&2
+    exit 2
+  fi
+done
+for n in "${order[@]}"; do
+  i=$((n - 1))
   read -r limit name cmd <<< "${runs[$i]}"
   echo "== run $n ($name), limit ${limit} s: $cmd"
   start=$(date +%s)
