@@ -44,7 +44,7 @@ ALL_TASKS_IMAGE = (24, 32)  # height, width: not square, so a swapped axis shows
 # The reset runs in chunks of this many envs: the program of the default EnvConfig at batch 2
 # is also the one that test_generate's generator and test_rollout's and test_table2's two-env
 # rollouts compile (a reset does not render, so the image size leaves its program unchanged).
-# One compile serves all four modules through the persistent cache.
+# One compile serves all four modules of a process through its persistent cache.
 RESET_CHUNK = 2
 
 
