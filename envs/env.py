@@ -24,6 +24,9 @@ from envs import stretch_constants as sc
 from envs import tasks
 
 
+PHYSICS_IMPLS = ("jax", "warp")
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
   image_height: int = 112
@@ -53,6 +56,15 @@ class EnvConfig:
   # plane, which no broad phase culls; expert episodes of every task had at most 33 touching at
   # once (experiments/PERF.md). Fewer rows make the constraint solve cheaper.
   max_contact_points: int = 40
+  # The physics engine. "jax": MJX's JAX implementation (any backend; every env pads to the caps
+  # above and, batched, runs every branch). "warp": MuJoCo Warp through MJX (NVIDIA GPUs, and
+  # slowly the CPU; needs `pip install warp-lang`): contacts and constraint rows are generated per
+  # env as needed, so the two caps above do not apply. Its buffers are static sizes: a pool of
+  # `warp_max_contacts` contacts shared by the whole batch, and `warp_max_constraints` rows per
+  # env. An env whose buffer overflows is flagged `diverged` (its contacts were incomplete).
+  physics_impl: str = "jax"
+  warp_max_contacts: int = 8192 * 48
+  warp_max_constraints: int = 256
 
   def __post_init__(self):
     for name in ("image_height", "image_width", "substeps", "solver_iterations"):
@@ -71,6 +83,13 @@ class EnvConfig:
     scene.check_contact_cap("EnvConfig.max_contact_points", self.max_contact_points)
     if not self.max_joint_speed > 0:
       raise ValueError(f"EnvConfig.max_joint_speed must be > 0, got {self.max_joint_speed!r}")
+    if self.physics_impl not in PHYSICS_IMPLS:
+      raise ValueError(f"EnvConfig.physics_impl must be one of {PHYSICS_IMPLS}, got "
+                       f"{self.physics_impl!r}")
+    for name in ("warp_max_contacts", "warp_max_constraints"):
+      value = getattr(self, name)
+      if not isinstance(value, (int, np.integer)) or value <= 0:
+        raise ValueError(f"EnvConfig.{name} must be a positive int, got {value!r}")
 
   @property
   def physics_dt(self) -> float:
@@ -125,6 +144,24 @@ class EnvState:
   succeeded: jax.Array          # () bool, latched
 
 
+def _put_model(mj_model, impl: str) -> mjx.Model:
+  if impl == "warp":
+    try:
+      import warp  # noqa: F401  pylint: disable=g-import-not-at-top,unused-import
+    except ImportError as e:
+      raise ImportError("EnvConfig(physics_impl='warp') needs MuJoCo Warp's warp-lang package: "
+                        "pip install warp-lang (the version mujoco-mjx pins)") from e
+    from mujoco.mjx.third_party import mujoco_warp  # pylint: disable=g-import-not-at-top
+    model = mjx.put_model(mj_model, impl=impl)
+    # Hitting the solver's iteration caps is the configured cost bound, not an error: keep Warp's
+    # overflow prints for buffers only (those envs are flagged diverged, see EnvConfig).
+    capped = mujoco_warp.OverflowType.ITERATIONS | mujoco_warp.OverflowType.LS_ITERATIONS
+    opt_impl = model.opt._impl  # pylint: disable=protected-access
+    opt_impl = opt_impl.replace(warn_overflow=int(opt_impl.warn_overflow) & ~int(capped))
+    return model.replace(opt=model.opt.replace(_impl=opt_impl))
+  return mjx.put_model(mj_model, impl=impl)
+
+
 class StretchEnv:
   """All ten tasks in one MJX model; task and split ids are data, so batches can mix them."""
 
@@ -134,12 +171,16 @@ class StretchEnv:
                                         config.max_geom_pairs, config.max_contact_points,
                                         config.ls_iterations)
     self.index = scene.scene_index(self.mj_model)
-    self.model = mjx.put_model(self.mj_model)
+    self.model = _put_model(self.mj_model, config.physics_impl)
     self.sampler = tasks.TaskSampler(self.mj_model, self.index)
     self.camera = camera_lib.RayCamera(self.mj_model, sc.CAMERA, config.image_height,
                                        config.image_width, geomgroup=sc.RENDER_GEOM_GROUPS,
                                        exclude_bodies=sc.CAMERA_EXCLUDE_BODIES)
-    self._data0 = mjx.make_data(self.model)
+    if config.physics_impl == "warp":
+      self._data0 = mjx.make_data(self.mj_model, impl="warp", naconmax=config.warp_max_contacts,
+                                  njmax=config.warp_max_constraints)
+    else:
+      self._data0 = mjx.make_data(self.model)
     self._ctrl_low = jp.asarray(self.mj_model.actuator_ctrlrange[:, 0], jp.float32)
     self._ctrl_high = jp.asarray(self.mj_model.actuator_ctrlrange[:, 1], jp.float32)
     self.num_primitives = np.array([len(t.primitives) for t in tasks.TASKS], np.int32)
@@ -155,9 +196,19 @@ class StretchEnv:
     data, _ = jax.lax.scan(body, data, None, length=steps)
     return data
 
+  def _select(self, pred: jax.Array, on_true: mjx.Data, on_false: mjx.Data) -> mjx.Data:
+    """`jp.where` over Data; Warp's contact pool is shared by the batch and stays `on_false`'s."""
+    if self.config.physics_impl == "warp":
+      return on_false.where(pred, on_true)
+    return jax.tree_util.tree_map(lambda t, f: jp.where(pred, t, f), on_true, on_false)
+
   def _healthy(self, data: mjx.Data) -> jax.Array:
     finite = jp.all(jp.isfinite(data.qpos)) & jp.all(jp.isfinite(data.qvel))
-    return finite & (jp.max(jp.abs(data.qvel)) < self.config.max_joint_speed)
+    healthy = finite & (jp.max(jp.abs(data.qvel)) < self.config.max_joint_speed)
+    if self.config.physics_impl == "warp":  # a full buffer may have dropped some
+      healthy &= jp.all(data._impl.nacon < self.config.warp_max_contacts)  # pylint: disable=protected-access
+      healthy &= data._impl.nefc < self.config.warp_max_constraints  # pylint: disable=protected-access
+    return healthy
 
   # ---------------------------------------------------------------------------------- reset --
   def reset(self, rng: jax.Array, task_id, split_id) -> EnvState:
@@ -180,7 +231,7 @@ class StretchEnv:
       # A select on a batched predicate batches every leaf up front: one trace, and lowering the
       # batch-10 reset drops from 17-18 s to 13 s on 2 cores (same outputs).
       keep = jp.asarray(task_id) >= 0
-      data = jax.tree_util.tree_map(lambda x: jp.where(keep, x, x), data)
+      data = self._select(keep, data, data)
       data = self._physics(model, data, self.config.settle_steps)
     else:
       data = mjx.forward(model, data)
@@ -217,8 +268,7 @@ class StretchEnv:
     data = state.data.replace(ctrl=self._targets(state.data.ctrl, command, state.data.qpos))
     data = self._physics(model, data, self.config.substeps)
     diverged = state.diverged | ~self._healthy(data)
-    data = jax.tree_util.tree_map(lambda new, old: jp.where(diverged, old, new), data,
-                                  state.data)
+    data = self._select(diverged, state.data, data)
     press = jp.maximum(state.press_felt, tasks.handover_press(state.task, data, self.index))
     done, timer = tasks.success(state.task, data, self.index, state.success_timer,
                                 self.config.ctrl_dt, press)

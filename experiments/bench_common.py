@@ -85,8 +85,10 @@ def hold_physics_program(env, steps: int):
 def record_expert_episodes(env_overrides: dict, rngs, task_ids, split_ids, chunks: int):
   """Scripted-expert episodes, `chunks` x generate.CHUNK_STEPS control steps, on an env of
   EnvConfig(**env_overrides) with 16 px renders: (env, final state, and per control step the
-  contact dist, contact geoms, geom_xpos and qpos), as numpy."""
+  contact dist, contact geoms, geom_xpos and qpos), as numpy. With Warp's physics the contact
+  records are empty."""
   import jax
+  import jax.numpy as jp
   from envs import env as env_lib
   from envs import expert as expert_lib
   from envs import generate
@@ -96,6 +98,8 @@ def record_expert_episodes(env_overrides: dict, rngs, task_ids, split_ids, chunk
   def chunk(state):
     def body(s, _):
       s, _ = expert.step(s)
+      if env.config.physics_impl != "jax":  # Warp's contacts are one pool for the whole batch
+        return s, (jp.zeros(0), jp.zeros(0, jp.int32), s.data.geom_xpos, s.data.qpos)
       contact = s.data._impl.contact  # pylint: disable=protected-access
       return s, (contact.dist, contact.geom, s.data.geom_xpos, s.data.qpos)
     return jax.lax.scan(body, state, None, length=generate.CHUNK_STEPS)

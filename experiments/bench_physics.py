@@ -1,6 +1,7 @@
 r"""Physics-only throughput of the task scene against batch size and the solver's iteration caps.
 
 GPU:        python experiments/bench_physics.py --batches=4096,8192 --solvers=6:6,6:4,6:3,6:2
+MJX-Warp:   python experiments/bench_physics.py --impls=jax,warp --batches=4096,8192 --solvers=6:6
 CPU smoke:  .venv/bin/python experiments/bench_physics.py --batches=4 --solvers=6:6,6:2 --steps=2
 
 One env-step is `env.step` with `Command.hold` (the env's `EnvConfig.substeps` physics steps), as
@@ -14,6 +15,10 @@ converged, and each iteration's line search runs all its `ls_iterations` (a scan
 becomes a select), so on a large batch both caps are costs. Each pair's program starts from the
 same states; the table gives its largest qpos difference from the first pair's after the same
 steps (a fidelity hint only: `experiments/check_solver.py` runs whole expert episodes).
+
+`--impls` adds MuJoCo Warp (`EnvConfig.physics_impl="warp"`, needs warp-lang): each (impl, pair)
+is one row; Warp's rows also give the largest contacts and constraint rows of one env, to size its
+buffers (`EnvConfig.warp_max_contacts` is the batch's pool, set here to 48 per env).
 """
 import os
 import pathlib
@@ -41,6 +46,8 @@ _REPEATS = flags.DEFINE_integer("repeats", 3, "timed windows (median)")
 _TRACE = flags.DEFINE_list("trace_batches", [], "batches whose programs are also traced "
                            "(jax.profiler): device time per op and category")
 _SEED = flags.DEFINE_integer("seed", 0, "reset seed")
+_IMPLS = flags.DEFINE_list("impls", ["jax"], f"physics engines ({', '.join(env_lib.PHYSICS_IMPLS)})")
+_WARP_CONTACTS_PER_ENV = 48
 
 
 def task_states(env, seed: int):
@@ -50,9 +57,18 @@ def task_states(env, seed: int):
   return jax.jit(jax.vmap(env.reset))(rngs, jp.arange(n, dtype=jp.int32), jp.zeros(n, jp.int32))
 
 
-def tile(tree, batch: int):
+def tile(state, batch: int):
+  """The states repeated to `batch` envs (mjx.Data's own indexing keeps Warp's shared buffers)."""
   index = jp.asarray(np.arange(batch) % tasks.NUM_TASKS)
-  return jax.tree.map(lambda x: x[index], tree)
+  return jax.tree.map(lambda x: x[index], state.replace(data=None)).replace(data=state.data[index])
+
+
+def warp_buffer_use(state) -> str:
+  """Contacts per env (the pool over the batch) and the largest env's constraint rows."""
+  impl = state.data._impl  # pylint: disable=protected-access
+  batch = state.data.qpos.shape[0]
+  return (f"{int(np.asarray(impl.nacon).max()) / batch:.1f} contacts per env (pool), "
+          f"{int(np.asarray(impl.nefc).max())} rows (largest env)")
 
 
 def main(argv):
@@ -62,20 +78,29 @@ def main(argv):
     solvers = bc.parse_solvers(_SOLVERS.value)
   except ValueError as e:
     raise app.UsageError(f"--solvers: {e}") from e
+  impls = _IMPLS.value
+  for impl in impls:
+    if impl not in env_lib.PHYSICS_IMPLS:
+      raise app.UsageError(f"--impls: {impl!r} is not one of {env_lib.PHYSICS_IMPLS}")
   dev = jax.devices()[0]
   print(f"device: {dev.device_kind} ({jax.default_backend()}), host {platform.machine()}, "
         f"{os.cpu_count()} cpus, jax {jax.__version__}", flush=True)
-  envs = {pair: env_lib.StretchEnv(env_lib.EnvConfig(
-      image_height=16, image_width=16, solver_iterations=pair[0], ls_iterations=pair[1]))
-          for pair in solvers}
-  substeps = envs[solvers[0]].config.substeps
-  states = jax.block_until_ready(task_states(env_lib.StretchEnv(env_lib.EnvConfig(
-      image_height=16, image_width=16)), _SEED.value))
+  config = lambda impl, **kw: env_lib.EnvConfig(
+      image_height=16, image_width=16, physics_impl=impl,
+      warp_max_contacts=_WARP_CONTACTS_PER_ENV * max(batches), **kw)
+  envs = {(impl, pair): env_lib.StretchEnv(config(impl, solver_iterations=pair[0],
+                                                  ls_iterations=pair[1]))
+          for impl in impls for pair in solvers}
+  substeps = envs[impls[0], solvers[0]].config.substeps
+  # Each engine settles its own reset states: Warp's Data is not MJX-JAX's.
+  states = {impl: jax.block_until_ready(task_states(env_lib.StretchEnv(config(impl)), _SEED.value))
+            for impl in impls}
   rows = []
   for batch in batches:
-    s0, reference = tile(states, batch), None
-    for pair in solvers:
-      exe = jax.jit(bc.hold_physics_program(envs[pair], _STEPS.value)).lower(s0).compile()
+    reference = None
+    for impl, pair in envs:
+      s0 = tile(states[impl], batch)
+      exe = jax.jit(bc.hold_physics_program(envs[impl, pair], _STEPS.value)).lower(s0).compile()
       holder = [None]
 
       def call(exe=exe):
@@ -87,20 +112,24 @@ def main(argv):
       finite = bool(np.isfinite(qpos).all())
       reference = qpos if reference is None else reference
       rate = batch * _STEPS.value / seconds
-      rows.append([batch, f"{pair[0]}:{pair[1]}", f"{rate:,.0f}", f"{rate * substeps:,.0f}",
+      diverged = int(np.asarray(holder[0].diverged).sum())
+      rows.append([batch, impl, f"{pair[0]}:{pair[1]}", f"{rate:,.0f}", f"{rate * substeps:,.0f}",
                    f"{1e3 * seconds / (_STEPS.value * substeps):.2f}",
-                   f"{np.abs(qpos - reference).max():.1e}" if finite else "non-finite"])
+                   f"{np.abs(qpos - reference).max():.1e}" if finite else "non-finite",
+                   diverged, warp_buffer_use(holder[0]) if impl == "warp" else "-"])
       print("| " + " | ".join(map(str, rows[-1])) + " |", flush=True)
       if str(batch) in _TRACE.value:
         from experiments import device_profile  # pylint: disable=g-import-not-at-top
         device_profile.print_profile(
-            f"physics only, batch {batch}, solver {pair[0]}:{pair[1]}, {_STEPS.value} env-steps",
+            f"physics only, {impl}, batch {batch}, solver {pair[0]}:{pair[1]}, "
+            f"{_STEPS.value} env-steps",
             device_profile.profile(call, sync, steps=1, hlo_text=exe.as_text()))
       del exe
   print(f"\nPhysics only ({substeps} physics steps per env-step, {_STEPS.value} env-steps per "
         f"call), card={bc.card_name()} ({dev.device_kind})")
-  print(bc.markdown_table(["batch", "iterations:ls", "env-steps/s", "physics steps/s",
-                           "ms per physics step", "max |qpos - first row's|"], rows))
+  print(bc.markdown_table(["batch", "engine", "iterations:ls", "env-steps/s", "physics steps/s",
+                           "ms per physics step", "max |qpos - first row's|", "diverged envs",
+                           "Warp buffers"], rows))
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 r"""Do fewer solver iterations change what the expert achieves? Expert episodes at two solver caps.
 
   .venv/bin/python experiments/check_solver.py --solver=6:2 --episodes_per_task=2 --chunks=4   # CPU, ~8 min
+  .venv/bin/python experiments/check_solver.py --solver=6:6 --impl=warp   # MuJoCo Warp (warp-lang)
 
 Runs the scripted expert on every task (seen and unseen instances alternating) from the same seeds
 twice: with EnvConfig's solver (`solver_iterations`, `ls_iterations`, default 6:6) and with
@@ -8,7 +9,9 @@ twice: with EnvConfig's solver (`solver_iterations`, `ls_iterations`, default 6:
 succeed, the largest qpos difference after chosen control steps (it grows over an episode from any
 change in the solve, as round-off does: compare with experiments/check_broad_phase.py's), and the
 largest joint speed, which flags a solve that no longer converges. bench_physics.py measures what
-the caps cost on a GPU.
+the caps cost on a GPU. `--impl=warp` runs the second setting on MuJoCo Warp
+(`EnvConfig.physics_impl`), the first staying MJX-JAX's default: a different engine, so the qpos
+differences are a drift, and the successes are what to compare.
 """
 import pathlib
 import sys
@@ -32,6 +35,8 @@ _SOLVER = flags.DEFINE_string("solver", "6:2", "iterations:ls_iterations to chec
 _PER_TASK = flags.DEFINE_integer("episodes_per_task", 2, "episodes of each of the ten tasks")
 _CHUNKS = flags.DEFINE_integer("chunks", 4, f"chunks of {generate.CHUNK_STEPS} control steps")
 _SEED = flags.DEFINE_integer("seed", 7, "episode seed")
+_IMPL = flags.DEFINE_enum("impl", "jax", list(env_lib.PHYSICS_IMPLS),
+                          "physics engine of the --solver run")
 
 
 def main(argv):
@@ -43,8 +48,12 @@ def main(argv):
   default = env_lib.EnvConfig()
   settings = {"default": dict(solver_iterations=default.solver_iterations,
                               ls_iterations=default.ls_iterations),
-              _SOLVER.value: dict(solver_iterations=iterations, ls_iterations=ls_iterations)}
+              f"{_IMPL.value} {_SOLVER.value}": dict(
+                  solver_iterations=iterations, ls_iterations=ls_iterations,
+                  physics_impl=_IMPL.value)}
   n = tasks.NUM_TASKS * _PER_TASK.value
+  if _IMPL.value == "warp":  # the batch's contact pool: 48 per env (bench_physics)
+    settings[f"warp {_SOLVER.value}"]["warp_max_contacts"] = 48 * n
   ids = jp.arange(n)
   rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(_SEED.value), i))(ids)
   task_ids, split_ids = ids % tasks.NUM_TASKS, (ids // tasks.NUM_TASKS) % 2

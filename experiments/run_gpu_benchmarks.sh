@@ -6,7 +6,8 @@
 # Runs 1 and 3 (the two profiles the unmet targets need) fit one 10-minute device call, as do
 # runs 1-2; pass run numbers to go on from there in a later call.
 # The device image lacks MuJoCo, MJX, tfds and grain: install the wheels of ../shared/device/
-# wheels.sh first (its printed prelude).
+# wheels.sh first (its printed prelude). Run 9 (MuJoCo Warp against MJX-JAX) also needs warp-lang,
+# which travels in two parts: experiments/warp_kit.sh.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -23,6 +24,7 @@ runs=(
   "200 sim_nocaps python3 experiments/bench_sim.py --batches=1024,4096 --steps=100 --max_geom_pairs=-1 --max_contact_points=-1"
   "300 rollout_224 python3 experiments/bench_rollout.py --image_sizes=224 --batches=64,256 --profile_batches=256"
   "300 infer python3 -m experiments.bench_infer --config=forcesight --dtypes=float32,bfloat16 --scan_blocks"
+  "420 physics_warp python3 experiments/bench_physics.py --impls=jax,warp --batches=4096,8192 --solvers=6:6,6:2 --trace_batches=4096"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"

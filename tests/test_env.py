@@ -150,10 +150,27 @@ def test_bad_config_and_task_raise(env):
     env_lib.EnvConfig(ctrl_dt=-1.0)
   with pytest.raises(ValueError, match="EnvConfig.max_contact_points"):
     env_lib.EnvConfig(max_contact_points=0)
+  with pytest.raises(ValueError, match="physics_impl must be one of"):
+    env_lib.EnvConfig(physics_impl="cpp")
+  with pytest.raises(ValueError, match="warp_max_contacts"):
+    env_lib.EnvConfig(physics_impl="warp", warp_max_contacts=0)
   with pytest.raises(ValueError, match="task_id must be in"):
     env.reset(jax.random.PRNGKey(0), 10, 0)
   with pytest.raises(ValueError, match="split_id must be in"):
     env.reset(jax.random.PRNGKey(0), 0, 2)
+
+
+def test_warp_physics_needs_warp_lang():
+  """Without warp-lang (not a dependency), asking for MuJoCo Warp says what to install; with it,
+  experiments/check_solver.py --impl=warp checks the engine on whole expert episodes."""
+  try:
+    import warp  # noqa: F401  pylint: disable=import-outside-toplevel,unused-import
+  except ImportError:
+    with pytest.raises(ImportError, match="pip install warp-lang"):
+      env_lib.StretchEnv(env_lib.EnvConfig(physics_impl="warp"))
+  else:
+    warp_env = env_lib.StretchEnv(env_lib.EnvConfig(physics_impl="warp", warp_max_contacts=96))
+    assert warp_env.model.impl.value == "warp"
 
 
 def test_contact_caps_drop_no_contact(env, start):
