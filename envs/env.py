@@ -173,6 +173,8 @@ class StretchEnv:
     self.index = scene.scene_index(self.mj_model)
     self.model = _put_model(self.mj_model, config.physics_impl)
     self.sampler = tasks.TaskSampler(self.mj_model, self.index)
+    self._geom_bounds = (tasks.GeomBounds(self.mj_model) if config.physics_impl == "warp"
+                         else None)
     self.camera = camera_lib.RayCamera(self.mj_model, sc.CAMERA, config.image_height,
                                        config.image_width, geomgroup=sc.RENDER_GEOM_GROUPS,
                                        exclude_bodies=sc.CAMERA_EXCLUDE_BODIES)
@@ -188,6 +190,11 @@ class StretchEnv:
     self._led_actuators = np.array([self.index.actuator[n] for n in led])
     self._led_qpos = np.array([self.mj_model.jnt_qposadr[self.mj_model.actuator_trnid[
         self.index.actuator[n], 0]] for n in led])
+
+  def instance_model(self, params: tasks.TaskParams) -> mjx.Model:
+    """The model of one env's object instances. MuJoCo Warp's broad phase also needs their
+    bounds; MJX-JAX's uses them only to rank pairs for its cap, and keeps the model's."""
+    return tasks.apply_instance(self.model, params, self._geom_bounds)
 
   # ------------------------------------------------------------------------------- physics --
   def _physics(self, model: mjx.Model, data: mjx.Data, steps: int) -> mjx.Data:
@@ -219,7 +226,7 @@ class StretchEnv:
       if isinstance(value, (int, np.integer)) and not 0 <= value < count:
         raise ValueError(f"{name} must be in [0, {count}), got {value}")
     params, qpos, ctrl, mocap_pos, mocap_quat = self.sampler.sample_task(rng, task_id, split_id)
-    model = tasks.apply_instance(self.model, params)
+    model = self.instance_model(params)
     data = self._data0.replace(qpos=qpos, ctrl=ctrl, mocap_pos=mocap_pos, mocap_quat=mocap_quat)
     data = self.sampler.place_held_object(params, mjx.kinematics(model, data))
     # The settled state is what `step` returns too: mjx.step leaves the positions, sensors and
@@ -264,7 +271,7 @@ class StretchEnv:
 
   def step(self, state: EnvState, command: Command) -> EnvState:
     """Applies `command` and advances ctrl_dt; a diverged env stays frozen."""
-    model = tasks.apply_instance(self.model, state.task)
+    model = self.instance_model(state.task)
     data = state.data.replace(ctrl=self._targets(state.data.ctrl, command, state.data.qpos))
     data = self._physics(model, data, self.config.substeps)
     diverged = state.diverged | ~self._healthy(data)
@@ -287,7 +294,7 @@ class StretchEnv:
 
   # -------------------------------------------------------------------------------- observe --
   def observe(self, state: EnvState) -> Observation:
-    model = tasks.apply_instance(self.model, state.task)
+    model = self.instance_model(state.task)
     rgb, depth = self.camera.render(model, state.data)
     return Observation(
         rgb=rgb, depth=depth, intrinsics=jp.asarray(self.camera.intrinsics, jp.float32),

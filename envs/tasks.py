@@ -131,11 +131,53 @@ class TaskParams:
   body_pos: jax.Array        # (nbody, 3)
 
 
-def apply_instance(model: mjx.Model, params: TaskParams) -> mjx.Model:
-  """The model with this env's object instances."""
-  return model.replace(geom_size=params.geom_size, geom_rgba=params.geom_rgba,
-                       body_mass=params.body_mass, body_inertia=params.body_inertia,
-                       body_pos=params.body_pos)
+def apply_instance(model: mjx.Model, params: TaskParams,
+                   geom_bounds: "GeomBounds | None" = None) -> mjx.Model:
+  """The model with this env's object instances; with `geom_bounds`, also their bounding spheres
+  and boxes (MuJoCo Warp's broad phase culls pairs by them, so a stale bound hides a contact)."""
+  model = model.replace(geom_size=params.geom_size, geom_rgba=params.geom_rgba,
+                        body_mass=params.body_mass, body_inertia=params.body_inertia,
+                        body_pos=params.body_pos)
+  if geom_bounds is None:
+    return model
+  rbound, half = geom_bounds(params.geom_size)
+  aabb = model.geom_aabb.reshape(-1, 2, 3)  # centre, half-size (MJX-JAX keeps them as one row)
+  aabb = aabb.at[:, 1].set(jp.where(geom_bounds.primitive[:, None], half, aabb[:, 1]))
+  return model.replace(
+      geom_rbound=jp.where(geom_bounds.primitive, rbound, model.geom_rbound),
+      geom_aabb=aabb.reshape(model.geom_aabb.shape))
+
+
+class GeomBounds:
+  """Bounding-sphere radius and box half-size of each primitive geom from its size, by MuJoCo's
+  formulas (checked against the compiled model's own bounds); other geoms keep the model's."""
+
+  def __init__(self, mj_model: mujoco.MjModel):
+    kind = np.asarray(mj_model.geom_type)
+    g = mujoco.mjtGeom
+    self._sphere, self._box = kind == g.mjGEOM_SPHERE, kind == g.mjGEOM_BOX
+    self._capsule, self._cylinder = kind == g.mjGEOM_CAPSULE, kind == g.mjGEOM_CYLINDER
+    self._ellipsoid = kind == g.mjGEOM_ELLIPSOID
+    self.primitive = (self._sphere | self._box | self._capsule | self._cylinder
+                      | self._ellipsoid)
+    rbound, half = (np.asarray(x) for x in self(jp.asarray(mj_model.geom_size, jp.float32)))
+    p = self.primitive
+    if not (np.allclose(rbound[p], mj_model.geom_rbound[p], rtol=1e-5, atol=1e-7)
+            and np.allclose(half[p], mj_model.geom_aabb[p, 3:], rtol=1e-5, atol=1e-7)
+            and np.allclose(mj_model.geom_aabb[p, :3], 0.0)):
+      raise ValueError("GeomBounds' formulas do not reproduce this model's geom bounds")
+
+  def __call__(self, size: jax.Array):
+    r, h = size[:, 0], size[:, 1]
+    rbound = jp.select(
+        [self._sphere, self._capsule, self._cylinder, self._ellipsoid],
+        [r, r + h, jp.sqrt(r * r + h * h), jp.max(size, axis=1)], jp.linalg.norm(size, axis=1))
+    radial = jp.stack([r, r], axis=1)
+    half = jp.select(
+        [self._sphere[:, None], self._capsule[:, None], self._cylinder[:, None]],
+        [jp.stack([r, r, r], 1), jp.concatenate([radial, (r + h)[:, None]], 1),
+         jp.concatenate([radial, h[:, None]], 1)], size)
+    return rbound, half
 
 
 def _yaw_quat(yaw):

@@ -82,6 +82,14 @@ def hold_physics_program(env, steps: int):
   return physics
 
 
+def take_envs(state, index):
+  """An EnvState's envs at `index` (an int array); mjx.Data's own indexing keeps MuJoCo Warp's
+  contact pool, which the whole batch shares, as it is."""
+  import jax
+  taken = jax.tree_util.tree_map(lambda x: x[index], state.replace(data=None))
+  return taken.replace(data=state.data[index])
+
+
 def record_expert_episodes(env_overrides: dict, rngs, task_ids, split_ids, chunks: int):
   """Scripted-expert episodes, `chunks` x generate.CHUNK_STEPS control steps, on an env of
   EnvConfig(**env_overrides) with 16 px renders: (env, final state, and per control step the

@@ -58,9 +58,8 @@ def task_states(env, seed: int):
 
 
 def tile(state, batch: int):
-  """The states repeated to `batch` envs (mjx.Data's own indexing keeps Warp's shared buffers)."""
-  index = jp.asarray(np.arange(batch) % tasks.NUM_TASKS)
-  return jax.tree.map(lambda x: x[index], state.replace(data=None)).replace(data=state.data[index])
+  """The states repeated to `batch` envs."""
+  return bc.take_envs(state, jp.asarray(np.arange(batch) % tasks.NUM_TASKS))
 
 
 def warp_buffer_use(state) -> str:

@@ -62,6 +62,8 @@ _REPEATS = flags.DEFINE_integer("repeats", 3, "timed windows (the median is repo
 _DTYPE = flags.DEFINE_string("dtype", "", "model compute dtype; '' = the config's")
 _CONV = flags.DEFINE_string("conv_impl", "", "model.conv_impl (lax, matmul); '' = the config's")
 _SEED = flags.DEFINE_integer("seed", 0, "params and reset seed")
+_PHYSICS = flags.DEFINE_enum("physics_impl", "jax", list(env_lib.PHYSICS_IMPLS),
+                             "EnvConfig.physics_impl (warp: MuJoCo Warp, needs warp-lang)")
 _PROFILE = flags.DEFINE_string("profile_batches", "", "batches that also get physics-only and the "
                                "stage profile; '' = every batch (each stage is its own compile)")
 _TRACE = flags.DEFINE_string("trace_batches", "", "profiled batches whose physics-only and "
@@ -131,8 +133,9 @@ def tile_states(rs0, batch: int):
   """`batch` envs cycling through the per-task states (RolloutState.step stays a scalar)."""
   index = jp.asarray(np.arange(batch) % rs0.has_goal.shape[0])
   tile = lambda tree: jax.tree_util.tree_map(lambda x: x[index], tree)
-  return rs0.replace(**{f.name: tile(getattr(rs0, f.name)) for f in dataclasses.fields(rs0)
-                        if f.name != "step"})
+  return rs0.replace(env=bc.take_envs(rs0.env, index),
+                     **{f.name: tile(getattr(rs0, f.name)) for f in dataclasses.fields(rs0)
+                        if f.name not in ("step", "env")})
 
 
 def control_physics_program(env, controller_config):
@@ -181,7 +184,9 @@ def main(argv):
       config.model.image_size = size
 
       def build(config=config, size=size):
-        env = env_lib.StretchEnv(env_lib.EnvConfig(image_height=size, image_width=size))
+        env = env_lib.StretchEnv(env_lib.EnvConfig(
+            image_height=size, image_width=size, physics_impl=_PHYSICS.value,
+            warp_max_contacts=48 * max(batches)))  # Warp's contact pool, as bench_physics's
         rc = rollout_lib.RolloutConfig(max_steps=steps, chunk_steps=steps)
         return (env, rollout_lib.Rollout(config, rc, prompt_ids, size, env=env),
                 jax.jit(lambda: forcesight.init_params(config, jax.random.PRNGKey(seed)))())

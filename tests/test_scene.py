@@ -144,3 +144,31 @@ def test_task_sampler_rejects_fixtures_with_another_yaw():
   model.body_quat[index.fixture_body[0]] = (1.0, 0.0, 0.0, 0.0)
   with pytest.raises(ValueError, match="FIXTURE_YAW"):
     tasks.TaskSampler(model, index)
+
+
+def test_instance_bounds_match_a_model_compiled_at_that_size(mj_model):
+  """tasks.GeomBounds gives a resized object the bounds that MuJoCo compiles for that size (Warp's
+  broad phase culls by them), and leaves every other geom's bounds as they are."""
+  import jax.numpy as jp  # pylint: disable=import-outside-toplevel
+  bounds = tasks.GeomBounds(mj_model)
+  scale = {"apple": 1.15, "cup": 1.1, "keys": 0.9}
+  size = np.array(mj_model.geom_size)
+  spec = mujoco.MjSpec.from_file(str(sc.SCENE_XML))
+  for name, factor in scale.items():
+    g = mj_model.geom(name).id
+    size[g] *= factor
+    spec.geom(name).size = size[g]
+  resized = spec.compile()
+  rbound, half = (np.asarray(x) for x in bounds(jp.asarray(size, jp.float32)))
+  p = bounds.primitive
+  np.testing.assert_allclose(rbound[p], resized.geom_rbound[p], rtol=1e-5)
+  np.testing.assert_allclose(half[p], resized.geom_aabb[p, 3:], rtol=1e-5)
+  assert not p[mj_model.geom("table_plane").id]
+  model = mjx.put_model(mj_model)
+  params = tasks.TaskParams(**{f: None for f in tasks.TaskParams.__dataclass_fields__}).replace(
+      geom_size=jp.asarray(size, jp.float32), geom_rgba=model.geom_rgba,
+      body_mass=model.body_mass, body_inertia=model.body_inertia, body_pos=model.body_pos)
+  bounded = tasks.apply_instance(model, params, bounds)
+  np.testing.assert_allclose(np.asarray(bounded.geom_rbound)[p], resized.geom_rbound[p], rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(bounded.geom_aabb), resized.geom_aabb, rtol=1e-5, atol=1e-6)
+  assert tasks.apply_instance(model, params).geom_rbound is model.geom_rbound  # MJX-JAX's default
