@@ -2,6 +2,7 @@ r"""Closed-loop policy throughput in the MJX Stretch env, physics-only rates, a 
 
 GPU:        python experiments/bench_rollout.py
             (defaults there: --configs=small --image_sizes=112,224 --batches=64,256,1024 --steps=20)
+MuJoCo Warp: python experiments/bench_rollout.py --physics_impl=warp ...   (needs warp-lang)
 CPU smoke:  nice -n 10 .venv/bin/python experiments/bench_rollout.py
             (defaults there: --batches=2 --steps=3 --image_sizes=32; minutes, mostly compiling)
 
