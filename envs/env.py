@@ -25,6 +25,9 @@ from envs import tasks
 
 
 PHYSICS_IMPLS = ("jax", "warp")
+# MuJoCo Warp's contact pool per env of a batch: expert episodes touch at most 33 contacts at once
+# (experiments/PERF.md), and the ten tasks' reset states have about 22 per env.
+WARP_CONTACTS_PER_ENV = 48
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,7 +66,7 @@ class EnvConfig:
   # `warp_max_contacts` contacts shared by the whole batch, and `warp_max_constraints` rows per
   # env. An env whose buffer overflows is flagged `diverged` (its contacts were incomplete).
   physics_impl: str = "jax"
-  warp_max_contacts: int = 8192 * 48
+  warp_max_contacts: int = 8192 * WARP_CONTACTS_PER_ENV
   warp_max_constraints: int = 256
 
   def __post_init__(self):

@@ -90,7 +90,7 @@ class Generator:
         lambda state: jax.lax.scan(lambda s, _: expert.step(s), state, None, length=self.chunk)))
 
     def render(task_params, mocap_pos, mocap_quat, qpos):
-      model = tasks_lib.apply_instance(env.model, task_params)
+      model = env.instance_model(task_params)
       data = env._data0.replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat)  # pylint: disable=protected-access
       data = mjx.camlight(model, mjx.kinematics(model, data))
       return env.camera.render(model, data)

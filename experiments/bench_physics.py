@@ -18,7 +18,8 @@ steps (a fidelity hint only: `experiments/check_solver.py` runs whole expert epi
 
 `--impls` adds MuJoCo Warp (`EnvConfig.physics_impl="warp"`, needs warp-lang): each (impl, pair)
 is one row; Warp's rows also give the largest contacts and constraint rows of one env, to size its
-buffers (`EnvConfig.warp_max_contacts` is the batch's pool, set here to 48 per env).
+buffers (`EnvConfig.warp_max_contacts` is the batch's pool, set here to
+`env.WARP_CONTACTS_PER_ENV` per env).
 """
 import os
 import pathlib
@@ -47,7 +48,6 @@ _TRACE = flags.DEFINE_list("trace_batches", [], "batches whose programs are also
                            "(jax.profiler): device time per op and category")
 _SEED = flags.DEFINE_integer("seed", 0, "reset seed")
 _IMPLS = flags.DEFINE_list("impls", ["jax"], f"physics engines ({', '.join(env_lib.PHYSICS_IMPLS)})")
-_WARP_CONTACTS_PER_ENV = 48
 
 
 def task_states(env, seed: int):
@@ -86,7 +86,7 @@ def main(argv):
         f"{os.cpu_count()} cpus, jax {jax.__version__}", flush=True)
   config = lambda impl, **kw: env_lib.EnvConfig(
       image_height=16, image_width=16, physics_impl=impl,
-      warp_max_contacts=_WARP_CONTACTS_PER_ENV * max(batches), **kw)
+      warp_max_contacts=env_lib.WARP_CONTACTS_PER_ENV * max(batches), **kw)
   envs = {(impl, pair): env_lib.StretchEnv(config(impl, solver_iterations=pair[0],
                                                   ls_iterations=pair[1]))
           for impl in impls for pair in solvers}

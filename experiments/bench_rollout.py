@@ -187,7 +187,7 @@ def main(argv):
       def build(config=config, size=size):
         env = env_lib.StretchEnv(env_lib.EnvConfig(
             image_height=size, image_width=size, physics_impl=_PHYSICS.value,
-            warp_max_contacts=48 * max(batches)))  # Warp's contact pool, as bench_physics's
+            warp_max_contacts=env_lib.WARP_CONTACTS_PER_ENV * max(batches)))
         rc = rollout_lib.RolloutConfig(max_steps=steps, chunk_steps=steps)
         return (env, rollout_lib.Rollout(config, rc, prompt_ids, size, env=env),
                 jax.jit(lambda: forcesight.init_params(config, jax.random.PRNGKey(seed)))())

@@ -46,14 +46,14 @@ def main(argv):
   except ValueError as e:
     raise app.UsageError(f"--solver: {e}") from e
   default = env_lib.EnvConfig()
+  n = tasks.NUM_TASKS * _PER_TASK.value
+  checked = dict(solver_iterations=iterations, ls_iterations=ls_iterations,
+                 physics_impl=_IMPL.value)
+  if _IMPL.value == "warp":  # the contact pool of this batch
+    checked["warp_max_contacts"] = env_lib.WARP_CONTACTS_PER_ENV * n
   settings = {"default": dict(solver_iterations=default.solver_iterations,
                               ls_iterations=default.ls_iterations),
-              f"{_IMPL.value} {_SOLVER.value}": dict(
-                  solver_iterations=iterations, ls_iterations=ls_iterations,
-                  physics_impl=_IMPL.value)}
-  n = tasks.NUM_TASKS * _PER_TASK.value
-  if _IMPL.value == "warp":  # the batch's contact pool: 48 per env (bench_physics)
-    settings[f"warp {_SOLVER.value}"]["warp_max_contacts"] = 48 * n
+              f"{_IMPL.value} {_SOLVER.value}": checked}
   ids = jp.arange(n)
   rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(_SEED.value), i))(ids)
   task_ids, split_ids = ids % tasks.NUM_TASKS, (ids // tasks.NUM_TASKS) % 2
