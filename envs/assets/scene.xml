@@ -152,7 +152,8 @@
         <geom name="drawer_front" class="finger_fixture" size="0.14 0.008 0.07" pos="0 0.158 0"
               rgba="0.7 0.7 0.75 1"/>
         <geom name="drawer_handle" class="finger_fixture" size="0.006 0.006 0.035"
-              pos="0 0.192 0" priority="2" friction="0.5 0.01 0.001" rgba="0.1 0.1 0.1 1"/>
+              pos="0 0.192 0" priority="2" friction="0.5 0.01 0.001" solref="0.01 1"
+              solimp="0.95 0.99 0.001" rgba="0.1 0.1 0.1 1"/>
         <geom name="drawer_handle_mount" type="box" size="0.004 0.013 0.004" pos="0 0.176 0.03"
               rgba="0.1 0.1 0.1 1"/>
         <geom name="drawer_handle_mount_low" type="box" size="0.004 0.013 0.004"

@@ -1,0 +1,91 @@
+r"""Does the expert succeed on MuJoCo C, the reference engine, as on MJX-JAX? Per-task successes.
+
+  .venv/bin/python experiments/check_engines.py                       # jax and c; CPU, ~4 min
+  .venv/bin/python experiments/check_engines.py --engines=jax,c,warp  # + MuJoCo Warp (warp-lang)
+
+Runs the scripted expert on every task (seen and unseen instances alternating), from the same
+seeds, on each engine: `jax` (MJX-JAX, the default), `warp` (MuJoCo Warp through MJX) and `c`
+(MuJoCo's C engine on the host, envs/mujoco_c.py). Prints the successes per task and engine, the
+episodes that differ from the first engine, and those that diverged. MJX approximates C: it caps
+the contacts it computes and solves (EnvConfig.max_geom_pairs, max_contact_points), and runs
+every solver iteration of a batch. A task that succeeds on MJX but not on C depends on those
+approximations, so the same seeds on C are the check of a scene or expert change.
+"""
+import pathlib
+import sys
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+from fsjax import _platform  # noqa: E402,F401  (XLA flags before jax)
+
+from absl import app  # noqa: E402
+from absl import flags  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from envs import env as env_lib  # noqa: E402
+from envs import expert as expert_lib  # noqa: E402
+from envs import mujoco_c  # noqa: E402
+from envs import tasks  # noqa: E402
+
+ENGINES = ("jax", "warp", "c")
+_ENGINES = flags.DEFINE_list("engines", ["jax", "c"], f"engines to compare, of {ENGINES}")
+_PER_TASK = flags.DEFINE_integer("episodes_per_task", 2, "episodes of each of the ten tasks")
+_STEPS = flags.DEFINE_integer("steps", 160, "control steps per episode")
+_SEED = flags.DEFINE_integer("seed", 7, "episode seed")
+
+
+def make_env(engine: str, num_envs: int) -> env_lib.StretchEnv:
+  """The expert's env (16 px renders: the expert reads the state, not the image) on `engine`."""
+  if engine not in ENGINES:
+    raise ValueError(f"unknown engine {engine!r}; known engines: {', '.join(ENGINES)}")
+  config = dict(image_height=16, image_width=16)
+  if engine == "c":
+    return mujoco_c.ReferenceEnv(env_lib.EnvConfig(**config))
+  if engine == "warp":
+    config.update(physics_impl="warp",
+                  warp_max_contacts=env_lib.WARP_CONTACTS_PER_ENV * num_envs)
+  return env_lib.StretchEnv(env_lib.EnvConfig(**config))
+
+
+def expert_episodes(engine: str, seed: int, episodes_per_task: int, steps: int):
+  """(task ids, successes, diverged) of the expert's episodes on `engine`, as numpy."""
+  n = tasks.NUM_TASKS * episodes_per_task
+  ids = jp.arange(n)
+  rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(ids)
+  task_ids, split_ids = ids % tasks.NUM_TASKS, (ids // tasks.NUM_TASKS) % 2
+  env = make_env(engine, n)
+  expert = expert_lib.Expert(env)
+  run = jax.jit(jax.vmap(lambda r, t, s: expert.rollout(r, t, s, steps)[0]))
+  state = run(rngs, task_ids, split_ids)
+  return (np.asarray(task_ids), np.asarray(env.success(state)), np.asarray(state.diverged))
+
+
+def main(argv):
+  del argv
+  engines = _ENGINES.value
+  unknown = [e for e in engines if e not in ENGINES]
+  if unknown or not engines:
+    raise app.UsageError(f"--engines: want some of {ENGINES}, got {engines}")
+  results = {}
+  for engine in engines:
+    start = time.perf_counter()
+    results[engine] = expert_episodes(engine, _SEED.value, _PER_TASK.value, _STEPS.value)
+    task_ids, success, diverged = results[engine]
+    print(f"{engine}: {success.sum()}/{len(success)} succeed, {diverged.sum()} diverged "
+          f"({time.perf_counter() - start:.0f} s with compiles)", flush=True)
+  print("\n| task | " + " | ".join(engines) + " |")
+  print("|---|" + "---:|" * len(engines))
+  for t, name in enumerate(tasks.TASK_NAMES):
+    cells = [f"{results[e][1][task_ids == t].sum()}/{(task_ids == t).sum()}" for e in engines]
+    print(f"| {name} | " + " | ".join(cells) + " |")
+  first = engines[0]
+  for engine in engines[1:]:
+    differ = np.flatnonzero(results[engine][1] != results[first][1]).tolist()
+    print(f"{engine} against {first}: episodes that differ {differ}, diverged on {engine} "
+          f"{np.flatnonzero(results[engine][2]).tolist()}")
+
+
+if __name__ == "__main__":
+  app.run(main)
