@@ -42,6 +42,10 @@ class ReferenceEnv(env_lib.StretchEnv):
     self._bounds = tasks.GeomBounds(self.mj_model)
     # One scratch model and data: each call sets every field it depends on, so envs share them.
     self._host_model = copy.deepcopy(self.mj_model)
+    # On a blow-up (NaN or huge qpos, qvel, qacc) C resets the data to the model's qpos0 and goes
+    # on, which would hide it from the env's health check: off, the blow-up stays in the state
+    # and the env is flagged diverged, as on MJX.
+    self._host_model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
     self._host_data = mujoco.MjData(self._host_model)
 
   def _instance_fields(self, model: mjx.Model) -> tuple:
@@ -67,8 +71,9 @@ class ReferenceEnv(env_lib.StretchEnv):
     # mj_step leaves the forward pass of its last step, one step behind the integrated qpos: the
     # kinematics and sensors are computed again at the state returned.
     mujoco.mj_forward(m, d)
-    return tuple(np.asarray(getattr(d, name), np.float32).reshape(s.shape)
-                 for name, s in zip(_STATE + _DERIVED, out_shapes))
+    with np.errstate(over="ignore"):  # a blown-up state becomes inf in float32: flagged diverged
+      return tuple(np.asarray(getattr(d, name), np.float32).reshape(s.shape)
+                   for name, s in zip(_STATE + _DERIVED, out_shapes))
 
   def _physics(self, model: mjx.Model, data: mjx.Data, steps: int) -> mjx.Data:
     state = tuple(getattr(data, name) for name in _STATE)

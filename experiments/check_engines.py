@@ -1,7 +1,7 @@
 r"""Does the expert succeed on MuJoCo C, the reference engine, as on MJX-JAX? Per-task successes.
 
   .venv/bin/python experiments/check_engines.py                       # jax and c; CPU, ~2 min
-  .venv/bin/python experiments/check_engines.py --engines=jax,c,warp  # + MuJoCo Warp (warp-lang), ~4 min
+  .venv/bin/python experiments/check_engines.py --engines=jax,c,warp  # + MuJoCo Warp, ~4 min
 
 Runs the scripted expert on every task (seen and unseen instances alternating), from the same
 seeds, on each engine: `jax` (MJX-JAX, the default), `warp` (MuJoCo Warp through MJX) and `c`

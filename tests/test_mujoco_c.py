@@ -1,4 +1,4 @@
-"""MuJoCo C as the env's physics (envs/mujoco_c.py) against MJX-JAX, from conftest's shared batch."""
+"""MuJoCo C as the env's physics (envs/mujoco_c.py) against MJX-JAX, from conftest's batch."""
 import jax
 import numpy as np
 import pytest
@@ -50,6 +50,16 @@ def test_reference_sensors_come_from_c(all_tasks_env, reference_env, all_tasks_s
   np.testing.assert_allclose(c_grip[place], mjx_grip[place], rtol=0.02)
   assert not np.array_equal(np.asarray(c_state.data.sensordata),
                             np.asarray(mjx_state.data.sensordata))
+
+
+def test_a_blow_up_on_c_is_flagged_not_reset(all_tasks_env, reference_env, all_tasks_start):
+  """C would reset a state with a huge velocity to qpos0 and go on; the env must flag it."""
+  adr = all_tasks_env.mj_model.jnt_dofadr[all_tasks_env.mj_model.joint("apple").id]
+  qvel = all_tasks_start.data.qvel.at[0, adr].set(1e11)  # over C's mjMAXVAL (1e10)
+  start = all_tasks_start.replace(data=all_tasks_start.data.replace(qvel=qvel))
+  state = _held(reference_env, start, 1)
+  diverged = np.asarray(state.diverged)
+  assert diverged[0] and not diverged[1:].any(), diverged
 
 
 def test_reference_env_wants_the_jax_layout():

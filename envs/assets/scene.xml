@@ -72,8 +72,12 @@
       <geom name="medicine_bottle_body" class="object_visual" type="cylinder" size="0.022 0.045"
             rgba="0.85 0.5 0.1 1"/>
     </body>
+    <!-- The thin objects' free joints carry armature (added to all six dofs; negligible against
+         their mass). Their roll inertia about the long axis is tiny (keys 2e-6 kg m^2, clip 5e-8),
+         so between the stiff pads one 5 ms step of friction torque spun them at tens of rad/s on
+         MuJoCo C and Warp, out of the grip (experiments/PERF.md, MuJoCo C as the reference). -->
     <body name="keys" pos="4.6 4.0 0.8" childclass="object">
-      <freejoint name="keys"/>
+      <joint name="keys" type="free" armature="3e-5"/>
       <geom name="keys" type="box" size="0.028 0.012 0.003" mass="0.04"
             rgba="0.75 0.72 0.5 1"/>
     </body>
@@ -81,7 +85,7 @@
          long axis (the fingers' axis, where the pad contacts line up) unless the side faces it
          is held by are tall enough; at 2.4 mm it rolled out during the lift in 2 of 10 episodes. -->
     <body name="paperclip" pos="4.9 4.0 0.8" childclass="object">
-      <freejoint name="paperclip"/>
+      <joint name="paperclip" type="free" armature="3e-6"/>
       <geom name="paperclip" type="box" size="0.017 0.005 0.002" mass="0.005"
             rgba="0.75 0.75 0.8 1"/>
     </body>
