@@ -22,6 +22,8 @@ from mujoco import mjx
 from envs import env as env_lib
 from envs import tasks
 
+ENGINES = ("jax", "warp", "c")  # MJX-JAX (the default), MuJoCo Warp through MJX, MuJoCo C
+
 # State that C integrates (read back after the steps).
 _STATE = ("qpos", "qvel", "act", "qacc_warmstart", "time")
 # What the env, the expert and the camera read from a forward pass (envs/*.py), from C too.
@@ -84,3 +86,18 @@ class ReferenceEnv(env_lib.StretchEnv):
         out_shapes, *self._instance_fields(model), *state, data.ctrl, data.mocap_pos,
         data.mocap_quat, vmap_method="sequential")
     return data.replace(**dict(zip(_STATE + _DERIVED, out)))
+
+
+def engine_env(engine: str, num_envs: int, **config) -> env_lib.StretchEnv:
+  """A StretchEnv of `EnvConfig(**config)` for `num_envs` envs on `engine`, one of ENGINES.
+
+  Warp's contact pool is shared by the batch, so its size follows `num_envs`.
+  """
+  if engine not in ENGINES:
+    raise ValueError(f"unknown engine {engine!r}; known engines: {', '.join(ENGINES)}")
+  if engine == "c":
+    return ReferenceEnv(env_lib.EnvConfig(**config))
+  if engine == "warp":
+    config = dict(config, physics_impl="warp",
+                  warp_max_contacts=env_lib.WARP_CONTACTS_PER_ENV * num_envs)
+  return env_lib.StretchEnv(env_lib.EnvConfig(**config))

@@ -24,29 +24,15 @@ import jax  # noqa: E402
 import jax.numpy as jp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from envs import env as env_lib  # noqa: E402
 from envs import expert as expert_lib  # noqa: E402
 from envs import mujoco_c  # noqa: E402
 from envs import tasks  # noqa: E402
 
-ENGINES = ("jax", "warp", "c")
+ENGINES = mujoco_c.ENGINES
 _ENGINES = flags.DEFINE_list("engines", ["jax", "c"], f"engines to compare, of {ENGINES}")
 _PER_TASK = flags.DEFINE_integer("episodes_per_task", 2, "episodes of each of the ten tasks")
 _STEPS = flags.DEFINE_integer("steps", 160, "control steps per episode")
 _SEED = flags.DEFINE_integer("seed", 7, "episode seed")
-
-
-def make_env(engine: str, num_envs: int) -> env_lib.StretchEnv:
-  """The expert's env (16 px renders: the expert reads the state, not the image) on `engine`."""
-  if engine not in ENGINES:
-    raise ValueError(f"unknown engine {engine!r}; known engines: {', '.join(ENGINES)}")
-  config = dict(image_height=16, image_width=16)
-  if engine == "c":
-    return mujoco_c.ReferenceEnv(env_lib.EnvConfig(**config))
-  if engine == "warp":
-    config.update(physics_impl="warp",
-                  warp_max_contacts=env_lib.WARP_CONTACTS_PER_ENV * num_envs)
-  return env_lib.StretchEnv(env_lib.EnvConfig(**config))
 
 
 def expert_episodes(engine: str, seed: int, episodes_per_task: int, steps: int):
@@ -55,7 +41,8 @@ def expert_episodes(engine: str, seed: int, episodes_per_task: int, steps: int):
   ids = jp.arange(n)
   rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(ids)
   task_ids, split_ids = ids % tasks.NUM_TASKS, (ids // tasks.NUM_TASKS) % 2
-  env = make_env(engine, n)
+  # 16 px renders: the expert reads the state, not the image.
+  env = mujoco_c.engine_env(engine, n, image_height=16, image_width=16)
   expert = expert_lib.Expert(env)
   run = jax.jit(jax.vmap(lambda r, t, s: expert.rollout(r, t, s, steps)[0]))
   state = run(rngs, task_ids, split_ids)

@@ -67,7 +67,8 @@ def test_reference_env_wants_the_jax_layout():
     mujoco_c.ReferenceEnv(env_lib.EnvConfig(physics_impl="warp"))
 
 
-def test_check_engines_rejects_an_unknown_engine():
-  from experiments import check_engines
+def test_engine_env_picks_the_engine_and_rejects_an_unknown_one():
+  assert isinstance(mujoco_c.engine_env("c", 2, image_height=16, image_width=16),
+                    mujoco_c.ReferenceEnv)
   with pytest.raises(ValueError, match="known engines"):
-    check_engines.make_env("bullet", 2)
+    mujoco_c.engine_env("bullet", 2)
