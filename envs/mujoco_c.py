@@ -22,7 +22,7 @@ from mujoco import mjx
 from envs import env as env_lib
 from envs import tasks
 
-ENGINES = ("jax", "warp", "c")  # MJX-JAX (the default), MuJoCo Warp through MJX, MuJoCo C
+ENGINES = env_lib.PHYSICS_IMPLS + ("c",)  # MJX-JAX (the default), MuJoCo Warp, MuJoCo C
 
 # State that C integrates (read back after the steps).
 _STATE = ("qpos", "qvel", "act", "qacc_warmstart", "time")
@@ -98,6 +98,5 @@ def engine_env(engine: str, num_envs: int, **config) -> env_lib.StretchEnv:
   if engine == "c":
     return ReferenceEnv(env_lib.EnvConfig(**config))
   if engine == "warp":
-    config = dict(config, physics_impl="warp",
-                  warp_max_contacts=env_lib.WARP_CONTACTS_PER_ENV * num_envs)
-  return env_lib.StretchEnv(env_lib.EnvConfig(**config))
+    config = dict(config, warp_max_contacts=env_lib.WARP_CONTACTS_PER_ENV * num_envs)
+  return env_lib.StretchEnv(env_lib.EnvConfig(**config, physics_impl=engine))

@@ -20,8 +20,6 @@ from fsjax import _platform  # noqa: E402,F401  (XLA flags before jax)
 
 from absl import app  # noqa: E402
 from absl import flags  # noqa: E402
-import jax  # noqa: E402
-import jax.numpy as jp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from envs import expert as expert_lib  # noqa: E402
@@ -38,15 +36,13 @@ _SEED = flags.DEFINE_integer("seed", 7, "episode seed")
 def expert_episodes(engine: str, seed: int, episodes_per_task: int, steps: int):
   """(task ids, successes, diverged) of the expert's episodes on `engine`, as numpy."""
   n = tasks.NUM_TASKS * episodes_per_task
-  ids = jp.arange(n)
-  rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(ids)
+  ids = np.arange(n)
   task_ids, split_ids = ids % tasks.NUM_TASKS, (ids // tasks.NUM_TASKS) % 2
   # 16 px renders: the expert reads the state, not the image.
   env = mujoco_c.engine_env(engine, n, image_height=16, image_width=16)
-  expert = expert_lib.Expert(env)
-  run = jax.jit(jax.vmap(lambda r, t, s: expert.rollout(r, t, s, steps)[0]))
-  state = run(rngs, task_ids, split_ids)
-  return (np.asarray(task_ids), np.asarray(env.success(state)), np.asarray(state.diverged))
+  runner = expert_lib.EpisodeRunner(env=env, seconds=steps * env.config.ctrl_dt)
+  result = runner.run(seed, task_ids, split_ids, ids)
+  return task_ids, np.asarray(result.success), np.asarray(result.diverged)
 
 
 def main(argv):

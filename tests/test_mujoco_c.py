@@ -1,4 +1,6 @@
 """MuJoCo C as the env's physics (envs/mujoco_c.py) against MJX-JAX, from conftest's batch."""
+import functools
+
 import jax
 import numpy as np
 import pytest
@@ -13,8 +15,13 @@ def reference_env(all_tasks_env):
   return mujoco_c.ReferenceEnv(all_tasks_env.config)
 
 
+@functools.cache
+def _batched_step(env):
+  return jax.jit(jax.vmap(env.step))  # one compile per env for the whole module
+
+
 def _held(env, state, steps):
-  step = jax.jit(jax.vmap(env.step))
+  step = _batched_step(env)
   for _ in range(steps):
     state = step(state, jax.vmap(env_lib.Command.hold)(state))
   return state
