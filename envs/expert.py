@@ -40,7 +40,7 @@ class ExpertConfig:
   # The drawer handle is smooth (friction 0.5 on the pads): 14 N of squeeze holds the pull
   # against the slide's 7 N; closing only to its width leaves 3-6 N, which slips.
   drawer_grip_force: float = 14.0
-  switch_force: float = 5.0     # N, beyond the rocker's ~3 N toggle threshold
+  switch_force: float = 5.0     # N, beyond the snap rocker's ~3 N toggle threshold
   # N along the pull: the slide's 7 N of friction plus its damping at the servo's pace, as felt
   # (8.5-11 N in traces). With 7.5 N the force term ended the pull at 10.3-10.9 cm of opening,
   # just past the 10 cm counted as open; with 9 N at 11.6-12.9 cm (CPU traces, 8 episodes).

@@ -124,6 +124,22 @@ def test_success_checks_match_task_state(env, start):
     assert holds[tasks.task_id(name)], name
 
 
+def test_switch_snaps_to_the_nearer_stop(env, start, fns):
+  # The rocker's negative stiffness: left alone just past the middle it flips all the way (off),
+  # and at the "on" angle it rests on its stop instead of creeping under the pads' last push.
+  step = fns[0]
+  q = np.asarray(start.data.qpos).copy()
+  switch = env.index.qpos[sc.SWITCH_JOINT]
+  q[0, switch], q[1, switch] = 0.03, -0.03
+  state = start.replace(data=start.data.replace(qpos=jp.asarray(q)))
+  for _ in range(5):
+    state = step(state, _hold(state))
+  angle = np.asarray(state.data.qpos[:, switch])
+  assert angle[0] > sc.SWITCH_OFF_THRESHOLD, angle[0]
+  assert angle[1] < -0.25 and (angle[2:] < -0.25).all(), angle
+  assert np.asarray(start.data.qpos[:, switch]).max() < sc.SWITCH_ON_ANGLE
+
+
 def test_handover_needs_a_felt_press(env, start):
   # place_in_hand's object at rest just above the palm, pads open: taken only once pressed.
   i = tasks.task_id("place_in_hand")

@@ -136,10 +136,13 @@
             rgba="0.85 0.85 0.8 1"/>
       <geom name="switch_plate" class="finger_fixture" size="0.045 0.006 0.065" pos="0 -0.004 0.2"
             rgba="0.95 0.95 0.95 1"/>
-      <!-- A rocker held by friction: pressing its upper half with more than ~3 N flips it. -->
+      <!-- A snap-action rocker: the negative stiffness pushes it away from the middle, so it
+           rests against whichever stop is nearer and, once pressed past the middle and the
+           friction's dead band (0.002 / 0.15 = 0.013 rad), flips the rest of the way by itself.
+           Off the "on" stop it takes 0.047 N m, about 3 N on the upper half (0.015 m up). -->
       <body name="light_switch" pos="0 0.008 0.2">
         <joint name="light_switch" type="hinge" axis="1 0 0" range="-0.3 0.3" damping="0.005"
-               frictionloss="0.08" armature="0.001"/>
+               stiffness="-0.15" springref="0" frictionloss="0.002" armature="0.001"/>
         <geom name="light_switch_rocker" class="finger_fixture" size="0.016 0.007 0.03"
               pos="0 0.003 0" mass="0.02" rgba="0.9 0.9 0.9 1"/>
       </body>
