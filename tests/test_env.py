@@ -140,6 +140,20 @@ def test_switch_snaps_to_the_nearer_stop(env, start, fns):
   assert np.asarray(start.data.qpos[:, switch]).max() < sc.SWITCH_ON_ANGLE
 
 
+def test_a_rolling_apple_comes_to_rest(env, start, fns):
+  # The apple is a true sphere without rolling friction: only its joint damping stops it. Set
+  # sliding at 0.1 m/s on the table, it would roll on at 5/7 of that.
+  step = fns[0]
+  i, apple = tasks.task_id("pick_apple"), sc.OBJECTS.index("apple")
+  dof = env.index.object_dof[apple]
+  qvel = start.data.qvel.at[i, dof:dof + 2].set(jp.array([0.06, 0.08]))
+  state = start.replace(data=start.data.replace(qvel=qvel))
+  for _ in range(10):  # 0.6 s
+    state = step(state, _hold(state))
+  speed = np.linalg.norm(np.asarray(state.data.qvel[i, dof:dof + 3]))
+  assert speed < 0.2 * (5 / 7 * 0.1), speed  # undamped it rolls on at 0.071 m/s
+
+
 def test_handover_needs_a_felt_press(env, start):
   # place_in_hand's object at rest just above the palm, pads open: taken only once pressed.
   i = tasks.task_id("place_in_hand")

@@ -63,7 +63,11 @@
 
     <!-- Graspable objects; poses are set at reset (parked far away on the plane by default). -->
     <body name="apple" pos="4.0 4.0 0.8" childclass="object">
-      <freejoint name="apple"/>
+      <!-- A true sphere never stops rolling (condim 3 has no rolling friction): released on the
+           palm it rolled off. The damping stands in for a real apple's rolling resistance at no
+           solver cost (condim 6 would add 20 constraint rows); on the linear dofs it is
+           negligible (0.002 / 0.18 kg = 0.01/s). -->
+      <joint name="apple" type="free" damping="0.002"/>
       <geom name="apple" type="sphere" size="0.04" mass="0.18" rgba="0.8 0.1 0.1 1"/>
     </body>
     <body name="medicine_bottle" pos="4.3 4.0 0.8" childclass="object">
