@@ -136,7 +136,7 @@ def test_switch_snaps_to_the_nearer_stop(env, start, fns):
     state = step(state, _hold(state))
   angle = np.asarray(state.data.qpos[:, switch])
   assert angle[0] > sc.SWITCH_OFF_THRESHOLD, angle[0]
-  assert angle[1] < -0.25 and (angle[2:] < -0.25).all(), angle
+  assert (angle[1:] < -0.25).all(), angle
   assert np.asarray(start.data.qpos[:, switch]).max() < sc.SWITCH_ON_ANGLE
 
 

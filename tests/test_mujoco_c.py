@@ -7,6 +7,7 @@ import pytest
 
 from envs import env as env_lib
 from envs import mujoco_c
+from envs import stretch_constants as sc
 from envs import tasks
 
 
@@ -61,7 +62,7 @@ def test_reference_sensors_come_from_c(all_tasks_env, reference_env, all_tasks_s
 
 def test_a_blow_up_on_c_is_flagged_not_reset(all_tasks_env, reference_env, all_tasks_start):
   """C would reset a state with a huge velocity to qpos0 and go on; the env must flag it."""
-  adr = all_tasks_env.mj_model.jnt_dofadr[all_tasks_env.mj_model.joint("apple").id]
+  adr = all_tasks_env.index.object_dof[sc.OBJECTS.index("apple")]
   qvel = all_tasks_start.data.qvel.at[0, adr].set(1e11)  # over C's mjMAXVAL (1e10)
   start = all_tasks_start.replace(data=all_tasks_start.data.replace(qvel=qvel))
   state = _held(reference_env, start, 1)
