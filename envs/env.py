@@ -111,6 +111,17 @@ class Command:
   wrist_pitch: jax.Array
   wrist_roll: jax.Array
 
+  def __post_init__(self):
+    # Python numbers and weak-typed arrays (`jp.full(n, 0.02)`) become strong float32: a weak
+    # type is part of jit's cache key, so `step` would compile a second program (45 s on 2 cores)
+    # for the same command written another way. Other leaves (tracers, the sentinels that
+    # tree utilities unflatten with) pass as they are.
+    for field in dataclasses.fields(self):
+      value = getattr(self, field.name)
+      if (isinstance(value, (float, int)) and not isinstance(value, bool)) or (
+          isinstance(value, jax.Array) and value.weak_type):
+        object.__setattr__(self, field.name, jp.asarray(value, jp.float32))
+
   @classmethod
   def hold(cls, state: "EnvState") -> "Command":
     """A command that keeps every target where it is."""
@@ -145,6 +156,13 @@ class EnvState:
   success_timer: jax.Array      # () s the success condition has held
   press_felt: jax.Array         # () N, largest palm force beyond the object's weight so far
   succeeded: jax.Array          # () bool, latched
+
+
+def episode_rngs(seed: int, episode_ids) -> jax.Array:
+  """The reset keys of episodes `episode_ids` under `seed`: one per id, the same whatever else is
+  in the batch, so an episode id names the same initial conditions in every script."""
+  return jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(
+      jp.asarray(episode_ids, jp.int32))
 
 
 def _put_model(mj_model, impl: str) -> mjx.Model:

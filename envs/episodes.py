@@ -8,10 +8,10 @@ it finished. `rollout_for` builds (and caches) the rollout of a trained config.
 """
 from typing import Optional, Sequence
 
-import jax
 import jax.numpy as jp
 import numpy as np
 
+from envs import env as env_lib
 from envs import rollout as rollout_lib
 from envs import tasks as tasks_lib
 
@@ -44,13 +44,11 @@ def run_episodes(rollout: rollout_lib.Rollout, params, prompt_tokens, prompt_mas
   import json  # pylint: disable=g-import-not-at-top
   if num_envs < 1:
     raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-  key = jax.random.PRNGKey(seed)
   records = []
   for start in range(0, len(plan), num_envs):
     batch = list(plan[start:start + num_envs])
     padded = batch + [batch[-1]] * (num_envs - len(batch))  # one compiled batch size
-    ids = jp.asarray([e["episode_id"] for e in padded], jp.int32)
-    rngs = jax.vmap(lambda i: jax.random.fold_in(key, i))(ids)
+    rngs = env_lib.episode_rngs(seed, [e["episode_id"] for e in padded])
     rs = rollout.reset(rngs, jp.asarray([e["task_id"] for e in padded], jp.int32),
                        jp.asarray([e["split_id"] for e in padded], jp.int32))
     rs, frames = rollout.run(params, prompt_tokens, prompt_mask, rs, progress, use_forces)

@@ -339,8 +339,6 @@ class EpisodeRunner:
     (0: exact). One compiled program serves every value (it is an argument, not a constant)."""
     if not goal_error >= 0:
       raise ValueError(f"goal_error must be >= 0 m, got {goal_error!r}")
-    rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(
-        jp.asarray(episode_ids, jp.int32))
-    return jax.device_get(self._run(rngs, jp.asarray(task_ids, jp.int32),
-                                    jp.asarray(split_ids, jp.int32),
+    return jax.device_get(self._run(env_lib.episode_rngs(seed, episode_ids),
+                                    jp.asarray(task_ids, jp.int32), jp.asarray(split_ids, jp.int32),
                                     jp.asarray(goal_error, jp.float32)))

@@ -95,7 +95,7 @@ class Generator:
       data = mjx.camlight(model, mjx.kinematics(model, data))
       return env.camera.render(model, data)
     self._render = jax.jit(jax.vmap(render))
-    self._jax, self._jp = jax, jp
+    self._jax, self._jp, self._episode_rngs = jax, jp, env_lib.episode_rngs
 
   def _episodes(self, split_id: int, count: int, offset: int):
     """Yields (episode_id, task_id, final state, records) as numpy, in batches."""
@@ -105,9 +105,8 @@ class Generator:
       pad = c.batch - len(ids)  # keep one compiled shape
       run_ids = np.concatenate([ids, np.repeat(ids[-1:], pad)])
       task_ids = np.array([self.task_ids[i % len(self.task_ids)] for i in run_ids], np.int32)
-      rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(c.seed), i))(
-          jp.asarray(run_ids, jp.int32))
-      state = self._reset(rngs, jp.asarray(task_ids), jp.full(len(run_ids), split_id, jp.int32))
+      state = self._reset(self._episode_rngs(c.seed, run_ids), jp.asarray(task_ids),
+                          jp.full(len(run_ids), split_id, jp.int32))
       chunks = []
       for _ in range(-(-self.num_steps // self.chunk)):
         state, records = self._chunk(state)

@@ -90,8 +90,18 @@ def take_envs(state, index):
   return taken.replace(data=state.data[index])
 
 
-def record_expert_episodes(env_overrides: dict, rngs, task_ids, split_ids, chunks: int):
-  """Scripted-expert episodes, `chunks` x generate.CHUNK_STEPS control steps, on an env of
+def expert_batch(episodes_per_task: int):
+  """(episode ids, task ids, split ids) of the check scripts' expert batch, as numpy: each of the
+  ten tasks `episodes_per_task` times, the splits alternating per round of tasks."""
+  from envs import tasks
+  ids = np.arange(tasks.NUM_TASKS * episodes_per_task)
+  return ids, ids % tasks.NUM_TASKS, (ids // tasks.NUM_TASKS) % 2
+
+
+def record_expert_episodes(env_overrides: dict, seed: int, episode_ids, task_ids, split_ids,
+                           chunks: int):
+  """Scripted-expert episodes `episode_ids` of `seed` (the initial conditions of
+  `expert.EpisodeRunner.run`'s), `chunks` x generate.CHUNK_STEPS control steps, on an env of
   EnvConfig(**env_overrides) with 16 px renders: (env, final state, and per control step the
   contact dist, contact geoms, geom_xpos and qpos), as numpy. With Warp's physics the contact
   records are empty."""
@@ -100,7 +110,11 @@ def record_expert_episodes(env_overrides: dict, rngs, task_ids, split_ids, chunk
   from envs import env as env_lib
   from envs import expert as expert_lib
   from envs import generate
-  env = env_lib.StretchEnv(env_lib.EnvConfig(image_height=16, image_width=16, **env_overrides))
+  from envs import mujoco_c
+  overrides = dict(env_overrides)
+  engine = overrides.pop("physics_impl", "jax")
+  env = mujoco_c.engine_env(engine, len(episode_ids), image_height=16, image_width=16,
+                            **overrides)
   expert = expert_lib.Expert(env)
 
   def chunk(state):
@@ -113,7 +127,9 @@ def record_expert_episodes(env_overrides: dict, rngs, task_ids, split_ids, chunk
     return jax.lax.scan(body, state, None, length=generate.CHUNK_STEPS)
 
   chunk = jax.jit(jax.vmap(chunk))
-  state = jax.jit(jax.vmap(env.reset))(rngs, task_ids, split_ids)
+  state = jax.jit(jax.vmap(env.reset))(env_lib.episode_rngs(seed, episode_ids),
+                                       jp.asarray(task_ids, jp.int32),
+                                       jp.asarray(split_ids, jp.int32))
   records = []
   for _ in range(chunks):
     state, record = chunk(state)

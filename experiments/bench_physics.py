@@ -36,6 +36,7 @@ import jax.numpy as jp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from envs import env as env_lib  # noqa: E402
+from envs import mujoco_c  # noqa: E402
 from envs import tasks  # noqa: E402
 from experiments import bench_common as bc  # noqa: E402
 
@@ -53,8 +54,8 @@ _IMPLS = flags.DEFINE_list("impls", ["jax"], f"physics engines ({', '.join(env_l
 def task_states(env, seed: int):
   """The ten tasks' reset states (seen split), one per task."""
   n = tasks.NUM_TASKS
-  rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jp.arange(n))
-  return jax.jit(jax.vmap(env.reset))(rngs, jp.arange(n, dtype=jp.int32), jp.zeros(n, jp.int32))
+  return jax.jit(jax.vmap(env.reset))(env_lib.episode_rngs(seed, np.arange(n)),
+                                      jp.arange(n, dtype=jp.int32), jp.zeros(n, jp.int32))
 
 
 def tile(state, batch: int):
@@ -84,15 +85,15 @@ def main(argv):
   dev = jax.devices()[0]
   print(f"device: {dev.device_kind} ({jax.default_backend()}), host {platform.machine()}, "
         f"{os.cpu_count()} cpus, jax {jax.__version__}", flush=True)
-  config = lambda impl, **kw: env_lib.EnvConfig(
-      image_height=16, image_width=16, physics_impl=impl,
-      warp_max_contacts=env_lib.WARP_CONTACTS_PER_ENV * max(batches), **kw)
-  envs = {(impl, pair): env_lib.StretchEnv(config(impl, solver_iterations=pair[0],
-                                                  ls_iterations=pair[1]))
+  # One Warp contact pool size for every program: the reset states' pool travels with them into
+  # each batch (bc.take_envs), and it must hold the ten-task reset batch too.
+  make_env = lambda impl, **kw: mujoco_c.engine_env(
+      impl, max(batches + [tasks.NUM_TASKS]), image_height=16, image_width=16, **kw)
+  envs = {(impl, pair): make_env(impl, solver_iterations=pair[0], ls_iterations=pair[1])
           for impl in impls for pair in solvers}
   substeps = envs[impls[0], solvers[0]].config.substeps
   # Each engine settles its own reset states: Warp's Data is not MJX-JAX's.
-  states = {impl: jax.block_until_ready(task_states(env_lib.StretchEnv(config(impl)), _SEED.value))
+  states = {impl: jax.block_until_ready(task_states(make_env(impl), _SEED.value))
             for impl in impls}
   rows = []
   for batch in batches:

@@ -49,6 +49,7 @@ import numpy as np  # noqa: E402
 
 from envs import controller as ctl  # noqa: E402
 from envs import env as env_lib  # noqa: E402
+from envs import mujoco_c  # noqa: E402
 from envs import rollout as rollout_lib  # noqa: E402
 from envs import tasks as tasks_lib  # noqa: E402
 from experiments import bench_common as bc  # noqa: E402
@@ -124,8 +125,8 @@ def _attempt(what, fn):
 def initial_states(rollout, seed: int):
   """One RolloutState per task (seen split): the reset is compiled once, at batch NUM_TASKS."""
   n = tasks_lib.NUM_TASKS
-  rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jp.arange(n))
-  args = (rngs, jp.arange(n, dtype=jp.int32), jp.zeros((n,), jp.int32))
+  args = (env_lib.episode_rngs(seed, np.arange(n)), jp.arange(n, dtype=jp.int32),
+          jp.zeros((n,), jp.int32))
   reset = _compile("reset", ("-", "-", n), rollout.reset, *args)
   return jax.block_until_ready(reset(*args))
 
@@ -185,9 +186,9 @@ def main(argv):
       config.model.image_size = size
 
       def build(config=config, size=size):
-        env = env_lib.StretchEnv(env_lib.EnvConfig(
-            image_height=size, image_width=size, physics_impl=_PHYSICS.value,
-            warp_max_contacts=env_lib.WARP_CONTACTS_PER_ENV * max(batches)))
+        # Warp's contact pool travels with the ten-task reset states into every batch.
+        env = mujoco_c.engine_env(_PHYSICS.value, max(batches + [tasks_lib.NUM_TASKS]),
+                                  image_height=size, image_width=size)
         rc = rollout_lib.RolloutConfig(max_steps=steps, chunk_steps=steps)
         return (env, rollout_lib.Rollout(config, rc, prompt_ids, size, env=env),
                 jax.jit(lambda: forcesight.init_params(config, jax.random.PRNGKey(seed)))())

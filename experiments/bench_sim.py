@@ -159,7 +159,7 @@ def expert_rates(batches, image_size: int, iterations: int, ls_iterations: int =
   print(f"{'batch':>6} {'s per chunk':>12} {'env physics steps/s':>20}")
   for b in batches:
     ids = jp.arange(b)
-    state = reset(jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(0), i))(ids),
+    state = reset(env_lib.episode_rngs(0, ids),
                   ids % tasks.NUM_TASKS, jp.zeros(b, jp.int32))
     state = jax.block_until_ready(chunk(state))  # compile and the approach
     start = time.perf_counter()

@@ -21,13 +21,10 @@ from fsjax import _platform  # noqa: E402,F401  (XLA flags before jax)
 
 from absl import app  # noqa: E402
 from absl import flags  # noqa: E402
-import jax  # noqa: E402
-import jax.numpy as jp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from envs import generate  # noqa: E402
-from envs import tasks  # noqa: E402
 from experiments import bench_common  # noqa: E402
 
 _PER_TASK = flags.DEFINE_integer("episodes_per_task", 2, "episodes of each of the ten tasks")
@@ -61,14 +58,12 @@ def main(argv):
     if value < 1:
       raise app.UsageError(f"--{name} must be a cap >= 1 to compare with no cap, got {value}")
   pairs_cap, points_cap = caps["max_geom_pairs"], caps["max_contact_points"]
-  n = tasks.NUM_TASKS * _PER_TASK.value
-  ids = jp.arange(n)
-  rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(_SEED.value), i))(ids)
-  task_ids, split_ids = ids % tasks.NUM_TASKS, (ids // tasks.NUM_TASKS) % 2
+  ids, task_ids, split_ids = bench_common.expert_batch(_PER_TASK.value)
+  n = len(ids)
   runs = []
   for run_caps in ({name: -1 for name in caps}, caps):
     start = time.perf_counter()
-    runs.append(bench_common.record_expert_episodes(run_caps, rngs, task_ids, split_ids,
+    runs.append(bench_common.record_expert_episodes(run_caps, _SEED.value, ids, task_ids, split_ids,
                                                     _CHUNKS.value))
     print(f"{run_caps}: {time.perf_counter() - start:.0f} s with compiles", flush=True)
   env, full_state, dist, geom, xpos, full_qpos = runs[0]

@@ -25,6 +25,7 @@ import numpy as np  # noqa: E402
 from envs import expert as expert_lib  # noqa: E402
 from envs import mujoco_c  # noqa: E402
 from envs import tasks  # noqa: E402
+from experiments import bench_common  # noqa: E402
 
 ENGINES = mujoco_c.ENGINES
 _ENGINES = flags.DEFINE_list("engines", ["jax", "c"], f"engines to compare, of {ENGINES}")
@@ -35,9 +36,8 @@ _SEED = flags.DEFINE_integer("seed", 7, "episode seed")
 
 def expert_episodes(engine: str, seed: int, episodes_per_task: int, steps: int):
   """(task ids, successes, diverged) of the expert's episodes on `engine`, as numpy."""
-  n = tasks.NUM_TASKS * episodes_per_task
-  ids = np.arange(n)
-  task_ids, split_ids = ids % tasks.NUM_TASKS, (ids // tasks.NUM_TASKS) % 2
+  ids, task_ids, split_ids = bench_common.expert_batch(episodes_per_task)
+  n = len(ids)
   # 16 px renders: the expert reads the state, not the image.
   env = mujoco_c.engine_env(engine, n, image_height=16, image_width=16)
   runner = expert_lib.EpisodeRunner(env=env, seconds=steps * env.config.ctrl_dt)

@@ -22,13 +22,10 @@ from fsjax import _platform  # noqa: E402,F401  (XLA flags before jax)
 
 from absl import app  # noqa: E402
 from absl import flags  # noqa: E402
-import jax  # noqa: E402
-import jax.numpy as jp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from envs import env as env_lib  # noqa: E402
 from envs import generate  # noqa: E402
-from envs import tasks  # noqa: E402
 from experiments import bench_common  # noqa: E402
 
 _SOLVER = flags.DEFINE_string("solver", "6:2", "iterations:ls_iterations to check")
@@ -46,22 +43,18 @@ def main(argv):
   except ValueError as e:
     raise app.UsageError(f"--solver: {e}") from e
   default = env_lib.EnvConfig()
-  n = tasks.NUM_TASKS * _PER_TASK.value
   checked = dict(solver_iterations=iterations, ls_iterations=ls_iterations,
                  physics_impl=_IMPL.value)
-  if _IMPL.value == "warp":  # the contact pool of this batch
-    checked["warp_max_contacts"] = env_lib.WARP_CONTACTS_PER_ENV * n
   settings = {"default": dict(solver_iterations=default.solver_iterations,
                               ls_iterations=default.ls_iterations),
               f"{_IMPL.value} {_SOLVER.value}": checked}
-  ids = jp.arange(n)
-  rngs = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(_SEED.value), i))(ids)
-  task_ids, split_ids = ids % tasks.NUM_TASKS, (ids // tasks.NUM_TASKS) % 2
+  ids, task_ids, split_ids = bench_common.expert_batch(_PER_TASK.value)
+  n = len(ids)
   runs = {}
   for name, solver in settings.items():
     start = time.perf_counter()
-    env, state, _, _, _, qpos = bench_common.record_expert_episodes(solver, rngs, task_ids,
-                                                                   split_ids, _CHUNKS.value)
+    env, state, _, _, _, qpos = bench_common.record_expert_episodes(
+        solver, _SEED.value, ids, task_ids, split_ids, _CHUNKS.value)
     runs[name] = (np.asarray(env.success(state)), qpos, np.abs(np.asarray(state.data.qvel)).max())
     print(f"{name} {solver}: {time.perf_counter() - start:.0f} s with compiles, successes "
           f"{runs[name][0].sum()}/{n}, largest |qvel| at the end {runs[name][2]:.1f}", flush=True)

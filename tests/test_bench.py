@@ -38,3 +38,12 @@ def test_solver_pairs_parse_and_bad_ones_raise():
   for bad in ("6", "6:x", "0:3", "3:0", "1:2:3"):
     with pytest.raises(ValueError, match="iterations"):
       bench_common.parse_solvers([bad])
+
+
+def test_expert_batch_covers_every_task_on_both_splits():
+  from envs import tasks
+  ids, task_ids, split_ids = bench_common.expert_batch(2)
+  np.testing.assert_array_equal(ids, np.arange(2 * tasks.NUM_TASKS))
+  for split in (0, 1):
+    np.testing.assert_array_equal(np.sort(task_ids[split_ids == split]),
+                                  np.arange(tasks.NUM_TASKS))

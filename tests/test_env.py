@@ -75,10 +75,9 @@ def test_observation_shapes_and_values(env, start, fns):
 def test_commands_move_their_joints(env, start, fns):
   step = fns[0]
   index = env.index.qpos
-  # float32 fills, not weak-typed Python floats: a weak-typed command would compile a second
-  # step program (45 s here) for the held steps below.
-  command = _hold(start).replace(lift=jp.full(tasks.NUM_TASKS, 0.02, jp.float32),
-                                 arm=jp.full(tasks.NUM_TASKS, 0.01, jp.float32))
+  # Weak-typed fills: Command makes them float32, so the held steps below reuse this program.
+  command = _hold(start).replace(lift=jp.full(tasks.NUM_TASKS, 0.02),
+                                 arm=jp.full(tasks.NUM_TASKS, 0.01))
   state = step(start, command)
   for _ in range(4):
     state = step(state, _hold(state))
@@ -236,3 +235,27 @@ def test_contact_caps_drop_no_contact(env, start):
   one = contacts(env_lib.StretchEnv(dataclasses.replace(env.config, max_geom_pairs=1)))
   place = [i for i, t in enumerate(tasks.TASKS) if t.kind == tasks.PLACE]
   assert all(touching(one, i) != touching(every, i) for i in place)
+
+
+def test_an_episode_id_names_the_same_reset_key_in_any_batch():
+  alone = np.asarray(env_lib.episode_rngs(7, [5]))
+  among = np.asarray(env_lib.episode_rngs(7, np.array([3, 5, 9])))
+  np.testing.assert_array_equal(among[1], alone[0])
+  other_seed = np.asarray(env_lib.episode_rngs(8, [5]))
+  assert not np.array_equal(other_seed, alone)
+
+
+def test_commands_are_strong_float32_however_written():
+  written = env_lib.Command(base_translate=0.0, lift=jp.full(3, 0.02), arm=jp.asarray(1),
+                            gripper=np.zeros(3, np.float32), wrist_yaw=jp.zeros(3, jp.bfloat16),
+                            wrist_pitch=jp.zeros(3), wrist_roll=jp.zeros(3))
+  for name in ("base_translate", "lift", "arm", "wrist_pitch"):
+    value = getattr(written, name)
+    assert value.dtype == jp.float32 and not value.weak_type, name
+  assert written.wrist_yaw.dtype == jp.bfloat16  # a chosen dtype is the caller's
+  assert isinstance(written.gripper, np.ndarray)  # jit takes numpy as strong float32 already
+  # Tree utilities rebuild Commands from any leaves: vmap's axis specs, None, sentinels.
+  rebuilt = jax.tree_util.tree_map(lambda _: object(), written)
+  assert type(rebuilt.lift) is object
+  np.testing.assert_array_equal(jax.vmap(lambda c: c.lift)(written.replace(
+      base_translate=jp.zeros(3), arm=jp.zeros(3))), np.full(3, 0.02, np.float32))
