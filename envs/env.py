@@ -264,8 +264,7 @@ class StretchEnv:
     else:
       data = mjx.forward(model, data)
     # The settled pose is the start: objects' rest positions become the lift reference.
-    obj_pos = data.xpos[np.array(self.index.object_body)]
-    params = params.replace(object_start=obj_pos)
+    params = params.replace(object_start=data.xpos[self.index.object_body])
     return EnvState(
         data=data, task=params, primitive_index=jp.zeros((), jp.int32),
         controller=controller_lib.ControllerState.init(),

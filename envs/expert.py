@@ -115,10 +115,10 @@ class Expert:
     # The pad's tilt about the opening axis in its finger (0.3 rad: flat at the held pitch).
     self._pad_tilt = float(2 * np.arctan2(m.geom_quat[pad, 1], m.geom_quat[pad, 0]))
     self._tips = np.array([idx.site[s] for s in sc.FINGERTIP_SITES])
-    self._obj_body = np.array(idx.object_body)
-    self._obj_geom = np.array(idx.object_geom)
+    self._obj_body = idx.object_body
+    self._obj_geom = np.array(idx.slot_geom)  # per class: the object's geom of its shape
     self._is_sphere = np.array([m.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE
-                                for g in idx.object_geom])
+                                for g in idx.slot_geom])
     self._fixture_mocap = np.array(idx.fixture_mocap)
     self._num_primitives = jp.asarray(env.num_primitives)
 
@@ -132,14 +132,14 @@ class Expert:
     axis = axis / jp.maximum(jp.linalg.norm(axis), 1e-6)
 
     obj = jp.maximum(p.target_object, 0)
-    body = jp.asarray(self._obj_body)[obj]
+    body = self._obj_body
     obj_rot = d.xmat[body]
     half_size = p.geom_size[jp.asarray(self._obj_geom)[obj]]
     sphere = jp.asarray(self._is_sphere)[obj]
     half_width = _box_extent(axis, obj_rot, half_size, sphere)
     half_height = _box_extent(ez, obj_rot, half_size, sphere)
     weight = p.body_mass[body] * sc.GRAVITY
-    obj_pos, start = d.xpos[body], p.object_start[obj]
+    obj_pos, start = d.xpos[body], p.object_start
     thin = half_height < c.thin
     # The thin press height is the pads' table contact itself (not below it): the force goal does
     # the pressing, so a position-only goal stops at or above the contact.

@@ -30,7 +30,8 @@ _STATE = ("qpos", "qvel", "act", "qacc_warmstart", "time")
 _DERIVED = ("xpos", "xmat", "xaxis", "site_xpos", "site_xmat", "geom_xpos", "geom_xmat",
             "cam_xpos", "cam_xmat", "sensordata", "qfrc_constraint")
 # The model fields that tasks.apply_instance overrides per env, plus the bounds that follow them.
-_INSTANCE = ("geom_size", "body_mass", "body_inertia", "body_pos", "geom_rbound", "geom_aabb")
+_INSTANCE = ("geom_size", "body_mass", "body_inertia", "body_pos", "dof_armature", "dof_damping",
+             "body_invweight0", "body_subtreemass", "geom_rbound", "geom_aabb")
 
 
 class ReferenceEnv(env_lib.StretchEnv):
@@ -48,6 +49,10 @@ class ReferenceEnv(env_lib.StretchEnv):
     # on, which would hide it from the env's health check: off, the blow-up stays in the state
     # and the env is flagged diverged, as on MJX.
     self._host_model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+    # C's mid phase culls a multi-geom body's pairs by bounding boxes compiled from the model's
+    # sizes (bvh_aabb), which an instance's larger size outgrows: the task's object, shaped per
+    # env, sank 5 mm into the table before its plane contact was tested. MJX has no mid phase.
+    self._host_model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
     self._host_data = mujoco.MjData(self._host_model)
 
   def _instance_fields(self, model: mjx.Model) -> tuple:
@@ -55,6 +60,7 @@ class ReferenceEnv(env_lib.StretchEnv):
     aabb = model.geom_aabb.reshape(-1, 2, 3)
     aabb = aabb.at[:, 1].set(jp.where(self._bounds.primitive[:, None], half, aabb[:, 1]))
     return (model.geom_size, model.body_mass, model.body_inertia, model.body_pos,
+            model.dof_armature, model.dof_damping, model.body_invweight0, model.body_subtreemass,
             jp.where(self._bounds.primitive, rbound, model.geom_rbound), aabb.reshape(-1, 6))
 
   def _host_steps(self, steps, instance, state, ctrl, mocap_pos, mocap_quat, out_shapes):
@@ -82,7 +88,9 @@ class ReferenceEnv(env_lib.StretchEnv):
     out_shapes = tuple(jax.ShapeDtypeStruct(jp.shape(getattr(data, name)), jp.float32)
                        for name in _STATE + _DERIVED)
     out = jax.pure_callback(
-        lambda *args: self._host_steps(steps, args[:6], args[6:11], *args[11:], out_shapes),
+        lambda *args: self._host_steps(steps, args[:len(_INSTANCE)],
+                                       args[len(_INSTANCE):len(_INSTANCE) + len(_STATE)],
+                                       *args[len(_INSTANCE) + len(_STATE):], out_shapes),
         out_shapes, *self._instance_fields(model), *state, data.ctrl, data.mocap_pos,
         data.mocap_quat, vmap_method="sequential")
     return data.replace(**dict(zip(_STATE + _DERIVED, out)))

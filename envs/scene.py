@@ -62,11 +62,16 @@ class SceneIndex:
   qpos: Dict[str, int]              # joint name -> first qpos address
   dof: Dict[str, int]               # joint name -> first dof address
   actuator: Dict[str, int]          # actuator name -> id
-  object_body: Tuple[int, ...]      # in sc.OBJECTS order
-  object_geom: Tuple[int, ...]      # main collision geom of each object
-  object_visual_geoms: Tuple[Tuple[int, ...], ...]  # extra drawn geoms of each object
-  object_qpos: Tuple[int, ...]      # freejoint qpos address (7 values: pos, quat)
-  object_dof: Tuple[int, ...]       # freejoint dof address (6 values)
+  object_body: int                  # the task's object, the one free body (sc.OBJECT_BODY)
+  object_qpos: int                  # its freejoint's qpos address (7 values: pos, quat)
+  object_dof: int                   # its freejoint's dof address (6 values)
+  object_geoms: Tuple[int, ...]     # every geom of the object body
+  slot_geom: Tuple[int, ...]        # per class (sc.OBJECTS): the object's geom for its main geom
+  slot_visual_geoms: Tuple[Tuple[int, ...], ...]  # per class: the object's geoms drawn with it
+  distractor_body: Tuple[int, ...]  # per class: its static copy (a mocap body)
+  distractor_mocap: Tuple[int, ...]  # per class: the copy's mocap index
+  distractor_geom: Tuple[int, ...]  # per class: the copy's main geom (the class's nominal shape)
+  distractor_visual_geoms: Tuple[Tuple[int, ...], ...]  # per class: the copy's drawn geoms
   fixture_body: Tuple[int, ...]     # in sc.FIXTURES order
   fixture_mocap: Tuple[int, ...]    # mocap index of each fixture
   site: Dict[str, int]
@@ -82,7 +87,10 @@ def scene_index(model: mujoco.MjModel) -> SceneIndex:
   joints = sc.BASE_POSE_JOINTS + sc.ARM_JOINTS + sc.FINGER_JOINTS + (sc.SWITCH_JOINT,
                                                                     sc.DRAWER_JOINT)
   joint_ids = {name: _id(model, obj.mjOBJ_JOINT, name) for name in joints}
-  object_joint = [_id(model, obj.mjOBJ_JOINT, name) for name in sc.OBJECTS]
+  object_joint = _id(model, obj.mjOBJ_JOINT, sc.OBJECT_JOINT)
+  object_body = _id(model, obj.mjOBJ_BODY, sc.OBJECT_BODY)
+  distractor_body = tuple(_id(model, obj.mjOBJ_BODY, n) for n in sc.OBJECTS)
+  geom = lambda name: _id(model, obj.mjOBJ_GEOM, name)
   fixture_body = tuple(_id(model, obj.mjOBJ_BODY, name) for name in sc.FIXTURES)
   sites = sc.FINGERTIP_SITES + sc.PAD_TOUCH_SITES + (sc.WRIST_FT_SITE, sc.GRASP_CENTER_SITE)
   sensors = (sc.SENSOR_WRIST_FORCE, sc.SENSOR_WRIST_TORQUE, sc.SENSOR_PALM_TOUCH,
@@ -91,13 +99,18 @@ def scene_index(model: mujoco.MjModel) -> SceneIndex:
       qpos={n: int(model.jnt_qposadr[j]) for n, j in joint_ids.items()},
       dof={n: int(model.jnt_dofadr[j]) for n, j in joint_ids.items()},
       actuator={n: _id(model, obj.mjOBJ_ACTUATOR, n) for n in sc.ACTUATORS},
-      object_body=tuple(_id(model, obj.mjOBJ_BODY, n) for n in sc.OBJECTS),
-      object_geom=tuple(_id(model, obj.mjOBJ_GEOM, n) for n in sc.OBJECTS),
-      object_visual_geoms=tuple(
-          tuple(_id(model, obj.mjOBJ_GEOM, g) for g in sc.OBJECT_VISUAL_GEOMS.get(n, ()))
-          for n in sc.OBJECTS),
-      object_qpos=tuple(int(model.jnt_qposadr[j]) for j in object_joint),
-      object_dof=tuple(int(model.jnt_dofadr[j]) for j in object_joint),
+      object_body=object_body,
+      object_qpos=int(model.jnt_qposadr[object_joint]),
+      object_dof=int(model.jnt_dofadr[object_joint]),
+      object_geoms=tuple(int(g) for g in np.flatnonzero(model.geom_bodyid == object_body)),
+      slot_geom=tuple(geom(sc.OBJECT_SLOT_GEOM[n]) for n in sc.OBJECTS),
+      slot_visual_geoms=tuple(tuple(geom(g) for g in sc.OBJECT_SLOT_VISUAL.get(n, ()))
+                              for n in sc.OBJECTS),
+      distractor_body=distractor_body,
+      distractor_mocap=tuple(int(model.body_mocapid[b]) for b in distractor_body),
+      distractor_geom=tuple(geom(n) for n in sc.OBJECTS),
+      distractor_visual_geoms=tuple(tuple(geom(g) for g in sc.OBJECT_VISUAL_GEOMS.get(n, ()))
+                                    for n in sc.OBJECTS),
       fixture_body=fixture_body,
       fixture_mocap=tuple(int(model.body_mocapid[b]) for b in fixture_body),
       site={n: _id(model, obj.mjOBJ_SITE, n) for n in sites},

@@ -37,10 +37,31 @@ BIT_SUPPORT, BIT_OBJECT, BIT_PAD, BIT_RECEPTACLE, BIT_FINGER_FIXTURE = 1, 2, 4, 
 TABLE_HEIGHT = 0.74  # m, the collision plane `table_plane`
 TABLE_HALF_EXTENT = (0.55, 0.45)  # m, the visible table top around the world origin
 
-# Graspable free bodies; each has a freejoint and a main (collision) geom of the same name.
+# Object classes. Each has a static copy in the scene (a mocap distractor body with a main,
+# collision geom of the same name), which also holds the class's nominal size and mass.
 OBJECTS = ("apple", "medicine_bottle", "keys", "paperclip", "hand_sanitizer", "cup")
 # Extra geoms drawn with an object (no collision), scaled with its instance.
 OBJECT_VISUAL_GEOMS = {"medicine_bottle": ("medicine_bottle_body",), "cup": ("cup_body",)}
+# The task's object: the scene's one free body, shaped per env as one of OBJECTS.
+OBJECT_BODY = OBJECT_JOINT = "object"
+# Its geom standing in for each class's main geom, and for each class's drawn geoms.
+OBJECT_SLOT_GEOM = {"apple": "object_sphere", "medicine_bottle": "object_footprint",
+                    "keys": "object_box", "paperclip": "object_box",
+                    "hand_sanitizer": "object_box", "cup": "object_footprint"}
+OBJECT_SLOT_VISUAL = {"medicine_bottle": ("object_cylinder",), "cup": ("object_cylinder",)}
+# Half size (m) of the object's geoms that the env's class does not use: inside every class's
+# extents (the paperclip's half height is 2 mm), so they touch nothing.
+UNUSED_GEOM_HALF_SIZE = 5e-4
+# Joint properties of the object's free joint, per class (all six dofs).
+# The thin objects carry armature (negligible against their mass): their roll inertia about the
+# long axis is tiny (keys 2e-6 kg m^2, clip 5e-8), so between the stiff pads one 5 ms step of
+# friction torque spun them at tens of rad/s on MuJoCo C and Warp, out of the grip
+# (experiments/PERF.md, MuJoCo C as the reference).
+OBJECT_ARMATURE = {"keys": 3e-5, "paperclip": 3e-6}
+# A true sphere never stops rolling (condim 3 has no rolling friction): released on the palm the
+# apple rolled off. The damping stands in for a real apple's rolling resistance at no solver cost
+# (condim 6 would add 20 constraint rows); on the linear dofs it is negligible (0.01/s).
+OBJECT_DAMPING = {"apple": 0.002}
 # Mocap fixtures. Local frame: origin on the table surface, +y faces the robot.
 FIXTURES = ("trash_can", "human_hand", "switch_panel", "drawer_cabinet")
 SWITCH_JOINT = "light_switch"

@@ -117,18 +117,56 @@ class TaskParams:
   task_id: jax.Array         # () int32
   split_id: jax.Array        # () int32
   kind: jax.Array            # () int32, PICK/PLACE/PUSH/PULL
-  target_object: jax.Array   # () int32 index into sc.OBJECTS (picked or held object), -1 if none
+  target_object: jax.Array   # () int32 class (sc.OBJECTS) of the picked or held object, -1 if none
   target_fixture: jax.Array  # () int32 index into sc.FIXTURES, -1 if none
   target_point: jax.Array    # (3,) world point to act on at reset (object centre, handle...)
-  object_start: jax.Array    # (n_objects, 3) world positions after placement
+  object_start: jax.Array    # (3,) world position of the task's object after placement
   geom_size: jax.Array       # (ngeom, 3) instance overrides of the model
   geom_rgba: jax.Array       # (ngeom, 4)
   body_mass: jax.Array       # (nbody,)
   body_inertia: jax.Array    # (nbody, 3)
+  dof_armature: jax.Array    # (nv,) the object's class's joint properties on its six dofs
+  dof_damping: jax.Array     # (nv,)
+  body_invweight0: jax.Array  # (nbody, 2) the object's inverse mass and inertia (contact softness)
+  body_subtreemass: jax.Array  # (nbody,) subtree masses of these body masses
   # Fixture positions as model body positions: MJX's kinematics places a mocap body from
   # mocap_pos but its children (the drawer, the switch rocker) from the model's body_pos, so both
   # must agree. Their orientation is the model's FIXTURE_YAW for every env (see sample_task).
   body_pos: jax.Array        # (nbody, 3)
+
+
+def free_body_invweight(mass, inertia, armature):
+  """MuJoCo's `body_invweight0` (mean inverse mass, mean inverse rotational inertia) of a free body
+  with its centre of mass at its origin, diagonal `inertia` and `armature` on all six dofs.
+  The constraint solver scales each contact's softness by it, so it follows the instance."""
+  return jp.stack([1.0 / (mass + armature), jp.mean(1.0 / (inertia + armature))])
+
+
+def subtree_mass(body_mass, parent_id) -> jax.Array:
+  """MuJoCo's `body_subtreemass` for these body masses. MuJoCo C and Warp divide each subtree's
+  centre of mass by the compiled one (MJX-JAX sums body_mass itself): left at the model's value,
+  an instance's object of another mass had its dynamics wrong there, and boxes pinched between
+  the pads spun up and diverged on C and Warp only."""
+  mass = body_mass
+  for b in range(len(parent_id) - 1, 0, -1):  # MuJoCo numbers a body after its parent
+    mass = mass.at[parent_id[b]].add(mass[b])
+  return mass
+
+
+def _class_inertia(mj_model: mujoco.MjModel, index: scene.SceneIndex):
+  """(mass (n,), diagonal inertia (n, 3) in the body frame) of each object class's nominal shape,
+  from its static copy's compiled inertia (MuJoCo stores it in the principal frame `iquat`)."""
+  mass, inertia = [], []
+  for b in index.distractor_body:
+    rot = np.zeros(9)
+    mujoco.mju_quat2Mat(rot, mj_model.body_iquat[b])
+    rot = rot.reshape(3, 3)
+    full = rot @ np.diag(mj_model.body_inertia[b]) @ rot.T
+    if not np.allclose(full, np.diag(np.diag(full)), atol=1e-9):
+      raise ValueError(f"object class body {b}'s inertia is not axis-aligned: {full.tolist()}")
+    mass.append(mj_model.body_mass[b])
+    inertia.append(np.diag(full))
+  return np.asarray(mass, np.float32), np.asarray(inertia, np.float32)
 
 
 def apply_instance(model: mjx.Model, params: TaskParams,
@@ -137,7 +175,9 @@ def apply_instance(model: mjx.Model, params: TaskParams,
   and boxes (MuJoCo Warp's broad phase culls pairs by them, so a stale bound hides a contact)."""
   model = model.replace(geom_size=params.geom_size, geom_rgba=params.geom_rgba,
                         body_mass=params.body_mass, body_inertia=params.body_inertia,
-                        body_pos=params.body_pos)
+                        body_pos=params.body_pos, dof_armature=params.dof_armature,
+                        dof_damping=params.dof_damping, body_invweight0=params.body_invweight0,
+                        body_subtreemass=params.body_subtreemass)
   if geom_bounds is None:
     return model
   rbound, half = geom_bounds(params.geom_size)
@@ -220,14 +260,25 @@ class TaskSampler:
     self._rgb = np.array([[v[1] for v in _VARIANTS[o]] for o in sc.OBJECTS], np.float32)
     self._mass = np.array([[v[2] for v in _VARIANTS[o]] for o in sc.OBJECTS], np.float32)
     self._num_variants = self._scale.shape[1]
-    geom = np.array(index.object_geom)
+    geom = np.array(index.distractor_geom)  # each class's nominal shape
     self._half_height = np.array(
         [mj_model.geom_size[g, 0] if mj_model.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE
          else mj_model.geom_size[g, 2] for g in geom], np.float32)
     self._half_width = mj_model.geom_size[geom, 0].astype(np.float32)
-    self._parked = np.asarray(mj_model.qpos0, np.float32)[
-        np.array(index.object_qpos)[:, None] + np.arange(3)]
-    self._parked_mocap = np.asarray(mj_model.body_pos[np.array(index.fixture_body)], np.float32)
+    self._class_mass, self._class_inertia = _class_inertia(mj_model, index)
+    self._class_armature = np.array([sc.OBJECT_ARMATURE.get(o, 0.0) for o in sc.OBJECTS],
+                                    np.float32)
+    self._class_damping = np.array([sc.OBJECT_DAMPING.get(o, 0.0) for o in sc.OBJECTS],
+                                   np.float32)
+    for g, slot in zip(geom, index.slot_geom):
+      if mj_model.geom_type[g] != mj_model.geom_type[slot]:
+        raise ValueError(f"the object's geom {slot} for class geom {g} has another type")
+    self._parked_object = np.asarray(mj_model.qpos0, np.float32)[
+        index.object_qpos:index.object_qpos + 3]
+    # Every mocap body's parked pose, in mocap order (distractors and fixtures).
+    mocap_body = np.argsort(np.where(mj_model.body_mocapid >= 0, mj_model.body_mocapid,
+                                     mj_model.nbody + 1))[:mj_model.nmocap]
+    self._parked_mocap = np.asarray(mj_model.body_pos[mocap_body], np.float32)
     fixture_quat = mj_model.body_quat[np.array(index.fixture_body)]
     if not np.allclose(fixture_quat, _yaw_quat(np.float32(FIXTURE_YAW)), atol=1e-6):
       raise ValueError(f"the scene's fixture bodies must have yaw FIXTURE_YAW={FIXTURE_YAW:.4f} "
@@ -269,6 +320,8 @@ class TaskSampler:
     target_fixture = jp.asarray(self._target_fixture)[task]
     held = jax.random.randint(keys[0], (), 0, len(sc.OBJECTS))
     target_object = jp.where(kind == PLACE, held, target_object)
+    # Fixture tasks park an object of class 0 (its shape does not matter far away).
+    object_class = jp.maximum(target_object, 0)
 
     # Instances: object sizes, colours, masses.
     scale, rgb, mass = self._instance(keys[1], split)
@@ -276,15 +329,36 @@ class TaskSampler:
     geom_rgba = jp.asarray(m.geom_rgba, jp.float32)
     body_mass = jp.asarray(m.body_mass, jp.float32)
     body_inertia = jp.asarray(m.body_inertia, jp.float32)
-    for i, (g, b) in enumerate(zip(idx.object_geom, idx.object_body)):
+    for i, g in enumerate(idx.distractor_geom):  # each class's instance, on its static copy
       is_sphere = m.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE
       geom_size = geom_size.at[g].multiply(scale[i, 0] if is_sphere else scale[i])
       geom_rgba = geom_rgba.at[g, :3].set(rgb[i])
-      for v in idx.object_visual_geoms[i]:  # cylinders: (radius, half height)
+      for v in idx.distractor_visual_geoms[i]:  # cylinders: (radius, half height)
         geom_size = geom_size.at[v].multiply(jp.stack([scale[i, 0], scale[i, 2], 1.0]))
         geom_rgba = geom_rgba.at[v, :3].set(rgb[i])
-      body_mass = body_mass.at[b].multiply(mass[i])
-      body_inertia = body_inertia.at[b].multiply(mass[i] * jp.mean(scale[i]) ** 2)
+    # The task's object takes its class's instance; its other geoms shrink out of the way.
+    for g in idx.object_geoms:
+      geom_size = geom_size.at[g].set(jp.full(3, sc.UNUSED_GEOM_HALF_SIZE, jp.float32))
+    for i in range(len(sc.OBJECTS)):
+      chosen = object_class == i
+      pairs = zip((idx.slot_geom[i],) + idx.slot_visual_geoms[i],
+                  (idx.distractor_geom[i],) + idx.distractor_visual_geoms[i])
+      for slot, copy in pairs:
+        geom_size = geom_size.at[slot].set(jp.where(chosen, geom_size[copy], geom_size[slot]))
+        geom_rgba = geom_rgba.at[slot].set(jp.where(chosen, geom_rgba[copy], geom_rgba[slot]))
+    body_mass = body_mass.at[idx.object_body].set(
+        jp.asarray(self._class_mass)[object_class] * mass[object_class])
+    body_inertia = body_inertia.at[idx.object_body].set(
+        jp.asarray(self._class_inertia)[object_class] * mass[object_class]
+        * jp.mean(scale[object_class]) ** 2)
+    dofs = np.arange(idx.object_dof, idx.object_dof + 6)
+    dof_armature = jp.asarray(m.dof_armature, jp.float32).at[dofs].set(
+        jp.asarray(self._class_armature)[object_class])
+    dof_damping = jp.asarray(m.dof_damping, jp.float32).at[dofs].set(
+        jp.asarray(self._class_damping)[object_class])
+    body_invweight0 = jp.asarray(m.body_invweight0, jp.float32).at[idx.object_body].set(
+        free_body_invweight(body_mass[idx.object_body], body_inertia[idx.object_body],
+                            jp.asarray(self._class_armature)[object_class]))
     half_height = jp.asarray(self._half_height) * scale[:, 2]
     half_width = jp.asarray(self._half_width) * scale[:, 0]
 
@@ -335,7 +409,7 @@ class TaskSampler:
 
     # Fixtures: the target one moves so its action point is the target point; others stay parked.
     mocap_pos = jp.asarray(self._parked_mocap)
-    mocap_quat = jp.tile(_yaw_quat(fixture_yaw), (len(sc.FIXTURES), 1))
+    mocap_quat = jp.tile(_yaw_quat(fixture_yaw), (mocap_pos.shape[0], 1))
     fixture_origin = jp.concatenate([
         table_xy - _rot2(fixture_yaw, action_local[:2]),
         jp.asarray(sc.TABLE_HEIGHT + fixture_height)[None]])
@@ -343,7 +417,8 @@ class TaskSampler:
       chosen = target_fixture == j
       mocap_pos = mocap_pos.at[mocap].set(jp.where(chosen, fixture_origin, mocap_pos[mocap]))
 
-    # Objects: target on the table (pick) or in the hand (place); some others as distractors.
+    # Objects: the task's object on the table (pick) or in the hand (place, placed once the
+    # fingertips are known: place_held_object); static copies of the other classes as distractors.
     n = len(sc.OBJECTS)
     d = jax.random.split(keys[5], 4)
     # Distractors stay out of the hand's path: the approach comes down at the arm's start and
@@ -359,11 +434,16 @@ class TaskSampler:
     half_extent = jp.asarray(sc.TABLE_HALF_EXTENT) - 0.05
     scatter_xy = jp.clip(table_xy + radius[:, None] * jp.stack([jp.cos(angle), jp.sin(angle)], -1),
                          -half_extent, half_extent)
-    table_pos = jp.concatenate([scatter_xy, (sc.TABLE_HEIGHT + half_height + 0.002)[:, None]], -1)
-    pos = jp.where(scatter[:, None], table_pos, jp.asarray(self._parked))
+    # The copies rest on the table: static, they neither settle nor touch its plane.
+    table_pos = jp.concatenate([scatter_xy, (sc.TABLE_HEIGHT + half_height)[:, None]], -1)
     is_target = jp.arange(n) == target_object
+    distractor_mocap = np.array(idx.distractor_mocap)
+    distractor_pos = jp.where((scatter & ~is_target)[:, None], table_pos,
+                              jp.asarray(self._parked_mocap)[distractor_mocap])
+    mocap_pos = mocap_pos.at[distractor_mocap].set(distractor_pos)
+    mocap_quat = mocap_quat.at[distractor_mocap].set(jax.vmap(_yaw_quat)(object_yaw))
     pick_pos = target_point + jp.array([0.0, 0.0, 0.002])
-    pos = jp.where((is_target & (kind == PICK))[:, None], pick_pos, pos)
+    pos = jp.where(kind == PICK, pick_pos, jp.asarray(self._parked_object))
     held_yaw = yaw  # the object's x axis along the fingers' opening axis
     object_yaw = jp.where(is_target & (kind == PLACE), held_yaw, object_yaw)
     # A thin pick target lies with its long side along the arm (within 0.25 rad), so the pads
@@ -378,6 +458,7 @@ class TaskSampler:
     # cylinder's sides (not across the box's corners, which turn it in the grip).
     round_ = jp.asarray([o in sc.OBJECT_VISUAL_GEOMS for o in sc.OBJECTS])
     object_yaw = jp.where(is_target & (kind == PICK) & round_, held_yaw, object_yaw)
+    object_yaw = object_yaw[object_class]
 
     qpos = jp.asarray(m.qpos0, jp.float32)
     q = idx.qpos
@@ -387,9 +468,8 @@ class TaskSampler:
                         ("left_finger", aperture / 2), ("right_finger", aperture / 2),
                         ("light_switch", sc.SWITCH_ON_ANGLE)):
       qpos = qpos.at[q[name]].set(value)
-    for i, adr in enumerate(idx.object_qpos):
-      qpos = qpos.at[adr:adr + 3].set(pos[i])
-      qpos = qpos.at[adr + 3:adr + 7].set(_yaw_quat(object_yaw[i]))
+    adr = idx.object_qpos
+    qpos = qpos.at[adr:adr + 3].set(pos).at[adr + 3:adr + 7].set(_yaw_quat(object_yaw))
 
     ctrl = jp.zeros(m.nu, jp.float32)
     a = idx.actuator
@@ -403,7 +483,9 @@ class TaskSampler:
         target_fixture=target_fixture, target_point=target_point, object_start=pos,
         geom_size=geom_size, geom_rgba=geom_rgba, body_mass=body_mass, body_inertia=body_inertia,
         body_pos=jp.asarray(m.body_pos, jp.float32).at[fixture_body].set(
-            mocap_pos[fixture_mocap]))
+            mocap_pos[fixture_mocap]),
+        dof_armature=dof_armature, dof_damping=dof_damping, body_invweight0=body_invweight0,
+        body_subtreemass=subtree_mass(body_mass, m.body_parentid))
     return params, qpos, ctrl, mocap_pos, mocap_quat
 
   def place_held_object(self, params: TaskParams, data: mjx.Data) -> mjx.Data:
@@ -411,10 +493,9 @@ class TaskSampler:
     idx = self.index
     tips = data.site_xpos[np.array([idx.site[s] for s in sc.FINGERTIP_SITES])]
     centre = tips.mean(0)
-    qpos = data.qpos
-    for i, adr in enumerate(idx.object_qpos):
-      held = (params.kind == PLACE) & (params.target_object == i)
-      qpos = qpos.at[adr:adr + 3].set(jp.where(held, centre, qpos[adr:adr + 3]))
+    adr = idx.object_qpos
+    held = params.kind == PLACE
+    qpos = data.qpos.at[adr:adr + 3].set(jp.where(held, centre, data.qpos[adr:adr + 3]))
     return data.replace(qpos=qpos)
 
 
@@ -427,8 +508,7 @@ HANDOVER_PRESS = 1.5  # N
 
 def handover_press(params: TaskParams, data: mjx.Data, index: scene.SceneIndex) -> jax.Array:
   """Normal force on the palm beyond the target object's weight (N); latched by the env."""
-  obj = jp.maximum(params.target_object, 0)
-  weight = params.body_mass[np.array(index.object_body)][obj] * sc.GRAVITY
+  weight = params.body_mass[index.object_body] * sc.GRAVITY
   return data.sensordata[index.sensor_adr[sc.SENSOR_PALM_TOUCH]] - weight
 
 
@@ -438,15 +518,13 @@ def success_condition(params: TaskParams, data: mjx.Data, index: scene.SceneInde
 
   press_felt: the largest `handover_press` of the episode so far (N).
   """
-  obj = jp.maximum(params.target_object, 0)
-  body_pos = data.xpos[np.array(index.object_body)][obj]
-  lifted = body_pos[2] - params.object_start[obj, 2] >= 0.05
+  body_pos = data.xpos[index.object_body]
+  lifted = body_pos[2] - params.object_start[2] >= 0.05
 
   touch = (data.sensordata[index.sensor_adr["left_pad_touch"]]
            + data.sensordata[index.sensor_adr["right_pad_touch"]])
   released = touch < 0.3
-  dof = np.array(index.object_dof)[:, None] + np.arange(3)
-  speed = jp.linalg.norm(data.qvel[dof][obj])
+  speed = jp.linalg.norm(data.qvel[index.object_dof:index.object_dof + 3])
   resting = speed < 0.05
 
   def local(fixture):

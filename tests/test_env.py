@@ -72,6 +72,29 @@ def test_observation_shapes_and_values(env, start, fns):
   assert (grip[place] > 1.0).all(), grip
 
 
+def test_the_object_takes_its_class_shape(env, start):
+  # One free body is every task's object: its geom of the class's shape has the instance's size
+  # (that of the class's static copy), the rest shrink inside it, and the copy is parked.
+  idx, size = env.index, np.asarray(start.task.geom_size)
+  mass, inertia = np.asarray(start.task.body_mass), np.asarray(start.task.body_inertia)
+  checked = 0
+  for i in range(tasks.NUM_TASKS):
+    cls = int(start.task.target_object[i])
+    if cls < 0:
+      continue
+    used = (idx.slot_geom[cls],) + idx.slot_visual_geoms[cls]
+    copies = (idx.distractor_geom[cls],) + idx.distractor_visual_geoms[cls]
+    np.testing.assert_allclose(size[i, list(used)], size[i, list(copies)])
+    unused = [g for g in idx.object_geoms if g not in used]
+    np.testing.assert_allclose(size[i, unused], sc.UNUSED_GEOM_HALF_SIZE)
+    assert np.linalg.norm(np.asarray(start.data.mocap_pos[i, idx.distractor_mocap[cls], :2])) > 3
+    nominal = env.mj_model.body_mass[idx.distractor_body[cls]]
+    assert 0.7 * nominal < mass[i, idx.object_body] < 1.5 * nominal
+    assert (inertia[i, idx.object_body] > 0).all()
+    checked += 1
+  assert checked == 8  # the six picks and the two places
+
+
 def test_commands_move_their_joints(env, start, fns):
   step = fns[0]
   index = env.index.qpos
@@ -114,8 +137,7 @@ def test_success_checks_match_task_state(env, start):
   q = np.asarray(start.data.qpos).copy()
   q[:, env.index.qpos["light_switch"]] = 0.2
   q[:, env.index.qpos["drawer"]] = 0.15
-  for i, adr in enumerate(env.index.object_qpos):
-    q[:, adr + 2] += 0.08
+  q[:, env.index.object_qpos + 2] += 0.08
   moved = start.replace(data=start.data.replace(qpos=jp.asarray(q)))
   moved = moved.replace(data=jax.vmap(mjx.kinematics, in_axes=(None, 0))(env.model, moved.data))
   holds = np.asarray(cond(moved))
@@ -143,8 +165,7 @@ def test_a_rolling_apple_comes_to_rest(env, start, fns):
   # The apple is a true sphere without rolling friction: only its joint damping stops it. Set
   # sliding at 0.1 m/s on the table, it would roll on at 5/7 of that.
   step = fns[0]
-  i, apple = tasks.task_id("pick_apple"), sc.OBJECTS.index("apple")
-  dof = env.index.object_dof[apple]
+  i, dof = tasks.task_id("pick_apple"), env.index.object_dof
   qvel = start.data.qvel.at[i, dof:dof + 2].set(jp.array([0.06, 0.08]))
   state = start.replace(data=start.data.replace(qvel=qvel))
   for _ in range(10):  # 0.6 s
@@ -157,9 +178,8 @@ def test_handover_needs_a_felt_press(env, start):
   # place_in_hand's object at rest just above the palm, pads open: taken only once pressed.
   i = tasks.task_id("place_in_hand")
   s = jax.tree_util.tree_map(lambda x: x[i], start)
-  obj = int(s.task.target_object)
   hand = env.index.fixture_mocap[sc.FIXTURES.index("human_hand")]
-  adr, dof = env.index.object_qpos[obj], env.index.object_dof[obj]
+  adr, dof = env.index.object_qpos, env.index.object_dof
   qpos = s.data.qpos.at[adr:adr + 3].set(s.data.mocap_pos[hand] + jp.array([0.0, 0.0, 0.04]))
   touch = [env.index.sensor_adr[n] for n in sc.SENSOR_PAD_TOUCH]
   data = s.data.replace(qpos=qpos, qvel=s.data.qvel.at[dof:dof + 6].set(0.0),
@@ -227,11 +247,13 @@ def test_contact_caps_drop_no_contact(env, start):
     assert touching(capped, i) == touching(every, i), tasks.TASK_NAMES[i]
     if tasks.TASKS[i].kind == tasks.PLACE:  # the held object is in the pads' contacts
       in_pads = {g for pair, _ in touching(every, i) if set(pair) & pads for g in pair} - pads
-      assert env.index.object_geom[int(start.task.target_object[i])] in in_pads
-  # Each cap can cull: at rest every env has more than 16 contacts touching (objects' corners on
-  # the table), and one pair per collision function misses a held object's second pad.
-  few = contacts(env_lib.StretchEnv(dataclasses.replace(env.config, max_contact_points=16)))
-  assert all(touching(few, i) != touching(every, i) for i in range(tasks.NUM_TASKS))
+      assert env.index.slot_geom[int(start.task.target_object[i])] in in_pads
+  # Each cap can cull: two contacts drop some of an env's touching ones (a box's four corners on
+  # the table, a held box's corners on both pads), and one pair per collision function misses a
+  # held object's second pad.
+  few = contacts(env_lib.StretchEnv(dataclasses.replace(env.config, max_contact_points=2)))
+  crowded = [i for i in range(tasks.NUM_TASKS) if len(touching(every, i)) > 2]
+  assert len(crowded) >= 5 and all(touching(few, i) != touching(every, i) for i in crowded)
   one = contacts(env_lib.StretchEnv(dataclasses.replace(env.config, max_geom_pairs=1)))
   place = [i for i, t in enumerate(tasks.TASKS) if t.kind == tasks.PLACE]
   assert all(touching(one, i) != touching(every, i) for i in place)

@@ -7,7 +7,6 @@ import pytest
 
 from envs import env as env_lib
 from envs import mujoco_c
-from envs import stretch_constants as sc
 from envs import tasks
 
 
@@ -40,7 +39,7 @@ def test_reference_physics_agrees_with_mjx_at_rest(all_tasks_env, reference_env,
   robot = [index.qpos[n] for n in ("lift", "arm", "wrist_pitch", "left_finger", "right_finger")]
   # Measured: 3e-7 (robot) and 2e-6 (objects), float32 round-off of two engines near rest.
   np.testing.assert_allclose(q_c[:, robot], q_mjx[:, robot], atol=1e-5)
-  objects = np.concatenate([np.arange(a, a + 3) for a in index.object_qpos])
+  objects = np.arange(index.object_qpos, index.object_qpos + 3)
   np.testing.assert_allclose(q_c[:, objects], q_mjx[:, objects], atol=2e-5)
   # Not a copy: C integrated its own steps (time advanced; the state moved a little).
   np.testing.assert_allclose(np.asarray(c_state.time), 3 * all_tasks_env.config.ctrl_dt, rtol=1e-5)
@@ -62,7 +61,7 @@ def test_reference_sensors_come_from_c(all_tasks_env, reference_env, all_tasks_s
 
 def test_a_blow_up_on_c_is_flagged_not_reset(all_tasks_env, reference_env, all_tasks_start):
   """C would reset a state with a huge velocity to qpos0 and go on; the env must flag it."""
-  adr = all_tasks_env.index.object_dof[sc.OBJECTS.index("apple")]
+  adr = all_tasks_env.index.object_dof
   qvel = all_tasks_start.data.qvel.at[0, adr].set(1e11)  # over C's mjMAXVAL (1e10)
   start = all_tasks_start.replace(data=all_tasks_start.data.replace(qvel=qvel))
   state = _held(reference_env, start, 1)

@@ -1,5 +1,6 @@
 """The Stretch 3 model and the shared scene: loads in MJX, names, cheap collisions, camera view,
 and contact forces that grow with how far a target is pushed into a surface (C MuJoCo, fast)."""
+import jax
 import mujoco
 import numpy as np
 import pytest
@@ -30,13 +31,17 @@ def test_robot_file_loads_alone_with_contract_names():
 def test_scene_compiles_in_mjx_with_few_pairs(mj_model):
   mjx.put_model(mj_model)  # raises on unsupported geom pairs, sensors or options
   index = scene.scene_index(mj_model)
-  assert len(index.object_body) == len(sc.OBJECTS) and len(index.fixture_mocap) == 4
+  assert len(index.distractor_body) == len(sc.OBJECTS) and len(index.fixture_mocap) == 4
+  # One free body, the task's object: the robot's 11 dofs, its 6 and the two fixture joints.
+  free = mj_model.jnt_type == mujoco.mjtJoint.mjJNT_FREE
+  assert free.sum() == 1 and mj_model.jnt_bodyid[free][0] == index.object_body
+  assert mj_model.nv == 19
   assert mj_model.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
   from mujoco.mjx._src import collision_driver
   pairs = list(collision_driver.geom_pairs(mj_model))
   assert len(pairs) <= 40, len(pairs)
   pads = {mj_model.geom("left_pad").id, mj_model.geom("right_pad").id}
-  objects = set(index.object_geom)
+  objects = set(index.object_geoms) | set(index.distractor_geom)
   for g1, g2, _ in pairs:  # every pair involves a finger pad or an object, never the robot body
     assert {g1, g2} & (pads | objects), (mj_model.geom(g1).name, mj_model.geom(g2).name)
   for g in range(mj_model.ngeom):
@@ -61,16 +66,18 @@ def test_bad_physics_options_raise():
 
 
 def test_broad_phase_cuts_only_the_box_box_contacts(mj_model):
-  # 25 box-box pairs (4 contacts each), 3 sphere-box (1), 8 with the table plane (4 or 1; the
-  # plane is never culled): 132 contacts, of which a cap of 8 box-box pairs keeps 64.
-  assert scene.collision_pairs(mj_model) == 36 and scene.contact_slots(mj_model) == 132
+  # 26 box-box pairs (4 contacts each: the pads against the object's two boxes, the five boxed
+  # distractors, four fixture boxes and the palm; the palm against the object's boxes), 5
+  # sphere-box (1), 5 with the table plane (4 or 1; the plane is never culled): 126 contacts, of
+  # which a cap of 8 box-box pairs keeps 54.
+  assert scene.collision_pairs(mj_model) == 36 and scene.contact_slots(mj_model) == 126
   capped = scene.load_mj_model(max_geom_pairs=8)
-  assert scene.collision_pairs(capped) == 36 and scene.contact_slots(capped) == 132 - 17 * 4
-  assert scene.contact_slots(scene.load_mj_model(max_geom_pairs=1)) == 132 - 24 * 4 - 2
+  assert scene.collision_pairs(capped) == 36 and scene.contact_slots(capped) == 126 - 18 * 4
+  assert scene.contact_slots(scene.load_mj_model(max_geom_pairs=1)) == 126 - 25 * 4 - 4
   # Every contact has condim 3, so max_contact_points caps the whole list.
   both = scene.load_mj_model(max_geom_pairs=8, max_contact_points=40)
   assert scene.contact_slots(both) == 40
-  assert scene.contact_slots(scene.load_mj_model(max_contact_points=200)) == 132
+  assert scene.contact_slots(scene.load_mj_model(max_contact_points=200)) == 126
 
 
 def _home(mj_model, lift=0.7, pitch=-0.3, aperture=0.08):
@@ -172,3 +179,40 @@ def test_instance_bounds_match_a_model_compiled_at_that_size(mj_model):
   np.testing.assert_allclose(np.asarray(bounded.geom_rbound)[p], resized.geom_rbound[p], rtol=1e-5)
   np.testing.assert_allclose(np.asarray(bounded.geom_aabb), resized.geom_aabb, rtol=1e-5, atol=1e-6)
   assert tasks.apply_instance(model, params).geom_rbound is model.geom_rbound  # MJX-JAX's default
+
+
+def test_free_body_invweight_is_mujocos():
+  # The task's object takes each class's mass, inertia and armature per env; its contact softness
+  # follows through the inverse weights MuJoCo would compile for that body.
+  from envs import tasks
+  model = mujoco.MjModel.from_xml_string("""<mujoco><worldbody><body pos="0 0 1">
+      <joint type="free" armature="3e-5"/>
+      <inertial pos="0 0 0" mass="0.04" diaginertia="2e-6 5e-6 6e-6"/>
+      </body></worldbody></mujoco>""")
+  expected = model.body_invweight0[1]
+  got = tasks.free_body_invweight(0.04, np.array([2e-6, 5e-6, 6e-6]), 3e-5)
+  np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-5)
+
+
+def test_the_objects_compiled_bounds_hold_every_instance(mj_model):
+  # MuJoCo C culls pairs by each body's box compiled from the model's geom sizes (bvh_aabb),
+  # whatever size an env gives them: the task's object's box must hold every class's largest
+  # instance, or C misses contacts of a large one until it sinks in.
+  from envs import tasks
+  index = scene.scene_index(mj_model)
+  body_half = mj_model.bvh_aabb[mj_model.body_bvhadr[index.object_body], 3:]
+  for i, name in enumerate(sc.OBJECTS):
+    size = mj_model.geom_size[index.distractor_geom[i]]
+    scale = np.array([v[0] for v in tasks._VARIANTS[name]])
+    if mj_model.geom_type[index.distractor_geom[i]] == mujoco.mjtGeom.mjGEOM_SPHERE:
+      half = np.full(3, (size[0] * scale[:, 0]).max())
+    else:
+      half = (size * scale).max(0)
+    assert (half <= body_half + 1e-4).all(), (name, half, body_half)
+
+
+def test_subtree_mass_is_mujocos(mj_model):
+  from envs import tasks
+  np.testing.assert_allclose(
+      np.asarray(tasks.subtree_mass(jax.numpy.asarray(mj_model.body_mass), mj_model.body_parentid)),
+      mj_model.body_subtreemass, rtol=1e-5)

@@ -1,7 +1,9 @@
 <!--
-  One scene for all ten tasks: the Stretch 3, a table, six graspable objects (free bodies) and four
-  fixtures (mocap bodies: trash can, human hand, light switch panel, drawer cabinet). A task moves
-  its target in front of the robot and parks or scatters the rest, so every task shares this model.
+  One scene for all ten tasks: the Stretch 3, a table, the task's object (the one free body, which
+  takes the shape of any of the six object classes), a static copy of each class (distractors) and
+  four fixtures (mocap bodies: trash can, human hand, light switch panel, drawer cabinet). A task
+  moves its target in front of the robot and parks or scatters the rest, so every task shares
+  this model.
 
   The table's collision surface is an infinite plane at the table height (cheap, and it also
   carries the parked objects far away); the visible table is a box without collision.
@@ -36,6 +38,13 @@
         <geom contype="0" conaffinity="0" density="0"/>
       </default>
     </default>
+    <default class="distractor">
+      <geom group="2" contype="2" conaffinity="0" condim="3" friction="0.8 0.01 0.001"
+            solref="0.01 1"/>
+      <default class="distractor_collider">
+        <geom group="3" type="box" rgba="0 0 0 0"/>
+      </default>
+    </default>
     <default class="fixture">
       <geom group="0" contype="0" conaffinity="0" density="0"/>
       <!-- The can's walls are drawn only: a released object falls onto the table plane inside
@@ -61,46 +70,52 @@
     <geom name="table_plane" type="plane" size="0 0 0.05" pos="0 0 0.74" group="3" contype="1"
           conaffinity="0" condim="3" friction="0.6 0.01 0.001" rgba="0 0 0 0"/>
 
-    <!-- Graspable objects; poses are set at reset (parked far away on the plane by default). -->
-    <body name="apple" pos="4.0 4.0 0.8" childclass="object">
-      <!-- A true sphere never stops rolling (condim 3 has no rolling friction): released on the
-           palm it rolled off. The damping stands in for a real apple's rolling resistance at no
-           solver cost (condim 6 would add 20 constraint rows); on the linear dofs it is
-           negligible (0.002 / 0.18 kg = 0.01/s). -->
-      <joint name="apple" type="free" damping="0.002"/>
+    <!-- The task's object: one free body, the only one in the scene. It carries a geom of each
+         shape the object classes need, and at reset (envs/tasks.py) the env's class gets its
+         instance size, colour, mass, inertia and joint properties while the other geoms shrink to
+         half a millimetre at the centre, inside any object. Six free objects made 36 of the 49
+         dofs, and MJX's step costs about twice as much with them (experiments/PERF.md). The
+         inertial here is a placeholder: every env sets its own. Each geom's size is the largest
+         instance of its classes: MuJoCo C bounds a body by the box compiled from these sizes
+         and tests no pair outside it (a smaller box missed the pads around a large apple). -->
+    <body name="object" pos="4.0 4.0 0.8" childclass="object">
+      <joint name="object" type="free"/>
+      <inertial pos="0 0 0" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/>
+      <geom name="object_sphere" type="sphere" size="0.044" rgba="0.8 0.1 0.1 1"/>
+      <geom name="object_box" type="box" size="0.0345 0.022 0.072" rgba="0.3 0.6 0.9 1"/>
+      <geom name="object_footprint" class="object_collider" size="0.0403 0.0403 0.054"/>
+      <geom name="object_cylinder" class="object_visual" type="cylinder" size="0.0403 0.054"
+            rgba="0.9 0.9 0.85 1"/>
+    </body>
+
+    <!-- One static copy of each object class: a distractor scattered on the table, or parked far
+         away (mocap bodies; poses are set at reset). They hold each class's nominal size and
+         mass, which the task's object takes from them. The pads bump into them (contype 2), but
+         neither the table plane nor the task's object does (conaffinity 0): they never move. -->
+    <body name="apple" mocap="true" pos="4.0 5.0 0.8" childclass="distractor">
       <geom name="apple" type="sphere" size="0.04" mass="0.18" rgba="0.8 0.1 0.1 1"/>
     </body>
-    <body name="medicine_bottle" pos="4.3 4.0 0.8" childclass="object">
-      <freejoint name="medicine_bottle"/>
-      <geom name="medicine_bottle" class="object_collider" size="0.022 0.022 0.045" mass="0.12"/>
+    <body name="medicine_bottle" mocap="true" pos="4.3 5.0 0.8" childclass="distractor">
+      <geom name="medicine_bottle" class="distractor_collider" size="0.022 0.022 0.045" mass="0.12"/>
       <geom name="medicine_bottle_body" class="object_visual" type="cylinder" size="0.022 0.045"
             rgba="0.85 0.5 0.1 1"/>
-    </body>
-    <!-- The thin objects' free joints carry armature (added to all six dofs; negligible against
-         their mass). Their roll inertia about the long axis is tiny (keys 2e-6 kg m^2, clip 5e-8),
-         so between the stiff pads one 5 ms step of friction torque spun them at tens of rad/s on
-         MuJoCo C and Warp, out of the grip (experiments/PERF.md, MuJoCo C as the reference). -->
-    <body name="keys" pos="4.6 4.0 0.8" childclass="object">
-      <joint name="keys" type="free" armature="3e-5"/>
-      <geom name="keys" type="box" size="0.028 0.012 0.003" mass="0.04"
-            rgba="0.75 0.72 0.5 1"/>
     </body>
     <!-- 4 mm thick, more than a wire clip: squeezed across its width, the clip rolls about its
          long axis (the fingers' axis, where the pad contacts line up) unless the side faces it
          is held by are tall enough; at 2.4 mm it rolled out during the lift in 2 of 10 episodes. -->
-    <body name="paperclip" pos="4.9 4.0 0.8" childclass="object">
-      <joint name="paperclip" type="free" armature="3e-6"/>
+    <body name="keys" mocap="true" pos="4.6 5.0 0.8" childclass="distractor">
+      <geom name="keys" type="box" size="0.028 0.012 0.003" mass="0.04" rgba="0.75 0.72 0.5 1"/>
+    </body>
+    <body name="paperclip" mocap="true" pos="4.9 5.0 0.8" childclass="distractor">
       <geom name="paperclip" type="box" size="0.017 0.005 0.002" mass="0.005"
             rgba="0.75 0.75 0.8 1"/>
     </body>
-    <body name="hand_sanitizer" pos="5.2 4.0 0.8" childclass="object">
-      <freejoint name="hand_sanitizer"/>
+    <body name="hand_sanitizer" mocap="true" pos="5.2 5.0 0.8" childclass="distractor">
       <geom name="hand_sanitizer" type="box" size="0.03 0.02 0.06" mass="0.35"
             rgba="0.3 0.6 0.9 1"/>
     </body>
-    <body name="cup" pos="5.5 4.0 0.8" childclass="object">
-      <freejoint name="cup"/>
-      <geom name="cup" class="object_collider" size="0.035 0.035 0.045" mass="0.15"/>
+    <body name="cup" mocap="true" pos="5.5 5.0 0.8" childclass="distractor">
+      <geom name="cup" class="distractor_collider" size="0.035 0.035 0.045" mass="0.15"/>
       <geom name="cup_body" class="object_visual" type="cylinder" size="0.035 0.045"
             rgba="0.9 0.9 0.85 1"/>
     </body>
