@@ -1,8 +1,9 @@
 """The one MuJoCo model shared by all ten tasks, and the static indices into it.
 
-Every task uses the same model (robot, table, six objects, four fixtures); what differs per env
-is data: object poses, mocap poses of the fixtures and per-instance overrides of a few model
-fields (geom sizes, colours, masses). So a batch can mix tasks under one `jax.vmap`.
+Every task uses the same model (robot, table, the task's object, a static copy of each of the six
+object classes, four fixtures); what differs per env is data: poses, mocap poses of the copies and
+fixtures, and per-instance overrides of a few model fields (geom sizes, colours, masses and the
+object's class). So a batch can mix tasks under one `jax.vmap`.
 """
 import dataclasses
 from typing import Dict, Tuple
