@@ -30,8 +30,7 @@ _STATE = ("qpos", "qvel", "act", "qacc_warmstart", "time")
 _DERIVED = ("xpos", "xmat", "xaxis", "site_xpos", "site_xmat", "geom_xpos", "geom_xmat",
             "cam_xpos", "cam_xmat", "sensordata", "qfrc_constraint")
 # The model fields that tasks.apply_instance overrides per env, plus the bounds that follow them.
-_INSTANCE = ("geom_size", "body_mass", "body_inertia", "body_pos", "dof_armature", "dof_damping",
-             "body_invweight0", "body_subtreemass", "geom_rbound", "geom_aabb")
+_INSTANCE = tasks.INSTANCE_FIELDS + ("geom_rbound", "geom_aabb")
 
 
 class ReferenceEnv(env_lib.StretchEnv):
@@ -42,7 +41,8 @@ class ReferenceEnv(env_lib.StretchEnv):
       raise ValueError("ReferenceEnv steps MuJoCo C and keeps MJX-JAX's Data layout: "
                        f"use EnvConfig(physics_impl='jax'), got {config.physics_impl!r}")
     super().__init__(config)
-    self._bounds = tasks.GeomBounds(self.mj_model)
+    # C culls pairs by the bounds, as Warp does: the instance model carries the instance's.
+    self._geom_bounds = tasks.GeomBounds(self.mj_model)
     # One scratch model and data: each call sets every field it depends on, so envs share them.
     self._host_model = copy.deepcopy(self.mj_model)
     # On a blow-up (NaN or huge qpos, qvel, qacc) C resets the data to the model's qpos0 and goes
@@ -56,12 +56,7 @@ class ReferenceEnv(env_lib.StretchEnv):
     self._host_data = mujoco.MjData(self._host_model)
 
   def _instance_fields(self, model: mjx.Model) -> tuple:
-    rbound, half = self._bounds(model.geom_size)
-    aabb = model.geom_aabb.reshape(-1, 2, 3)
-    aabb = aabb.at[:, 1].set(jp.where(self._bounds.primitive[:, None], half, aabb[:, 1]))
-    return (model.geom_size, model.body_mass, model.body_inertia, model.body_pos,
-            model.dof_armature, model.dof_damping, model.body_invweight0, model.body_subtreemass,
-            jp.where(self._bounds.primitive, rbound, model.geom_rbound), aabb.reshape(-1, 6))
+    return tuple(getattr(model, name) for name in _INSTANCE)
 
   def _host_steps(self, steps, instance, state, ctrl, mocap_pos, mocap_quat, out_shapes):
     m, d = self._host_model, self._host_data

@@ -135,6 +135,11 @@ class TaskParams:
   body_pos: jax.Array        # (nbody, 3)
 
 
+# The model fields that a TaskParams overrides per env (apply_instance), on every engine.
+INSTANCE_FIELDS = ("geom_size", "geom_rgba", "body_mass", "body_inertia", "body_pos",
+                   "dof_armature", "dof_damping", "body_invweight0", "body_subtreemass")
+
+
 def free_body_invweight(mass, inertia, armature):
   """MuJoCo's `body_invweight0` (mean inverse mass, mean inverse rotational inertia) of a free body
   with its centre of mass at its origin, diagonal `inertia` and `armature` on all six dofs.
@@ -173,11 +178,7 @@ def apply_instance(model: mjx.Model, params: TaskParams,
                    geom_bounds: "GeomBounds | None" = None) -> mjx.Model:
   """The model with this env's object instances; with `geom_bounds`, also their bounding spheres
   and boxes (MuJoCo Warp's broad phase culls pairs by them, so a stale bound hides a contact)."""
-  model = model.replace(geom_size=params.geom_size, geom_rgba=params.geom_rgba,
-                        body_mass=params.body_mass, body_inertia=params.body_inertia,
-                        body_pos=params.body_pos, dof_armature=params.dof_armature,
-                        dof_damping=params.dof_damping, body_invweight0=params.body_invweight0,
-                        body_subtreemass=params.body_subtreemass)
+  model = model.replace(**{name: getattr(params, name) for name in INSTANCE_FIELDS})
   if geom_bounds is None:
     return model
   rbound, half = geom_bounds(params.geom_size)
@@ -352,13 +353,12 @@ class TaskSampler:
         jp.asarray(self._class_inertia)[object_class] * mass[object_class]
         * jp.mean(scale[object_class]) ** 2)
     dofs = np.arange(idx.object_dof, idx.object_dof + 6)
-    dof_armature = jp.asarray(m.dof_armature, jp.float32).at[dofs].set(
-        jp.asarray(self._class_armature)[object_class])
+    armature = jp.asarray(self._class_armature)[object_class]
+    dof_armature = jp.asarray(m.dof_armature, jp.float32).at[dofs].set(armature)
     dof_damping = jp.asarray(m.dof_damping, jp.float32).at[dofs].set(
         jp.asarray(self._class_damping)[object_class])
     body_invweight0 = jp.asarray(m.body_invweight0, jp.float32).at[idx.object_body].set(
-        free_body_invweight(body_mass[idx.object_body], body_inertia[idx.object_body],
-                            jp.asarray(self._class_armature)[object_class]))
+        free_body_invweight(body_mass[idx.object_body], body_inertia[idx.object_body], armature))
     half_height = jp.asarray(self._half_height) * scale[:, 2]
     half_width = jp.asarray(self._half_width) * scale[:, 0]
 
