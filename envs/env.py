@@ -18,6 +18,7 @@ from mujoco import mjx
 
 from envs import camera as camera_lib
 from envs import controller as controller_lib
+from envs import instances
 from envs import scene
 from envs import sensors
 from envs import stretch_constants as sc
@@ -194,7 +195,7 @@ class StretchEnv:
     self.index = scene.scene_index(self.mj_model)
     self.model = _put_model(self.mj_model, config.physics_impl)
     self.sampler = tasks.TaskSampler(self.mj_model, self.index)
-    self._geom_bounds = (tasks.GeomBounds(self.mj_model) if config.physics_impl == "warp"
+    self._geom_bounds = (instances.GeomBounds(self.mj_model) if config.physics_impl == "warp"
                          else None)
     self.camera = camera_lib.RayCamera(self.mj_model, sc.CAMERA, config.image_height,
                                        config.image_width, geomgroup=sc.RENDER_GEOM_GROUPS,
@@ -215,7 +216,7 @@ class StretchEnv:
   def instance_model(self, params: tasks.TaskParams) -> mjx.Model:
     """The model of one env's object instances. MuJoCo Warp's broad phase also needs their
     bounds; MJX-JAX's uses them only to rank pairs for its cap, and keeps the model's."""
-    return tasks.apply_instance(self.model, params, self._geom_bounds)
+    return instances.apply_instance(self.model, params, self._geom_bounds)
 
   # ------------------------------------------------------------------------------- physics --
   def _physics(self, model: mjx.Model, data: mjx.Data, steps: int) -> mjx.Data:

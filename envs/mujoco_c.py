@@ -20,6 +20,7 @@ import numpy as np
 from mujoco import mjx
 
 from envs import env as env_lib
+from envs import instances
 from envs import tasks
 
 ENGINES = env_lib.PHYSICS_IMPLS + ("c",)  # MJX-JAX (the default), MuJoCo Warp, MuJoCo C
@@ -29,8 +30,8 @@ _STATE = ("qpos", "qvel", "act", "qacc_warmstart", "time")
 # What the env, the expert and the camera read from a forward pass (envs/*.py), from C too.
 _DERIVED = ("xpos", "xmat", "xaxis", "site_xpos", "site_xmat", "geom_xpos", "geom_xmat",
             "cam_xpos", "cam_xmat", "sensordata", "qfrc_constraint")
-# The model fields that tasks.apply_instance overrides per env, plus the bounds that follow them.
-_INSTANCE = tasks.INSTANCE_FIELDS + ("geom_rbound", "geom_aabb")
+# The model fields that instances.apply_instance overrides per env, and the bounds that follow them.
+_INSTANCE = instances.INSTANCE_FIELDS + ("geom_rbound", "geom_aabb")
 
 
 class ReferenceEnv(env_lib.StretchEnv):
@@ -42,7 +43,7 @@ class ReferenceEnv(env_lib.StretchEnv):
                        f"use EnvConfig(physics_impl='jax'), got {config.physics_impl!r}")
     super().__init__(config)
     # C culls pairs by the bounds, as Warp does: the instance model carries the instance's.
-    self._geom_bounds = tasks.GeomBounds(self.mj_model)
+    self._geom_bounds = instances.GeomBounds(self.mj_model)
     # One scratch model and data: each call sets every field it depends on, so envs share them.
     self._host_model = copy.deepcopy(self.mj_model)
     # On a blow-up (NaN or huge qpos, qvel, qacc) C resets the data to the model's qpos0 and goes

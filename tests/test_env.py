@@ -9,6 +9,7 @@ import pytest
 from mujoco import mjx
 
 from envs import env as env_lib
+from envs import instances
 from envs import stretch_constants as sc
 from envs import tasks
 
@@ -234,7 +235,7 @@ def test_contact_caps_drop_no_contact(env, start):
   assert numeric("max_contact_points") == [env.config.max_contact_points]
 
   def active(model, state):
-    contact = mjx.collision(tasks.apply_instance(model, state.task), state.data)._impl.contact
+    contact = mjx.collision(instances.apply_instance(model, state.task), state.data)._impl.contact
     return contact.dist, contact.geom
 
   contacts = lambda e: jax.device_get(jax.jit(jax.vmap(functools.partial(active, e.model)))(start))
