@@ -50,16 +50,16 @@ class EnvConfig:
   # force goals (about kp * lead = 12 N for the lift and arm).
   max_target_lead: float = 0.012
   # MJX's broad phase: each collision function tests only this many candidate pairs, those with
-  # the nearest bounding spheres (-1: all). Of the scene's 25 box-box pairs (pads, objects, palm,
-  # fixtures), whole expert episodes of every task had at most 3 in contact at once, always among
-  # the 4 nearest (experiments/PERF.md); 8 keeps every contact and cuts the contacts computed per
-  # step from 132 to 64 (1.6x faster expert episodes on the CPU).
+  # the nearest bounding spheres (-1: all). Of the scene's 26 box-box pairs (pads, object,
+  # distractors, palm, fixtures), whole expert episodes of every task had at most 3 in contact at
+  # once, always among the 6 nearest (experiments/check_broad_phase.py); 8 keeps every contact
+  # and cuts the contacts computed per step from 126 to 54.
   max_geom_pairs: int = 8
-  # Of the contacts the collision functions compute (64 with the cap above), the solver gets only
-  # this many, the most penetrating (-1: all). Most are parked objects' corners on the table
-  # plane, which no broad phase culls; expert episodes of every task had at most 33 touching at
-  # once (experiments/PERF.md). Fewer rows make the constraint solve cheaper.
-  max_contact_points: int = 40
+  # Of the contacts the collision functions compute (54 with the cap above), the solver gets only
+  # this many, the most penetrating (-1: all). Expert episodes of every task had at most 16
+  # touching at once (check_broad_phase.py); fewer rows make the constraint solve cheaper (24
+  # instead of 40: 1.47x faster expert chunks on the CPU, experiments/PERF.md).
+  max_contact_points: int = 24
   # The physics engine. "jax": MJX's JAX implementation (any backend; every env pads to the caps
   # above and, batched, runs every branch). "warp": MuJoCo Warp through MJX (NVIDIA GPUs, and
   # slowly the CPU; needs `pip install warp-lang`): contacts and constraint rows are generated per
