@@ -1,4 +1,4 @@
-"""The ten ForceSight tasks (REFERENCE §6): prompts, primitives, instances and success checks.
+"""The ten ForceSight tasks (REFERENCE §6): prompts, primitives, initial scenes and success checks.
 
 A task is data (`TaskParams`), not code: `TaskSampler.sample_task` is one jit/vmap-able function
 for every task id, so a batch mixes tasks. Object instances (size, colour, mass) and the model
