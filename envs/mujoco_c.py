@@ -21,7 +21,6 @@ from mujoco import mjx
 
 from envs import env as env_lib
 from envs import instances
-from envs import tasks
 
 ENGINES = env_lib.PHYSICS_IMPLS + ("c",)  # MJX-JAX (the default), MuJoCo Warp, MuJoCo C
 

@@ -1,6 +1,5 @@
 """The Stretch 3 model and the shared scene: loads in MJX, names, cheap collisions, camera view,
 and contact forces that grow with how far a target is pushed into a surface (C MuJoCo, fast)."""
-import jax
 import mujoco
 import numpy as np
 import pytest
