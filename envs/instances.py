@@ -83,8 +83,8 @@ def class_inertia(mj_model: mujoco.MjModel, index: scene.SceneIndex):
 def apply_instance(model: mjx.Model, params,
                    geom_bounds: "GeomBounds | None" = None) -> mjx.Model:
   """The model with this env's object instances (`params` holds every INSTANCE_FIELDS name, as
-  tasks.TaskParams does); with `geom_bounds`, also their bounding spheres
-  and boxes (MuJoCo Warp's broad phase culls pairs by them, so a stale bound hides a contact)."""
+  tasks.TaskParams does); with `geom_bounds`, also their bounding spheres and boxes (MuJoCo Warp's
+  broad phase culls pairs by them, so a stale bound hides a contact)."""
   model = model.replace(**{name: getattr(params, name) for name in INSTANCE_FIELDS})
   if geom_bounds is None:
     return model
