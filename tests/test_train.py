@@ -292,3 +292,32 @@ def test_learning_rate_schedules():
     bad.train[key] = value
     with pytest.raises(ValueError, match=key):
       train_lib.learning_rate_schedule(bad)
+
+
+def test_seed_spread_reports_each_seed_and_gates_on_their_mean(dataset, env, reference_run,
+                                                               tmp_path):
+  root = tmp_path / "spread"
+  shutil.copytree(reference_run[0], root / "seed_0")  # seed 0's run, resumed and not retrained
+  script = [sys.executable, "experiments/seed_spread.py", f"--workdir={root}"]
+  train_args = ["--", *train_flags(dataset, root)[1:]]
+  spread = lambda *flags, extra=(): subprocess.run([*script, *flags, *train_args, *extra],
+                                                   cwd=REPO, env=env, capture_output=True,
+                                                   text=True)
+  proc = spread("--seeds=0,1", "--max_ratio=100")
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  result = json.loads((root / "seed_spread.json").read_text())
+  rows = {r["seed"]: r for r in result["rows"]}
+  assert sorted(rows) == [0, 1] and result["passed"] is True and not result["failures"]
+  reference = json.loads((reference_run[0] / "offline_report.json").read_text())
+  assert rows[0]["model"] == pytest.approx(reference["model"]["all"]["fingertip_distance"])
+  assert rows[0]["baseline"] == rows[1]["baseline"]
+  assert rows[1]["model"] != rows[0]["model"]  # another seed trains another model
+  assert result["summary"]["mean"] == pytest.approx((rows[0]["model"] + rows[1]["model"]) / 2)
+  assert "| 1 |" in proc.stdout and ": pass" in proc.stdout
+
+  gated = spread("--seeds=0,1", "--max_ratio=0.001")  # both resumed: evaluation only
+  assert gated.returncode == 1 and ": FAIL" in gated.stdout, gated.stderr[-3000:]
+  failed = spread("--seeds=2", extra=["--config.train.no_such_key=1"])
+  assert failed.returncode == 1 and "| 2 | failed |" in failed.stdout
+  assert "unknown config key" in failed.stderr
+  assert json.loads((root / "seed_spread.json").read_text())["failures"].keys() == {"2"}

@@ -1,0 +1,155 @@
+r"""How much does a trained model's held-out error vary with the seed? train.py at several seeds.
+
+  .venv/bin/python experiments/seed_spread.py                     # the main command, seeds 0-2
+  .venv/bin/python experiments/seed_spread.py --seeds=0,1,2,3 --max_ratio=0.6 -- \
+      --config.train.num_steps=1600                               # everything after -- goes to train.py
+
+Runs `train.py --config.seed=S --workdir=WORKDIR/seed_S` once per seed, in turn, with the closed
+loop off unless `--closed_loop`, reads each run's offline_report.json and prints the held-out
+metric against the predict-the-training-mean baseline, per seed and as mean, standard deviation,
+min and max. On the 2-core CPU each seed of the main command takes about 4 minutes once the default
+dataset exists (the first seed generates it, 2 more). The `tiny` config's fingertip distance spans
+0.040-0.054 m over seeds 0-2 against a 0.094 m baseline (experiments/PERF.md, 2026-12-18), so
+one run cannot tell a regression of a few millimetres from the seed.
+
+`--max_ratio` makes it a regression check: exit status 1 when the mean of model / baseline over
+the seeds is above it. A seed whose run fails is reported with the end of its stderr and also
+makes the exit status 1, after the other seeds have run. A seed's folder that already holds a run
+is resumed by train.py from its latest checkpoint, so an interrupted sweep goes on where it
+stopped; pass a new `--workdir` to start afresh. The table and every seed's numbers are also
+written to WORKDIR/seed_spread.json.
+"""
+import json
+import math
+import os
+import pathlib
+import subprocess
+import sys
+import time
+
+from absl import app
+from absl import flags
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+# The offline metrics where lower is better, so that model / baseline < 1 means better than it.
+METRICS = ("fingertip_distance", "applied_force_rmse", "grip_force_rmse", "width_rmse",
+           "yaw_rmse")
+STDERR_TAIL = 2000
+
+_SEEDS = flags.DEFINE_list("seeds", ["0", "1", "2"], "config.seed of each run")
+_WORKDIR = flags.DEFINE_string("workdir", "runs/seed_spread", "one seed_S folder per seed")
+_METRIC = flags.DEFINE_enum("metric", "fingertip_distance", METRICS,
+                            "held-out metric of the 'all' row of the offline report")
+_MAX_RATIO = flags.DEFINE_float("max_ratio", None,
+                                "exit 1 when the mean model / baseline ratio is above this")
+_CLOSED_LOOP = flags.DEFINE_bool("closed_loop", False,
+                                 "keep train.py's closed-loop evaluation (config.eval)")
+
+
+def parse_seeds(values) -> list:
+  """Distinct non-negative integer seeds, in the given order."""
+  try:
+    seeds = [int(v) for v in values]
+  except ValueError:
+    raise ValueError(f"seeds must be integers, got {','.join(values)}") from None
+  if not seeds or any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
+    raise ValueError(f"seeds must be distinct integers >= 0, got {seeds}")
+  return seeds
+
+
+def train_command(seed: int, workdir: pathlib.Path, train_args, closed_loop: bool) -> list:
+  """train.py's argv for one seed; the seed and folder are this script's to set."""
+  for arg in train_args:
+    if arg.split("=")[0] in ("--workdir", "--config.seed"):
+      raise ValueError(f"{arg.split('=')[0]} is set per seed by seed_spread.py; pass "
+                       f"--workdir/--seeds to it instead")
+  args = [sys.executable, str(REPO / "train.py"), *train_args, f"--config.seed={seed}",
+          f"--workdir={workdir}"]
+  return args if closed_loop else args + ["--config.eval.rollouts_per_task=0"]
+
+
+def read_report(workdir: pathlib.Path, metric: str) -> dict:
+  """The 'all' row's metric for the model and the baseline, and the checkpoint it came from."""
+  report = json.loads((workdir / "offline_report.json").read_text())
+  return {"model": float(report["model"]["all"][metric]),
+          "baseline": float(report["baseline"]["all"][metric]),
+          "best_step": report.get("best_step")}
+
+
+def summarise(rows: list) -> dict:
+  """Mean, sample standard deviation, min and max of the model's metric and of model / baseline."""
+  if not rows:
+    return {}
+  values = [r["model"] for r in rows]
+  ratios = [r["model"] / r["baseline"] for r in rows]
+  mean = sum(values) / len(values)
+  std = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1)) if len(values) > 1 \
+      else 0.0
+  return {"runs": len(rows), "mean": mean, "std": std, "min": min(values), "max": max(values),
+          "mean_baseline": sum(r["baseline"] for r in rows) / len(rows),
+          "mean_ratio": sum(ratios) / len(ratios)}
+
+
+def format_table(metric: str, rows: list, failures: dict, summary: dict) -> str:
+  lines = [f"| seed | {metric} | baseline | model / baseline | best step | minutes |",
+           "|---:|---:|---:|---:|---:|---:|"]
+  for r in rows:
+    lines.append(f"| {r['seed']} | {r['model']:.4f} | {r['baseline']:.4f} | "
+                 f"{r['model'] / r['baseline']:.3f} | {r['best_step']} | {r['minutes']:.1f} |")
+  for seed in failures:
+    lines.append(f"| {seed} | failed | | | | |")
+  if summary:
+    lines.append(f"\nover {summary['runs']} seeds: mean {summary['mean']:.4f}, std "
+                 f"{summary['std']:.4f}, min {summary['min']:.4f}, max {summary['max']:.4f} "
+                 f"(baseline {summary['mean_baseline']:.4f}); mean model / baseline "
+                 f"{summary['mean_ratio']:.3f}")
+  return "\n".join(lines)
+
+
+def main(argv):
+  train_args = argv[1:]  # what followed `--`
+  try:
+    seeds = parse_seeds(_SEEDS.value)
+    commands = {s: train_command(s, pathlib.Path(_WORKDIR.value).resolve() / f"seed_{s}",
+                                 train_args, _CLOSED_LOOP.value) for s in seeds}
+  except ValueError as e:
+    raise app.UsageError(str(e)) from e
+  root = pathlib.Path(_WORKDIR.value).resolve()
+  root.mkdir(parents=True, exist_ok=True)
+  rows, failures = [], {}
+  for seed, command in commands.items():
+    print(f"seed {seed}: {' '.join(command[1:])}", flush=True)
+    start = time.perf_counter()
+    proc = subprocess.run(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True, env=dict(os.environ))
+    minutes = (time.perf_counter() - start) / 60
+    workdir = root / f"seed_{seed}"
+    try:
+      if proc.returncode != 0:
+        raise RuntimeError(f"train.py exited with status {proc.returncode}")
+      row = read_report(workdir, _METRIC.value) | {"seed": seed, "minutes": minutes}
+    except (RuntimeError, OSError, KeyError, ValueError) as e:
+      failures[seed] = f"{e}\n{proc.stderr[-STDERR_TAIL:]}"
+      print(f"seed {seed} failed after {minutes:.1f} min: {failures[seed]}", file=sys.stderr,
+            flush=True)
+      continue
+    rows.append(row)
+    print(f"seed {seed}: {_METRIC.value} {row['model']:.4f} (baseline {row['baseline']:.4f}) "
+          f"in {minutes:.1f} min", flush=True)
+  summary = summarise(rows)
+  print(format_table(_METRIC.value, rows, failures, summary))
+  verdict = None
+  if _MAX_RATIO.value is not None and summary:
+    verdict = summary["mean_ratio"] <= _MAX_RATIO.value
+    print(f"mean model / baseline {summary['mean_ratio']:.3f} "
+          f"{'<=' if verdict else '>'} --max_ratio={_MAX_RATIO.value}: "
+          f"{'pass' if verdict else 'FAIL'}")
+  (root / "seed_spread.json").write_text(json.dumps(
+      {"metric": _METRIC.value, "train_args": train_args, "rows": rows, "summary": summary,
+       "failures": failures, "max_ratio": _MAX_RATIO.value, "passed": verdict}, indent=2))
+  if failures or verdict is False or not rows:
+    sys.exit(1)
+
+
+if __name__ == "__main__":
+  app.run(main)
