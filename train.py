@@ -94,8 +94,15 @@ def train_and_evaluate(config, workdir: str) -> dict:
 
   # ----------------------------------------------------------------------------- data
   train_data, info = pipeline.load_split(config, config.data.train_split)
+  try:
+    val_data, _ = pipeline.load_split(config, config.data.val_split)
+  except ValueError as e:
+    raise ValueError(f"{e}. config.data.val_split chooses the best checkpoint; pass "
+                     f"--config.data.val_split={config.data.eval_split} to choose it on the "
+                     f"held-out split itself") from None
   eval_data, _ = pipeline.load_split(config, config.data.eval_split)
-  print(f"Data: {info.data_dir} ({info.num_examples}), {len(info.prompts)} prompts")
+  print(f"Data: {info.data_dir} ({info.num_examples}), {len(info.prompts)} prompts; best "
+        f"checkpoint by '{config.data.val_split}' loss, reported on '{config.data.eval_split}'")
 
   # ----------------------------------------------------------------------------- model + text table
   model = forcesight.build_model(config)
@@ -139,8 +146,8 @@ def train_and_evaluate(config, workdir: str) -> dict:
   eval_step = jax.jit(train_lib.make_eval_step(model, config, table.tokens, table.mask),
                       in_shardings=(repl, data_sharding), out_shardings=repl)
 
-  def run_eval(params, num_images=0):
-    return train_lib.evaluate(eval_step, params, pipeline.iterate(eval_data, config),
+  def run_eval(params, data, num_images=0):
+    return train_lib.evaluate(eval_step, params, pipeline.iterate(data, config),
                               data_sharding, tc.eval_batches, num_images)
 
   # ----------------------------------------------------------------------------- loop
@@ -175,11 +182,11 @@ def train_and_evaluate(config, workdir: str) -> dict:
       progress.set_postfix(loss=f"{logged['train/loss']:.4g}")
       history = []
       if do_eval:
-        result = run_eval(state.params, num_images=4)
+        result = run_eval(state.params, val_data, num_images=4)
         summary = evaluate.summarise(result.per_example, result.task_ids, info.tasks)["all"]
-        writer.scalars(step, {f"eval/{k}": v for k, v in result.loss.items()}
-                       | {f"eval/{k}": v for k, v in summary.items() if k != "count"})
-        writer.images(step, "eval/affordance", train_lib.affordance_overlay(*result.images))
+        writer.scalars(step, {f"val/{k}": v for k, v in result.loss.items()}
+                       | {f"val/{k}": v for k, v in summary.items() if k != "count"})
+        writer.images(step, "val/affordance", train_lib.affordance_overlay(*result.images))
         checkpoints.save_best(step, state, {"batches_consumed": step}, result.loss["total"])
       if do_checkpoint:
         checkpoints.save_latest(step, state, {"batches_consumed": step})
@@ -192,7 +199,7 @@ def train_and_evaluate(config, workdir: str) -> dict:
   checkpoints.close()
   params, best_step = train_lib.load_params(workdir, config, "best")
   params = jax.device_put(params, repl)
-  report = evaluate.offline_report(config, run_eval(params), info)
+  report = evaluate.offline_report(config, run_eval(params, eval_data), info)
   print(f"\nOffline evaluation of the best checkpoint (step {best_step}) on "
         f"'{config.data.eval_split}':")
   print(evaluate.format_report(report))

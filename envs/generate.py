@@ -7,8 +7,10 @@ as in the original's multi-view folders (REFERENCE §5) every goal keyframe is p
 start views, frames of the arm on its way to that keyframe from a randomised (often off-nominal)
 start pose, and the goal (fingertips, applied force) is expressed in each view's camera frame.
 Frames are re-rendered from their recorded joint positions, so a rollout keeps no images.
-Splits: `train` uses seen object instances, `test` unseen ones. Examples whose goal falls outside
-the view are dropped (the original's filter). Output is deterministic given --seed.
+Splits: `train` and `val` use seen object instances (`val` other episodes than `train`'s, for
+choosing checkpoints), `test` unseen ones, so that the held-out numbers are not the ones a checkpoint
+was chosen on. Examples whose goal falls outside the view are dropped (the original's filter).
+Output is deterministic given --seed.
 """
 import dataclasses
 import os
@@ -30,6 +32,7 @@ CHUNK_STEPS = 40  # control steps per jitted call of the expert (2.4 s of simula
 class GenerateConfig:
   episodes: int = 30            # train episodes
   test_episodes: int = 10       # -1: max(1, episodes // 4)
+  val_episodes: int = 10        # -1: as many as test; 0: no val split
   tasks: str = "all"
   image_size: int = 64
   seed: int = 0
@@ -60,6 +63,10 @@ def check_config(config: GenerateConfig) -> None:
   for name in ("episodes", "views", "batch"):
     if getattr(config, name) < 1:
       raise ValueError(f"{name} must be >= 1, got {getattr(config, name)}")
+  for name in ("test_episodes", "val_episodes"):
+    if getattr(config, name) < -1:
+      raise ValueError(f"{name} must be >= -1 (-1: the default count), got "
+                       f"{getattr(config, name)}")
   parse_tasks(config.tasks)
 
 
@@ -195,16 +202,22 @@ def generate(out_dir, config: GenerateConfig = DEFAULT, overwrite: bool = False,
   from fsjax.data import writer  # pylint: disable=g-import-not-at-top
   gen = generator or Generator(config)
   test = config.test_episodes if config.test_episodes >= 0 else max(1, config.episodes // 4)
-  with tqdm.tqdm(total=config.episodes + test, desc="expert episodes", unit="ep") as bar:
-    train = gen.examples(0, config.episodes, 0, bar)
-    held_out = gen.examples(1, test, 10_000_000, bar)
-  for split, examples in (("train", train), ("test", held_out)):
+  val = config.val_episodes if config.val_episodes >= 0 else test
+  # (split, seen 0 / unseen 1 instances, episodes, first episode id): disjoint episode ids.
+  plan = [("train", 0, config.episodes, 0), ("val", 0, val, 20_000_000),
+          ("test", 1, test, 10_000_000)]
+  plan = [p for p in plan if p[2] > 0]
+  splits = {}
+  with tqdm.tqdm(total=sum(p[2] for p in plan), desc="expert episodes", unit="ep") as bar:
+    for split, split_id, count, offset in plan:
+      splits[split] = gen.examples(split_id, count, offset, bar)
+  for split, examples in splits.items():
     if not examples:
       raise RuntimeError(f"no example for the '{split}' split: no expert episode completed a "
                          f"primitive with its goal in view; nothing was written. Use more "
                          f"--episodes (or a longer GenerateConfig.seconds)")
   return writer.write_dataset(
-      out_dir, DATASET_NAME, {"train": lambda: iter(train), "test": lambda: iter(held_out)},
+      out_dir, DATASET_NAME, {name: (lambda e=e: iter(e)) for name, e in splits.items()},
       image_size=config.image_size,
       description="Simulated Stretch 3 ForceSight demonstrations (scripted expert, MJX).",
       metadata={"generate_config": dataclasses.asdict(config)}, overwrite=overwrite)
@@ -244,6 +257,8 @@ def _define_flags():
   flags.DEFINE_string("out", None, "Output folder (the dataset lands in <out>/forcesight_sim/<v>).")
   flags.DEFINE_integer("episodes", DEFAULT.episodes, "Train episodes (test: a quarter).")
   flags.DEFINE_integer("test_episodes", -1, "Test episodes (-1: a quarter of --episodes).")
+  flags.DEFINE_integer("val_episodes", -1, "Validation episodes, seen instances (-1: as many as "
+                       "test; 0: no val split).")
   flags.DEFINE_string("tasks", "all", "'all' or comma-separated task names.")
   flags.DEFINE_integer("image_size", DEFAULT.image_size, "Square render size in pixels.")
   flags.DEFINE_integer("seed", 0, "Seed; the output is deterministic given it.")
@@ -258,6 +273,7 @@ def main(argv):
   if not FLAGS.out:
     sys.exit("--out is required")
   config = GenerateConfig(episodes=FLAGS.episodes, test_episodes=FLAGS.test_episodes,
+                          val_episodes=FLAGS.val_episodes,
                           tasks=FLAGS.tasks, image_size=FLAGS.image_size, seed=FLAGS.seed,
                           views=FLAGS.views, batch=FLAGS.batch)
   try:

@@ -1,8 +1,8 @@
 """A small synthetic dataset in the fsjax schema, for tests of anything that reads datasets.
 
 `write_synthetic_dataset(dir, num_examples, image_size, seed)` writes split 'train' with
-`num_examples` examples and split 'test' with max(2, num_examples // 3), named 'forcesight_sim'
-(the default `config.data.name`), and returns the dataset folder. `synthetic_example(rng, i, ...)`
+`num_examples` examples and splits 'val' and 'test' with max(2, num_examples // 3) each, named
+'forcesight_sim' (the default `config.data.name`), and returns the dataset folder. `synthetic_example(rng, i, ...)`
 makes one example, so tests can compare what they read with what was written.
 
 `TINY_RUN` is the one tiny train-then-roll-out run that test_rollout and test_table2 both make.
@@ -66,9 +66,12 @@ def synthetic_example(rng: np.random.Generator, index: int, image_size: int) -> 
   }
 
 
+SPLIT_STREAMS = {"train": 0, "test": 1, "val": 2}  # each split's own random stream
+
+
 def split_examples(split: str, num_examples: int, image_size: int, seed: int) -> list[tuple]:
   """The (key, example) pairs of one split, reproducible from (split, seed)."""
-  rng = np.random.default_rng([seed, 0 if split == "train" else 1])
+  rng = np.random.default_rng([seed, SPLIT_STREAMS[split]])
   return [(f"{split}_{i:05d}", synthetic_example(rng, i, image_size)) for i in range(num_examples)]
 
 
@@ -77,7 +80,8 @@ def eval_split_size(num_examples: int) -> int:
 
 
 def write_synthetic_dataset(directory, num_examples: int, image_size: int, seed: int = 0):
-  sizes = {"train": num_examples, "test": eval_split_size(num_examples)}
+  sizes = {"train": num_examples, "val": eval_split_size(num_examples),
+           "test": eval_split_size(num_examples)}
   splits = {name: (lambda name=name, n=n: split_examples(name, n, image_size, seed))
             for name, n in sizes.items()}
   return writer.write_dataset(

@@ -20,9 +20,10 @@ TRAIN_32, TRAIN_64 = 30, 12
 
 
 def _written(num_examples, size, seed=0):
-  """scene_seed -> example as written, for both splits of a synthetic dataset."""
+  """(split, scene_seed) -> example as written, for every split of a synthetic dataset."""
   out = {}
-  for split, n in (("train", num_examples), ("test", data_fixtures.eval_split_size(num_examples))):
+  held_out = data_fixtures.eval_split_size(num_examples)
+  for split, n in (("train", num_examples), ("val", held_out), ("test", held_out)):
     for _, ex in data_fixtures.split_examples(split, n, size, seed):
       out[(split, int(ex["scene_seed"]))] = ex
   return out
@@ -59,7 +60,7 @@ def _rows(batch):
 def test_read_back_exactly(request, fixture, num_examples, size, seed):
   config = _config(request.getfixturevalue(fixture), size)
   expected = _written(num_examples, size, seed)
-  for split in ("train", "test"):
+  for split in ("train", "val", "test"):
     dataset, info = pipeline.load_split(config, split, train=False)
     rows = [r for b in pipeline.iterate(dataset, config) for r in _rows(b)]
     assert len(rows) == info.num_examples[split] == sum(s == split for s, _ in expected)
@@ -79,7 +80,8 @@ def test_dataset_info_and_metadata(ds32):
   expected = _written(TRAIN_32, 32)
   assert info.prompts == tuple(sorted({e["prompt"] for e in expected.values()}))
   assert info.tasks == tuple(sorted(data_fixtures.TASK_PRIMITIVES))
-  assert info.num_examples == {"train": TRAIN_32, "test": data_fixtures.eval_split_size(TRAIN_32)}
+  held_out = data_fixtures.eval_split_size(TRAIN_32)
+  assert info.num_examples == {"train": TRAIN_32, "val": held_out, "test": held_out}
   assert info.image_size == (32, 32)
   assert info.metadata["unseen_tasks"] == ["turn off the light switch"]
   assert info.metadata["generator"] == "tests.data_fixtures"
@@ -222,7 +224,8 @@ def test_missing_dir_and_split_messages(ds32, tmp_path):
   (tmp_path / "other").mkdir()
   with pytest.raises(FileNotFoundError, match=r"holds: other"):
     pipeline.load_split(_config(tmp_path, 32), "train")
-  with pytest.raises(ValueError, match=r"split 'validation' .* splits \['test', 'train'\]"):
+  with pytest.raises(ValueError,
+                     match=r"split 'validation' .* splits \['test', 'train', 'val'\]"):
     pipeline.load_split(_config(ds32, 32), "validation")
   with pytest.raises(ValueError, match="data_dir is empty"):
     pipeline.load_split(_config("", 32), "train")

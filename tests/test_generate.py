@@ -6,7 +6,7 @@ import tensorflow_datasets as tfds
 from envs import generate
 from fsjax.data import schema
 
-TINY = generate.GenerateConfig(episodes=2, test_episodes=2, tasks="pick_apple,turn_off_switch",
+TINY = generate.GenerateConfig(episodes=2, test_episodes=2, val_episodes=2, tasks="pick_apple,turn_off_switch",
                                image_size=16, views=2, batch=2, seconds=4.5, seed=3)
 
 
@@ -15,6 +15,8 @@ def test_bad_arguments_fail_clearly():
     generate.check_config(generate.GenerateConfig(tasks="pick_moon"))
   with pytest.raises(ValueError, match="image_size"):
     generate.check_config(generate.GenerateConfig(image_size=4))
+  with pytest.raises(ValueError, match="val_episodes"):
+    generate.check_config(generate.GenerateConfig(val_episodes=-2))
 
 
 @pytest.fixture(scope="module")
@@ -34,12 +36,18 @@ def test_examples_are_deterministic(generator):
 def test_tiny_dataset_roundtrip(tmp_path, generator):
   path = generate.generate(tmp_path, TINY, generator=generator)
   builder = tfds.builder_from_directory(str(path))
-  source = builder.as_data_source("train")
-  assert len(source) > 0
-  for i in range(len(source)):
-    example = schema.validate_example(source[i], i, image_size=16)
-    assert example["prompt"].startswith(example["task"])
-    assert example["goal_fingertips"][:, 2].min() > 0
+  assert set(builder.info.splits) == {"train", "val", "test"}
+  episodes = {}
+  for split in ("train", "val", "test"):
+    source = builder.as_data_source(split)
+    assert len(source) > 0
+    for i in range(len(source)):
+      example = schema.validate_example(source[i], i, image_size=16)
+      assert example["prompt"].startswith(example["task"])
+      assert example["goal_fingertips"][:, 2].min() > 0
+    episodes[split] = {int(source[i]["episode_id"]) for i in range(len(source))}
+  # val holds other episodes than train (of the same seen instances); none is shared.
+  assert not episodes["val"] & (episodes["train"] | episodes["test"])
 
 
 def test_an_empty_split_is_a_clear_error(tmp_path, generator):

@@ -62,11 +62,13 @@ def blob_example(rng: np.random.Generator, index: int) -> dict:
 
 
 def write_blob_dataset(directory, num_train: int, num_test: int, seed: int = 0):
+  """Splits train, val and test (num_test examples each of the last two), each its own draw."""
   def split(name, n):
-    rng = np.random.default_rng([seed, 0 if name == "train" else 1])
+    rng = np.random.default_rng([seed, {"train": 0, "test": 1, "val": 2}[name]])
     return lambda: [(f"{name}_{i:04d}", blob_example(rng, i)) for i in range(n)]
   return writer.write_dataset(directory, "forcesight_sim",
-                              {"train": split("train", num_train), "test": split("test", num_test)},
+                              {"train": split("train", num_train), "val": split("val", num_test),
+                               "test": split("test", num_test)},
                               IMAGE_SIZE, description="learnable blob test data")
 
 
@@ -131,6 +133,23 @@ def test_reference_run_logs_every_step_and_saves_its_config(reference_run):
   assert sorted(p.name for p in (workdir / "checkpoints" / "latest").iterdir()) == [str(NUM_STEPS)]
   assert (workdir / "checkpoints" / "best").is_dir()
   assert list((workdir / "tensorboard").iterdir())
+
+
+def test_checkpoints_are_chosen_on_val_and_reported_on_test(reference_run, env, tmp_path):
+  workdir, proc = reference_run
+  assert "best checkpoint by 'val' loss, reported on 'test'" in proc.stdout
+  logged = [json.loads(l) for l in (workdir / "metrics.jsonl").read_text().splitlines()]
+  assert [r["step"] for r in logged if "val/total" in r] == [20, NUM_STEPS]
+  assert not [k for r in logged for k in r if k.startswith("eval/")]
+  rng = np.random.default_rng(0)
+  no_val = writer.write_dataset(
+      tmp_path / "data", "forcesight_sim",
+      {s: (lambda: [(f"{s}_{i}", blob_example(rng, i)) for i in range(8)]) for s in
+       ("train", "test")}, IMAGE_SIZE)
+  failed = run_train(train_flags(no_val, tmp_path / "run"), env, check=False)
+  assert failed.returncode == 1
+  error = failed.stderr.strip().splitlines()[-1]
+  assert "split 'val' is not in" in error and "--config.data.val_split=test" in error, error
 
 
 def test_learns_beyond_the_train_mean_baseline(dataset, env, tmp_path):

@@ -65,7 +65,11 @@ def base_config() -> ml_collections.ConfigDict:
   d.name = "forcesight_sim"
   d.data_dir = ""                  # '' = the default simulated dataset (generated on first use)
   d.train_split = "train"
-  d.eval_split = "test"
+  d.eval_split = "test"             # the held-out split of the final offline report
+  # The best checkpoint is the one of lowest loss on this split. A split of its own, so that the
+  # reported held-out numbers are not the ones the checkpoint was chosen on ('test' selects on the
+  # held-out split itself, which the released data's two splits leave as the only choice).
+  d.val_split = "val"
   d.batch_size = 8
   d.shuffle = True
   d.num_threads = 4
@@ -84,7 +88,7 @@ def base_config() -> ml_collections.ConfigDict:
   tr.log_every = 100
   tr.eval_every = 5000
   tr.checkpoint_every = 5000
-  tr.eval_batches = 0              # 0 = the whole eval split
+  tr.eval_batches = 0              # 0 = the whole split (val_split in training, eval_split after)
   tr.max_to_keep = 1
 
   c.eval = ev = ml_collections.ConfigDict()

@@ -371,15 +371,18 @@ def main(argv):
   del argv
   from absl import flags  # pylint: disable=g-import-not-at-top
   f = flags.FLAGS
-  splits = {name: roots for name, roots in (("train", f.train), ("test", f.test)) if roots}
+  splits = {name: roots for name, roots in (("train", f.train), ("val", f.val), ("test", f.test))
+            if roots}
   if not splits:
-    raise SystemExit("give --train and/or --test: folders holding transition folders")
+    raise SystemExit("give --train, --val and/or --test: folders holding transition folders")
   print(build(splits, f.out_dir, image_size=f.image_size, overwrite=f.overwrite))
 
 
 if __name__ == "__main__":
   from absl import app, flags  # pylint: disable=g-import-not-at-top
   flags.DEFINE_list("train", [], "Root folder(s) of the training transitions.")
+  flags.DEFINE_list("val", [], "Root folder(s) of validation transitions (choosing checkpoints: "
+                    "train with --config.data.val_split=val).")
   flags.DEFINE_list("test", [], "Root folder(s) of the test transitions.")
   flags.DEFINE_string("out_dir", "", "Where to write forcesight_original/<version>.")
   flags.DEFINE_integer("image_size", 224, "Stored (square) image size.")
