@@ -1,13 +1,14 @@
 """The embedded default: a CPU-sized ForceSight at 64x64 on the small simulated dataset.
 
 Command: python train.py            (this config, the default sim dataset, CPU)
-Runtime: about 10 minutes on 2 CPU cores the first time: data generation (about 4, once),
-  training (about 3.5), the offline evaluation and a 10-episode closed-loop check. The model's
-  size is the dataset's render size (envs.generate's default, 64 px), so rollouts feed the model
-  what training saw, without resizing.
+Runtime: about 7 minutes on 2 CPU cores the first time, venv and install included: data
+  generation (about 2.5, once), training (about 2.4), the offline evaluation and a 10-episode
+  closed-loop check. The model's size is the dataset's render size (envs.generate's default,
+  64 px), so rollouts feed the model what training saw, without resizing.
 Expected: held-out average fingertip distance under half the predict-the-training-mean baseline;
-  measured 0.0414 m vs 0.0929 m (0.45 of it) on 2026-12-16 at commit 4576aeb, fresh clone and
-  cache, alone on a 2-core CPU, 9 min 46 s end to end; closed loop 0/10.
+  measured 0.0455 m vs 0.0943 m (0.48 of it) on 2026-12-18 at commit c8f1480, fresh clone and
+  caches, 6 min 22 s end to end; closed loop 1/10. Seeds 1 and 2 give 0.0407 and 0.0436 m
+  (`experiments/seed_spread.py`).
 """
 from fsjax.configs import common
 
