@@ -95,12 +95,12 @@ def train_and_evaluate(config, workdir: str) -> dict:
   # ----------------------------------------------------------------------------- data
   train_data, info = pipeline.load_split(config, config.data.train_split)
   try:
-    val_data, _ = pipeline.load_split(config, config.data.val_split)
+    val_data, _ = pipeline.load_split(config, config.data.val_split, train=False)
   except ValueError as e:
     raise ValueError(f"{e}. config.data.val_split chooses the best checkpoint; pass "
                      f"--config.data.val_split={config.data.eval_split} to choose it on the "
                      f"held-out split itself") from None
-  eval_data, _ = pipeline.load_split(config, config.data.eval_split)
+  eval_data, _ = pipeline.load_split(config, config.data.eval_split, train=False)
   print(f"Data: {info.data_dir} ({info.num_examples}), {len(info.prompts)} prompts; best "
         f"checkpoint by '{config.data.val_split}' loss, reported on '{config.data.eval_split}'")
 
