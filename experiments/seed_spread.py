@@ -1,16 +1,17 @@
 r"""How much does a trained model's held-out error vary with the seed? train.py at several seeds.
 
-  .venv/bin/python experiments/seed_spread.py                     # the main command, seeds 0-2
+  .venv/bin/python experiments/seed_spread.py                # the main command, seeds 0-2
   .venv/bin/python experiments/seed_spread.py --seeds=0,1,2,3 --max_ratio=0.6 -- \
-      --config.train.num_steps=1600                               # everything after -- goes to train.py
+      --config.train.num_steps=1600                          # what follows -- goes to train.py
 
 Runs `train.py --config.seed=S --workdir=WORKDIR/seed_S` once per seed, in turn, with the closed
 loop off unless `--closed_loop`, reads each run's offline_report.json and prints the held-out
 metric against the predict-the-training-mean baseline, per seed and as mean, standard deviation,
-min and max. On the 2-core CPU each seed of the main command takes about 4 minutes once the default
-dataset exists (the first seed generates it, 2 more). The `tiny` config's fingertip distance spans
-0.040-0.054 m over seeds 0-2 against a 0.094 m baseline (experiments/PERF.md, 2026-12-18), so
-one run cannot tell a regression of a few millimetres from the seed.
+min and max (with `--closed_loop`, also each run's closed-loop successes, from its
+closed_loop.jsonl). On the 2-core CPU each seed of the main command takes about 2.5 minutes once
+the default dataset exists (the first seed generates it, 2.5 more). The `tiny` config's fingertip
+distance spans 0.041-0.046 m over seeds 0-2 against a 0.094 m baseline (experiments/PERF.md,
+2026-12-18), so one run cannot tell a regression of a few millimetres from the seed.
 
 `--max_ratio` makes it a regression check: exit status 1 when the mean of model / baseline over
 the seeds is above it. A seed whose run fails is reported with the end of its stderr and also
@@ -36,14 +37,6 @@ METRICS = ("fingertip_distance", "applied_force_rmse", "grip_force_rmse", "width
            "yaw_rmse")
 STDERR_TAIL = 2000
 
-_SEEDS = flags.DEFINE_list("seeds", ["0", "1", "2"], "config.seed of each run")
-_WORKDIR = flags.DEFINE_string("workdir", "runs/seed_spread", "one seed_S folder per seed")
-_METRIC = flags.DEFINE_enum("metric", "fingertip_distance", METRICS,
-                            "held-out metric of the 'all' row of the offline report")
-_MAX_RATIO = flags.DEFINE_float("max_ratio", None,
-                                "exit 1 when the mean model / baseline ratio is above this")
-_CLOSED_LOOP = flags.DEFINE_bool("closed_loop", False,
-                                 "keep train.py's closed-loop evaluation (config.eval)")
 
 
 def parse_seeds(values) -> list:
@@ -68,12 +61,17 @@ def train_command(seed: int, workdir: pathlib.Path, train_args, closed_loop: boo
   return args if closed_loop else args + ["--config.eval.rollouts_per_task=0"]
 
 
-def read_report(workdir: pathlib.Path, metric: str) -> dict:
-  """The 'all' row's metric for the model and the baseline, and the checkpoint it came from."""
+def read_report(workdir: pathlib.Path, metric: str, closed_loop: bool) -> dict:
+  """The 'all' row's metric for the model and the baseline, the checkpoint it came from and, with
+  `closed_loop`, the episodes of train.py's closed-loop check and how many succeeded."""
   report = json.loads((workdir / "offline_report.json").read_text())
-  return {"model": float(report["model"]["all"][metric]),
-          "baseline": float(report["baseline"]["all"][metric]),
-          "best_step": report.get("best_step")}
+  row = {"model": float(report["model"]["all"][metric]),
+         "baseline": float(report["baseline"]["all"][metric]),
+         "best_step": report.get("best_step"), "successes": None, "episodes": None}
+  if closed_loop:
+    episodes = [json.loads(l) for l in (workdir / "closed_loop.jsonl").read_text().splitlines()]
+    row |= {"successes": sum(bool(e["success"]) for e in episodes), "episodes": len(episodes)}
+  return row
 
 
 def summarise(rows: list) -> dict:
@@ -91,30 +89,47 @@ def summarise(rows: list) -> dict:
 
 
 def format_table(metric: str, rows: list, failures: dict, summary: dict) -> str:
-  lines = [f"| seed | {metric} | baseline | model / baseline | best step | minutes |",
-           "|---:|---:|---:|---:|---:|---:|"]
+  lines = [f"| seed | {metric} | baseline | model / baseline | best step | closed loop | minutes |",
+           "|---:|---:|---:|---:|---:|---:|---:|"]
   for r in rows:
+    loop = f"{r['successes']}/{r['episodes']}" if r["episodes"] is not None else "-"
     lines.append(f"| {r['seed']} | {r['model']:.4f} | {r['baseline']:.4f} | "
-                 f"{r['model'] / r['baseline']:.3f} | {r['best_step']} | {r['minutes']:.1f} |")
+                 f"{r['model'] / r['baseline']:.3f} | {r['best_step']} | {loop} | "
+                 f"{r['minutes']:.1f} |")
   for seed in failures:
-    lines.append(f"| {seed} | failed | | | | |")
+    lines.append(f"| {seed} | failed | | | | | |")
   if summary:
     lines.append(f"\nover {summary['runs']} seeds: mean {summary['mean']:.4f}, std "
                  f"{summary['std']:.4f}, min {summary['min']:.4f}, max {summary['max']:.4f} "
                  f"(baseline {summary['mean_baseline']:.4f}); mean model / baseline "
                  f"{summary['mean_ratio']:.3f}")
+    loops = [r for r in rows if r["episodes"] is not None]
+    if loops:
+      lines.append(f"closed loop: {sum(r['successes'] for r in loops)} of "
+                   f"{sum(r['episodes'] for r in loops)} episodes succeeded")
   return "\n".join(lines)
 
 
+def _define_flags():
+  """Flags exist only when run as a script, so that tests can import the functions."""
+  flags.DEFINE_list("seeds", ["0", "1", "2"], "config.seed of each run")
+  flags.DEFINE_string("workdir", "runs/seed_spread", "one seed_S folder per seed")
+  flags.DEFINE_enum("metric", "fingertip_distance", METRICS,
+                    "held-out metric of the 'all' row of the offline report")
+  flags.DEFINE_float("max_ratio", None, "exit 1 when the mean model / baseline ratio is above this")
+  flags.DEFINE_bool("closed_loop", False, "keep train.py's closed-loop evaluation (config.eval)")
+
+
 def main(argv):
+  FLAGS = flags.FLAGS
   train_args = argv[1:]  # what followed `--`
   try:
-    seeds = parse_seeds(_SEEDS.value)
-    commands = {s: train_command(s, pathlib.Path(_WORKDIR.value).resolve() / f"seed_{s}",
-                                 train_args, _CLOSED_LOOP.value) for s in seeds}
+    seeds = parse_seeds(FLAGS.seeds)
+    commands = {s: train_command(s, pathlib.Path(FLAGS.workdir).resolve() / f"seed_{s}",
+                                 train_args, FLAGS.closed_loop) for s in seeds}
   except ValueError as e:
     raise app.UsageError(str(e)) from e
-  root = pathlib.Path(_WORKDIR.value).resolve()
+  root = pathlib.Path(FLAGS.workdir).resolve()
   root.mkdir(parents=True, exist_ok=True)
   rows, failures = [], {}
   for seed, command in commands.items():
@@ -127,29 +142,31 @@ def main(argv):
     try:
       if proc.returncode != 0:
         raise RuntimeError(f"train.py exited with status {proc.returncode}")
-      row = read_report(workdir, _METRIC.value) | {"seed": seed, "minutes": minutes}
+      row = read_report(workdir, FLAGS.metric, FLAGS.closed_loop) | {"seed": seed,
+                                                                     "minutes": minutes}
     except (RuntimeError, OSError, KeyError, ValueError) as e:
       failures[seed] = f"{e}\n{proc.stderr[-STDERR_TAIL:]}"
       print(f"seed {seed} failed after {minutes:.1f} min: {failures[seed]}", file=sys.stderr,
             flush=True)
       continue
     rows.append(row)
-    print(f"seed {seed}: {_METRIC.value} {row['model']:.4f} (baseline {row['baseline']:.4f}) "
+    print(f"seed {seed}: {FLAGS.metric} {row['model']:.4f} (baseline {row['baseline']:.4f}) "
           f"in {minutes:.1f} min", flush=True)
   summary = summarise(rows)
-  print(format_table(_METRIC.value, rows, failures, summary))
+  print(format_table(FLAGS.metric, rows, failures, summary))
   verdict = None
-  if _MAX_RATIO.value is not None and summary:
-    verdict = summary["mean_ratio"] <= _MAX_RATIO.value
+  if FLAGS.max_ratio is not None and summary:
+    verdict = summary["mean_ratio"] <= FLAGS.max_ratio
     print(f"mean model / baseline {summary['mean_ratio']:.3f} "
-          f"{'<=' if verdict else '>'} --max_ratio={_MAX_RATIO.value}: "
+          f"{'<=' if verdict else '>'} --max_ratio={FLAGS.max_ratio}: "
           f"{'pass' if verdict else 'FAIL'}")
   (root / "seed_spread.json").write_text(json.dumps(
-      {"metric": _METRIC.value, "train_args": train_args, "rows": rows, "summary": summary,
-       "failures": failures, "max_ratio": _MAX_RATIO.value, "passed": verdict}, indent=2))
+      {"metric": FLAGS.metric, "train_args": train_args, "rows": rows, "summary": summary,
+       "failures": failures, "max_ratio": FLAGS.max_ratio, "passed": verdict}, indent=2))
   if failures or verdict is False or not rows:
     sys.exit(1)
 
 
 if __name__ == "__main__":
+  _define_flags()
   app.run(main)

@@ -340,3 +340,30 @@ def test_seed_spread_reports_each_seed_and_gates_on_their_mean(dataset, env, ref
   assert failed.returncode == 1 and "| 2 | failed |" in failed.stdout
   assert "unknown config key" in failed.stderr
   assert json.loads((root / "seed_spread.json").read_text())["failures"].keys() == {"2"}
+
+
+def test_seed_spread_counts_closed_loop_successes_and_summarises(tmp_path):
+  from experiments import seed_spread
+  report = {"model": {"all": {"fingertip_distance": 0.04}},
+            "baseline": {"all": {"fingertip_distance": 0.08}}, "best_step": 800}
+  (tmp_path / "offline_report.json").write_text(json.dumps(report))
+  (tmp_path / "closed_loop.jsonl").write_text(
+      "\n".join(json.dumps({"success": s}) for s in (True, False, True)))
+  row = seed_spread.read_report(tmp_path, "fingertip_distance", closed_loop=True)
+  assert row == {"model": 0.04, "baseline": 0.08, "best_step": 800, "successes": 2,
+                 "episodes": 3}
+  offline_only = seed_spread.read_report(tmp_path, "fingertip_distance", closed_loop=False)
+  assert offline_only["episodes"] is None
+  rows = [row | {"seed": 0, "minutes": 1.0},
+          offline_only | {"seed": 1, "model": 0.06, "minutes": 1.0}]
+  summary = seed_spread.summarise(rows)
+  assert summary["mean"] == pytest.approx(0.05) and summary["std"] == pytest.approx(0.01 * 2 ** 0.5)
+  assert summary["mean_ratio"] == pytest.approx(0.625)
+  table = seed_spread.format_table("fingertip_distance", rows, {2: "boom"}, summary)
+  assert "| 0 | 0.0400 | 0.0800 | 0.500 | 800 | 2/3 |" in table
+  assert "| 1 | 0.0600 | 0.0800 | 0.750 | 800 | - |" in table and "| 2 | failed |" in table
+  assert "closed loop: 2 of 3 episodes succeeded" in table
+  with pytest.raises(ValueError, match="distinct"):
+    seed_spread.parse_seeds(["1", "1"])
+  with pytest.raises(ValueError, match="set per seed"):
+    seed_spread.train_command(0, tmp_path, ["--config.seed=3"], closed_loop=False)
