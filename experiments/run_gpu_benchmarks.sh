@@ -6,7 +6,8 @@
 # Runs 1 and 3 (the two profiles the unmet targets need) fit one 10-minute device call, as do
 # runs 1-2; pass run numbers to go on from there in a later call. Run 10 is run 1 without the
 # cuDNN-attention rows, and run 11 is run 3 at batch 4096 only, each for a call with under 5
-# minutes of device time left.
+# minutes of device time left. Runs 12 and 13 are the two profiles alone (one program each: the
+# step's traced kernels, what Done-when asks for) for a call with about 5 minutes: `12,13`.
 # The device image lacks MuJoCo, MJX, tfds and grain: install the wheels of ../shared/device/
 # wheels.sh first (its printed prelude). Run 9 (MuJoCo Warp against MJX-JAX) also needs warp-lang,
 # which travels in two parts: experiments/warp_kit.sh.
@@ -29,6 +30,8 @@ runs=(
   "420 physics_warp python3 experiments/bench_physics.py --impls=jax,warp --batches=4096,8192 --solvers=6:6,6:2 --trace_batches=4096"
   "220 train_profile_short python3 -m experiments.bench_train --batches=64 --dtypes=bfloat16 --attention=xla --conv_impls=lax,matmul --scan_blocks --notorch --profile_batches=64 --steps=6 --warmup=2"
   "200 physics_profile_short python3 experiments/bench_physics.py --batches=4096 --solvers=6:6,6:2 --trace_batches=4096"
+  "150 train_profile_min python3 -m experiments.bench_train --batches=64 --dtypes=bfloat16 --attention=xla --conv_impls=lax --scan_blocks --notorch --profile_batches=64 --steps=4 --warmup=1"
+  "130 physics_profile_min python3 experiments/bench_physics.py --batches=4096 --solvers=6:6 --trace_batches=4096 --repeats=2"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"
