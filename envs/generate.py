@@ -8,8 +8,8 @@ start views, frames of the arm on its way to that keyframe from a randomised (of
 start pose, and the goal (fingertips, applied force) is expressed in each view's camera frame.
 Frames are re-rendered from their recorded joint positions, so a rollout keeps no images.
 Splits: `train` and `val` use seen object instances (`val` other episodes than `train`'s, for
-choosing checkpoints), `test` unseen ones, so that the held-out numbers are not the ones a checkpoint
-was chosen on. Examples whose goal falls outside the view are dropped (the original's filter).
+choosing checkpoints), `test` unseen ones, so that the held-out numbers are not the ones a
+checkpoint was chosen on. Examples whose goal falls outside the view are dropped (the original's filter).
 Output is deterministic given --seed.
 """
 import dataclasses

@@ -2,8 +2,9 @@
 
 `write_synthetic_dataset(dir, num_examples, image_size, seed)` writes split 'train' with
 `num_examples` examples and splits 'val' and 'test' with max(2, num_examples // 3) each, named
-'forcesight_sim' (the default `config.data.name`), and returns the dataset folder. `synthetic_example(rng, i, ...)`
-makes one example, so tests can compare what they read with what was written.
+'forcesight_sim' (the default `config.data.name`), and returns the dataset folder.
+`synthetic_example(rng, i, ...)` makes one example, so tests can compare what they read with what
+was written.
 
 `TINY_RUN` is the one tiny train-then-roll-out run that test_rollout and test_table2 both make.
 """

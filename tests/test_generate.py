@@ -6,8 +6,9 @@ import tensorflow_datasets as tfds
 from envs import generate
 from fsjax.data import schema
 
-TINY = generate.GenerateConfig(episodes=2, test_episodes=2, val_episodes=2, tasks="pick_apple,turn_off_switch",
-                               image_size=16, views=2, batch=2, seconds=4.5, seed=3)
+TINY = generate.GenerateConfig(episodes=2, test_episodes=2, val_episodes=2,
+                               tasks="pick_apple,turn_off_switch", image_size=16, views=2, batch=2,
+                               seconds=4.5, seed=3)
 
 
 def test_bad_arguments_fail_clearly():

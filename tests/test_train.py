@@ -144,7 +144,7 @@ def test_checkpoints_are_chosen_on_val_and_reported_on_test(reference_run, env, 
   rng = np.random.default_rng(0)
   no_val = writer.write_dataset(
       tmp_path / "data", "forcesight_sim",
-      {s: (lambda: [(f"{s}_{i}", blob_example(rng, i)) for i in range(8)]) for s in
+      {s: (lambda s=s: [(f"{s}_{i}", blob_example(rng, i)) for i in range(8)]) for s in
        ("train", "test")}, IMAGE_SIZE)
   failed = run_train(train_flags(no_val, tmp_path / "run"), env, check=False)
   assert failed.returncode == 1
