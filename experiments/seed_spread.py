@@ -21,22 +21,24 @@ stopped; pass a new `--workdir` to start afresh. The table and every seed's numb
 written to WORKDIR/seed_spread.json.
 """
 import json
-import math
 import os
 import pathlib
+import statistics
 import subprocess
 import sys
 import time
 
-from absl import app
-from absl import flags
-
 REPO = pathlib.Path(__file__).resolve().parents[1]
-# The offline metrics where lower is better, so that model / baseline < 1 means better than it.
-METRICS = ("fingertip_distance", "applied_force_rmse", "grip_force_rmse", "width_rmse",
-           "yaw_rmse")
-STDERR_TAIL = 2000
+sys.path.insert(0, str(REPO))
 
+from absl import app  # noqa: E402
+from absl import flags  # noqa: E402
+
+from fsjax import evaluate  # noqa: E402
+
+# The offline report's metrics where lower is better, so that model / baseline < 1 means better.
+METRICS = tuple(key for key, _, _ in evaluate.COLUMNS if key != "primitive_correct")
+STDERR_TAIL = 2000
 
 
 def parse_seeds(values) -> list:
@@ -79,13 +81,11 @@ def summarise(rows: list) -> dict:
   if not rows:
     return {}
   values = [r["model"] for r in rows]
-  ratios = [r["model"] / r["baseline"] for r in rows]
-  mean = sum(values) / len(values)
-  std = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1)) if len(values) > 1 \
-      else 0.0
-  return {"runs": len(rows), "mean": mean, "std": std, "min": min(values), "max": max(values),
-          "mean_baseline": sum(r["baseline"] for r in rows) / len(rows),
-          "mean_ratio": sum(ratios) / len(ratios)}
+  return {"runs": len(rows), "mean": statistics.mean(values),
+          "std": statistics.stdev(values) if len(values) > 1 else 0.0,
+          "min": min(values), "max": max(values),
+          "mean_baseline": statistics.mean(r["baseline"] for r in rows),
+          "mean_ratio": statistics.mean(r["model"] / r["baseline"] for r in rows)}
 
 
 def format_table(metric: str, rows: list, failures: dict, summary: dict) -> str:
@@ -123,13 +123,12 @@ def _define_flags():
 def main(argv):
   FLAGS = flags.FLAGS
   train_args = argv[1:]  # what followed `--`
+  root = pathlib.Path(FLAGS.workdir).resolve()
   try:
-    seeds = parse_seeds(FLAGS.seeds)
-    commands = {s: train_command(s, pathlib.Path(FLAGS.workdir).resolve() / f"seed_{s}",
-                                 train_args, FLAGS.closed_loop) for s in seeds}
+    workdirs = {s: root / f"seed_{s}" for s in parse_seeds(FLAGS.seeds)}
+    commands = {s: train_command(s, w, train_args, FLAGS.closed_loop) for s, w in workdirs.items()}
   except ValueError as e:
     raise app.UsageError(str(e)) from e
-  root = pathlib.Path(FLAGS.workdir).resolve()
   root.mkdir(parents=True, exist_ok=True)
   rows, failures = [], {}
   for seed, command in commands.items():
@@ -138,7 +137,7 @@ def main(argv):
     proc = subprocess.run(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                           text=True, env=dict(os.environ))
     minutes = (time.perf_counter() - start) / 60
-    workdir = root / f"seed_{seed}"
+    workdir = workdirs[seed]
     try:
       if proc.returncode != 0:
         raise RuntimeError(f"train.py exited with status {proc.returncode}")
