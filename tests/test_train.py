@@ -18,6 +18,9 @@ import pytest
 
 from fsjax.data import writer
 
+sys.path.insert(0, os.path.dirname(__file__))
+import data_fixtures  # noqa: E402
+
 REPO = pathlib.Path(__file__).resolve().parents[1]
 IMAGE_SIZE = 64
 NUM_STEPS = 40
@@ -64,7 +67,7 @@ def blob_example(rng: np.random.Generator, index: int) -> dict:
 def write_blob_dataset(directory, num_train: int, num_test: int, seed: int = 0):
   """Splits train, val and test (num_test examples each of the last two), each its own draw."""
   def split(name, n):
-    rng = np.random.default_rng([seed, {"train": 0, "test": 1, "val": 2}[name]])
+    rng = np.random.default_rng([seed, data_fixtures.SPLIT_STREAMS[name]])
     return lambda: [(f"{name}_{i:04d}", blob_example(rng, i)) for i in range(n)]
   return writer.write_dataset(directory, "forcesight_sim",
                               {"train": split("train", num_train), "val": split("val", num_test),
