@@ -206,7 +206,7 @@ def generate(out_dir, config: GenerateConfig = DEFAULT, overwrite: bool = False,
   # (split, seen 0 / unseen 1 instances, episodes, first episode id): disjoint episode ids.
   plan = [("train", 0, config.episodes, 0), ("val", 0, val, 20_000_000),
           ("test", 1, test, 10_000_000)]
-  plan = [p for p in plan if p[2] > 0]
+  plan = [p for p in plan if p[0] != "val" or p[2] > 0]  # val_episodes=0: no val split
   splits = {}
   with tqdm.tqdm(total=sum(p[2] for p in plan), desc="expert episodes", unit="ep") as bar:
     for split, split_id, count, offset in plan:
