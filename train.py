@@ -76,7 +76,7 @@ def train_and_evaluate(config, workdir: str) -> dict:
   import numpy as np
   from tqdm import tqdm
 
-  from fsjax import evaluate, train_lib
+  from fsjax import checkpoints, evaluate, train_lib
   from fsjax.data import pipeline
   from fsjax.models import forcesight, text
 
@@ -122,8 +122,8 @@ def train_and_evaluate(config, workdir: str) -> dict:
       state_sharding)
 
   # ----------------------------------------------------------------------------- checkpoint / resume
-  checkpoints = train_lib.Checkpoints(workdir, config)
-  restored = checkpoints.restore_latest(abstract_state)
+  run_checkpoints = checkpoints.Checkpoints(workdir, config)
+  restored = run_checkpoints.restore_latest(abstract_state)
   if restored is None:
     state = jax.jit(lambda: train_lib.create_state(config, optimizer),
                     out_shardings=state_sharding)()
@@ -174,7 +174,7 @@ def train_and_evaluate(config, workdir: str) -> dict:
       if bad:
         raise train_lib.NonFiniteLossError(
             f"non-finite loss ({bad[1]}) at step {bad[0]}; stopping. The last good checkpoint is "
-            f"step {checkpoints.latest.latest_step()} in {workdir}/checkpoints/latest")
+            f"step {run_checkpoints.latest.latest_step()} in {workdir}/checkpoints/latest")
       logged = {k: float(np.mean([m[k] for _, m in history])) for k in history[-1][1]}
       logged |= {"train/img_per_s": throughput.rate(),
                  "train/learning_rate": float(learning_rate(step))}
@@ -187,17 +187,17 @@ def train_and_evaluate(config, workdir: str) -> dict:
         writer.scalars(step, {f"val/{k}": v for k, v in result.loss.items()}
                        | {f"val/{k}": v for k, v in summary.items() if k != "count"})
         writer.images(step, "val/affordance", train_lib.affordance_overlay(*result.images))
-        checkpoints.save_best(step, state, {"batches_consumed": step}, result.loss["total"])
+        run_checkpoints.save_best(step, state, {"batches_consumed": step}, result.loss["total"])
       if do_checkpoint:
-        checkpoints.save_latest(step, state, {"batches_consumed": step})
+        run_checkpoints.save_latest(step, state, {"batches_consumed": step})
   finally:
     progress.close()
-    checkpoints.wait()
+    run_checkpoints.wait()
     writer.close()
 
   # ----------------------------------------------------------------------------- final eval + summary
-  checkpoints.close()
-  params, best_step = train_lib.load_params(workdir, config, "best")
+  run_checkpoints.close()
+  params, best_step = checkpoints.load_params(workdir, config, "best")
   params = jax.device_put(params, repl)
   report = evaluate.offline_report(config, run_eval(params, eval_data), info)
   print(f"\nOffline evaluation of the best checkpoint (step {best_step}) on "

@@ -168,16 +168,16 @@ class VideoSaver:
 
 def load_checkpoint(workdir: str, requested_config=None, data_dir: str = "", which: str = "best"):
   """(config, params) of a checkpoint; a requested config whose model differs is a ValueError."""
-  from fsjax import train_lib  # pylint: disable=g-import-not-at-top
-  config = train_lib.load_checkpoint_config(workdir, which)
+  from fsjax import checkpoints  # pylint: disable=g-import-not-at-top
+  config = checkpoints.load_checkpoint_config(workdir, which)
   if requested_config is not None:
-    mismatch = train_lib.model_config_mismatch(config.model, requested_config.model)
+    mismatch = checkpoints.model_config_mismatch(config.model, requested_config.model)
     if mismatch:
       raise ValueError(f"the checkpoint in {workdir} does not match the requested model: "
                        f"{mismatch}")
   if data_dir:
     config.data.data_dir = data_dir
-  params, _ = train_lib.load_params(workdir, config, which)
+  params, _ = checkpoints.load_params(workdir, config, which)
   return config, params
 
 

@@ -157,7 +157,7 @@ def run(out: str, quick: bool, settings: dict) -> list:
   from envs import rollout as rollout_lib  # pylint: disable=g-import-not-at-top
   from envs import env as env_lib  # pylint: disable=g-import-not-at-top
   from experiments import evaluate_policy  # pylint: disable=g-import-not-at-top
-  from fsjax import train_lib  # pylint: disable=g-import-not-at-top
+  from fsjax import checkpoints  # pylint: disable=g-import-not-at-top
   from fsjax.models import text  # pylint: disable=g-import-not-at-top
   s = settings
   os.makedirs(out, exist_ok=True)
@@ -195,7 +195,7 @@ def run(out: str, quick: bool, settings: dict) -> list:
         print(f"\n=== {name}: training in {workdir}", flush=True)
         reports[workdir_name] = train.train_and_evaluate(config, workdir)
       report = reports[workdir_name]
-      params, _ = train_lib.load_params(workdir, config, "best")
+      params, _ = checkpoints.load_params(workdir, config, "best")
       rollout = episodes_lib.rollout_for(config, rc, encoder)[0]  # one per architecture
       print(f"=== {name}: closed loop, {s['trials']} trial(s) x {len(tasks)} task(s)", flush=True)
       summary, records[name] = evaluate_policy.evaluate(

@@ -86,20 +86,20 @@ def evaluate_checkpoint(workdir: str, split: str = "test", data_dir: str = "",
   """Restores `which` checkpoint of `workdir` and returns its offline report on `split`."""
   import jax
 
-  from fsjax import train_lib
+  from fsjax import checkpoints, train_lib
   from fsjax.data import pipeline
   from fsjax.models import forcesight, text
 
-  saved = train_lib.load_checkpoint_config(workdir, which)
+  saved = checkpoints.load_checkpoint_config(workdir, which)
   config = saved
   if requested_config is not None:
-    mismatch = train_lib.model_config_mismatch(saved.model, requested_config.model)
+    mismatch = checkpoints.model_config_mismatch(saved.model, requested_config.model)
     if mismatch:
       raise ValueError(f"the checkpoint in {workdir} does not match the requested model: "
                        f"{mismatch}")
   if data_dir:
     config.data.data_dir = data_dir
-  params, step = train_lib.load_params(workdir, config, which)
+  params, step = checkpoints.load_params(workdir, config, which)
   mesh = train_lib.make_mesh()
   repl, data_sharding = train_lib.replicated(mesh), train_lib.batch_sharding(mesh)
   dataset, info = pipeline.load_split(config, split, train=False)

@@ -1,10 +1,7 @@
-"""The pieces of the trainer: train state, jitted train/eval steps, checkpoints and metric writers.
+"""The pieces of the trainer: train state, jitted train/eval steps and metric writers.
 
-train.py reads top to bottom and calls into this file; fsjax/evaluate.py reuses the eval pieces.
-
-Checkpoints (Orbax) live under `<workdir>/checkpoints/{latest,best}`. Each step folder holds three
-items: `state` (TrainState), `data` (the train iterator's position, JSON) and `config` (the resolved
-config, JSON), so a checkpoint describes itself. `<workdir>/config.json` holds the same config.
+train.py reads top to bottom and calls into this file; fsjax/evaluate.py reuses the eval pieces,
+and fsjax/checkpoints.py saves and restores the state.
 """
 from __future__ import annotations
 
@@ -20,7 +17,6 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
-import orbax.checkpoint as ocp
 from jax.sharding import NamedSharding, PartitionSpec
 
 from fsjax import goals, losses, metrics
@@ -45,22 +41,6 @@ class NonFiniteLossError(RuntimeError):
 
 # ---------------------------------------------------------------------------------------------
 # Config, optimizer, state.
-
-
-def config_to_json(config: ml_collections.ConfigDict) -> Dict[str, Any]:
-  """A resolved config as plain JSON-able python (tuples become lists)."""
-  return json.loads(config.to_json_best_effort())
-
-
-def config_from_json(data: Mapping[str, Any]) -> ml_collections.ConfigDict:
-  """Inverse of config_to_json: lists go back to tuples, as config files write them."""
-  def fix(x):
-    if isinstance(x, dict):
-      return {k: fix(v) for k, v in x.items()}
-    if isinstance(x, list):
-      return tuple(fix(v) for v in x)
-    return x
-  return ml_collections.ConfigDict(fix(dict(data)))
 
 
 SCHEDULES = ("constant", "cosine")
@@ -267,128 +247,6 @@ def first_non_finite(history: list) -> Optional[Tuple[int, float]]:
     if not math.isfinite(loss):
       return step, loss
   return None
-
-
-# ---------------------------------------------------------------------------------------------
-# Checkpoints.
-
-
-class Checkpoints:
-  """The latest checkpoint (every checkpoint_every steps) and the best one by validation loss."""
-
-  ITEMS = ("state", "data", "config")
-
-  def __init__(self, workdir: str, config: ml_collections.ConfigDict, read_only: bool = False):
-    root = os.path.abspath(os.path.join(workdir, "checkpoints"))
-    self.config_json = config_to_json(config)
-
-    def manager(name, **kw):
-      options = ocp.CheckpointManagerOptions(max_to_keep=max(1, config.train.max_to_keep),
-                                             create=not read_only, read_only=read_only, **kw)
-      return ocp.CheckpointManager(os.path.join(root, name), options=options,
-                                   item_names=self.ITEMS)
-
-    self.latest = manager("latest")
-    self.best = manager("best", best_fn=lambda m: m["val_loss"], best_mode="min")
-    if not read_only:
-      with open(os.path.join(workdir, "config.json"), "w") as f:
-        json.dump(self.config_json, f, indent=2, sort_keys=True)
-
-  def _args(self, state, data_position):
-    return ocp.args.Composite(state=ocp.args.StandardSave(state),
-                              data=ocp.args.JsonSave(data_position),
-                              config=ocp.args.JsonSave(self.config_json))
-
-  def save_latest(self, step: int, state: TrainState, data_position) -> None:
-    if self.latest.latest_step() != step:
-      self.latest.save(step, args=self._args(state, data_position))
-
-  def best_val_loss(self) -> float:
-    step = self.best.best_step()
-    if step is None:
-      return math.inf
-    for info in self.best._checkpoints:  # pylint: disable=protected-access
-      if info.step == step and info.metrics:
-        return float(info.metrics["val_loss"])
-    return math.inf
-
-  def save_best(self, step: int, state: TrainState, data_position, val_loss: float) -> bool:
-    """Saves only when `val_loss` beats the best so far; returns whether it did."""
-    if not val_loss < self.best_val_loss():
-      return False
-    self.best.save(step, args=self._args(state, data_position), metrics={"val_loss": val_loss},
-                   force=True)
-    return True
-
-  def restore_latest(self, abstract_state: TrainState):
-    """-> (state, data position) of the latest checkpoint, or None when there is none."""
-    step = self.latest.latest_step()
-    if step is None:
-      return None
-    restored = self.latest.restore(step, args=ocp.args.Composite(
-        state=ocp.args.StandardRestore(abstract_state), data=ocp.args.JsonRestore()))
-    return restored.state, restored.data
-
-  def wait(self) -> None:
-    self.latest.wait_until_finished()
-    self.best.wait_until_finished()
-
-  def close(self) -> None:
-    self.latest.close()
-    self.best.close()
-
-
-def _checkpoint_step_dir(workdir: str, which: str) -> Tuple[ocp.CheckpointManager, int]:
-  path = os.path.abspath(os.path.join(workdir, "checkpoints", which))
-  if not os.path.isdir(path):
-    raise FileNotFoundError(f"no {which} checkpoint under {workdir} (expected {path})")
-  manager = ocp.CheckpointManager(path, options=ocp.CheckpointManagerOptions(read_only=True),
-                                  item_names=Checkpoints.ITEMS)
-  step = manager.best_step() if which == "best" else manager.latest_step()
-  if step is None:
-    step = manager.latest_step()
-  if step is None:
-    raise FileNotFoundError(f"{path} holds no finished checkpoint")
-  return manager, step
-
-
-def load_checkpoint_config(workdir: str, which: str = "best") -> ml_collections.ConfigDict:
-  manager, step = _checkpoint_step_dir(workdir, which)
-  data = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore())).config
-  return config_from_json(data)
-
-
-def load_params(workdir: str, config: ml_collections.ConfigDict, which: str = "best"):
-  """Params of the `which` ('best' or 'latest') checkpoint, restored to `config`'s model shapes.
-
-  Raises ValueError when the checkpoint's model does not match `config.model`.
-  """
-  manager, step = _checkpoint_step_dir(workdir, which)
-  saved = config_from_json(manager.restore(
-      step, args=ocp.args.Composite(config=ocp.args.JsonRestore())).config)
-  mismatch = model_config_mismatch(saved.model, config.model)
-  if mismatch:
-    raise ValueError(f"the checkpoint in {workdir} was trained with a different model: {mismatch}")
-  abstract = jax.eval_shape(lambda: create_state(config, make_optimizer(config)))
-  state = manager.restore(step, args=ocp.args.Composite(
-      state=ocp.args.StandardRestore(abstract))).state
-  return state.params, step
-
-
-# Model keys that pick how the same function of the same params is computed: a checkpoint serves
-# any of their values (and one saved before a key existed).
-IMPLEMENTATION_KEYS = ("attention_impl", "conv_impl", "remat")
-
-
-def model_config_mismatch(saved: ml_collections.ConfigDict,
-                          requested: ml_collections.ConfigDict) -> str:
-  """'' when equal, else 'key: saved vs requested' for each differing model key (other than
-  IMPLEMENTATION_KEYS)."""
-  a, b = config_to_json(saved), config_to_json(requested)
-  diffs = [f"model.{k}: checkpoint {a.get(k)!r} vs requested {b.get(k)!r}"
-           for k in sorted(set(a) | set(b))
-           if a.get(k) != b.get(k) and k not in IMPLEMENTATION_KEYS]
-  return "; ".join(diffs)
 
 
 # ---------------------------------------------------------------------------------------------

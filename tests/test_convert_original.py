@@ -9,7 +9,7 @@ transformers = pytest.importorskip("transformers")
 from tokenizers import Tokenizer, models, pre_tokenizers, processors  # noqa: E402
 
 from experiments import torch_reference as ref  # noqa: E402
-from fsjax import train_lib  # noqa: E402
+from fsjax import checkpoints  # noqa: E402
 from fsjax.models import forcesight, t5  # noqa: E402
 from fsjax.weights import convert_original as conv  # noqa: E402
 
@@ -50,8 +50,8 @@ def converted(tmp_path_factory):
   _tiny_t5(root / "t5")
   conv.convert(str(root / "model_best.pth"), str(root / "out"), t5_path=str(root / "t5"),
                max_text_length=16)
-  config = train_lib.load_checkpoint_config(str(root / "out"))
-  params, step = train_lib.load_params(str(root / "out"), config)
+  config = checkpoints.load_checkpoint_config(str(root / "out"))
+  params, step = checkpoints.load_params(str(root / "out"), config)
   return model, config, params, step
 
 

@@ -20,7 +20,7 @@ from envs import episodes as episodes_lib
 from envs import rollout as rollout_lib
 from envs import tasks
 from experiments import evaluate_policy, table2
-from fsjax import train_lib
+from fsjax import checkpoints
 
 
 def tiny_config(data_dir):
@@ -42,7 +42,7 @@ def trained(tmp_path_factory):
   config = tiny_config(data_dir)
   workdir = os.fspath(root / "run")
   report = train.train_and_evaluate(config, workdir)
-  params, _ = train_lib.load_params(workdir, config)
+  params, _ = checkpoints.load_params(workdir, config)
   return config, params, workdir, report
 
 

@@ -283,16 +283,16 @@ def test_bad_flags_give_a_one_line_error(flag, env, tmp_path):
 def test_checkpoints_serve_any_implementation_of_their_model():
   import copy
 
-  from fsjax import train_lib
+  from fsjax import checkpoints
   from fsjax.configs import tiny
   saved = tiny.get_config().model
   requested = copy.deepcopy(saved)
   requested.attention_impl, requested.conv_impl, requested.remat = "cudnn", "matmul", True
-  assert train_lib.model_config_mismatch(saved, requested) == ""
+  assert checkpoints.model_config_mismatch(saved, requested) == ""
   del saved.conv_impl  # a checkpoint saved before the key existed
-  assert train_lib.model_config_mismatch(saved, requested) == ""
+  assert checkpoints.model_config_mismatch(saved, requested) == ""
   requested.decoder_channels = (8, 4, 2)
-  assert "decoder_channels" in train_lib.model_config_mismatch(saved, requested)
+  assert "decoder_channels" in checkpoints.model_config_mismatch(saved, requested)
 
 
 def test_learning_rate_schedules():

@@ -5,7 +5,7 @@ Command:
       [--variant L/16] [--image_size 224] [--max_text_length 256]
 
 OUT_DIR gets the trainer's layout (`checkpoints/best/0/{state,data,config}` and `config.json`), so
-`fsjax.train_lib.load_params(OUT_DIR, config)` and the evaluation scripts read it as any trained
+`fsjax.checkpoints.load_params(OUT_DIR, config)` and the evaluation scripts read it as any trained
 run. The saved config reproduces the original's input and output conventions: BGR channel order,
 RGB / 255, depth input = z16 / 65535 with z16 in 0.1 mm units, and the depth head predicting the
 ray distance in 1e-4 * 65535 m units (`model.depth_output_scale` = 1 / 6.5535 per metre). Text comes
@@ -207,7 +207,7 @@ def convert_state_dict(state: dict, model_config) -> dict:
 
 def convert(pth_path: str, out_dir: str, **config_kwargs):
   """Reads `pth_path`, writes the checkpoint under `out_dir`; returns (params, config)."""
-  from fsjax import train_lib  # the trainer's checkpoint layout
+  from fsjax import checkpoints, train_lib  # the trainer's checkpoint layout
   state = load_torch_state_dict(pth_path)
   config = config_from_state_dict(state, **config_kwargs)
   params = convert_state_dict(state, config.model)
@@ -216,13 +216,13 @@ def convert(pth_path: str, out_dir: str, **config_kwargs):
       step=jnp.zeros((), jnp.int32), params=params, opt_state=optimizer.init(params),
       rng=jax.random.split(jax.random.PRNGKey(config.seed))[1])
   os.makedirs(out_dir, exist_ok=True)
-  checkpoints = train_lib.Checkpoints(out_dir, config)
+  converted = checkpoints.Checkpoints(out_dir, config)
   # The original's validation loss is not in the file: record the largest float so that any
   # evaluation after fine-tuning replaces this checkpoint as "best".
-  checkpoints.save_best(0, train_state, {"batches_consumed": 0, "converted_from": pth_path},
+  converted.save_best(0, train_state, {"batches_consumed": 0, "converted_from": pth_path},
                         float(np.finfo(np.float32).max))
-  checkpoints.wait()
-  checkpoints.close()
+  converted.wait()
+  converted.close()
   return params, config
 
 
