@@ -25,6 +25,14 @@ def get_config():
   # The original's 10 px disc (at 640x480) is 3.5 px at 224 but 1 px at 64, too small a target
   # for the depth head to be trained where the peak lands: 40 px keeps about 4 model pixels.
   c.loss.affordance_radius_px = 40.0
+  # The original's 0.2 on the width and yaw MSEs (m^2, rad^2: about 1e-3) leaves those heads
+  # untrained at this size (seed 0: width RMSE 0.038 m against the mean's 0.036, and half the
+  # width error lands on each fingertip). 20 gives 0.013-0.017 m over seeds 0-2, and their mean
+  # fingertip distance drops from 0.0433 to 0.0398 m (experiments/RESULTS.md, 2026-12-18); 200
+  # overweights them (width 0.010 m but fingertips 0.061 m). The `forcesight` and `small`
+  # configs keep the original's weights.
+  c.loss.width = 20.0
+  c.loss.yaw = 20.0
   c.data.batch_size = 32
   c.data.num_threads = 2
   c.train.learning_rate = 1e-3
