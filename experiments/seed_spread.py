@@ -10,8 +10,9 @@ metric against the predict-the-training-mean baseline, per seed and as mean, sta
 min and max (with `--closed_loop`, also each run's closed-loop successes, from its
 closed_loop.jsonl). On the 2-core CPU each seed of the main command takes about 2.5 minutes once
 the default dataset exists (the first seed generates it, 2.5 more). The `tiny` config's fingertip
-distance spans 0.041-0.046 m over seeds 0-2 against a 0.094 m baseline (experiments/PERF.md,
-2026-12-18), so one run cannot tell a regression of a few millimetres from the seed.
+distance spans 0.039-0.041 m over seeds 0-2 against a 0.094 m baseline (0.041-0.046 m before its
+width and yaw loss weights rose; experiments/RESULTS.md, 2026-12-18), so one run cannot tell a
+regression of a few millimetres from the seed.
 
 `--max_ratio` makes it a regression check: exit status 1 when the mean of model / baseline over
 the seeds is above it. A seed whose run fails is reported with the end of its stderr and also

@@ -6,9 +6,10 @@ Runtime: about 7 minutes on 2 CPU cores the first time, venv and install include
   closed-loop check. The model's size is the dataset's render size (envs.generate's default,
   64 px), so rollouts feed the model what training saw, without resizing.
 Expected: held-out average fingertip distance under half the predict-the-training-mean baseline;
-  measured 0.0455 m vs 0.0943 m (0.48 of it) on 2026-12-18 at commit c8f1480, fresh clone and
-  caches, 6 min 22 s end to end; closed loop 1/10. Seeds 1 and 2 give 0.0407 and 0.0436 m
-  (`experiments/seed_spread.py`).
+  measured 0.0390 m vs 0.0943 m (0.41 of it) on 2026-12-18 with this file's width and yaw
+  weights (a fresh clone of 68195b0, closed loop 0/10; 6 min 22 s end to end at c8f1480, fresh
+  caches). Seeds 1 and 2 give 0.0394 and 0.0410 m (`experiments/seed_spread.py`). The closed
+  loop is a smoke check at this size: 0-2 of 30 episodes for every variant of Table II.
 """
 from fsjax.configs import common
 
