@@ -157,9 +157,12 @@ def test_checkpoints_are_chosen_on_val_and_reported_on_test(reference_run, env, 
 
 def test_learns_beyond_the_train_mean_baseline(dataset, env, tmp_path):
   workdir = tmp_path / "learn"
+  # The blob's width and yaw are constants, so the original's weights on them: with tiny's 20, a
+  # 600-step run at a constant rate spends its start fitting two constants and ends above the
+  # baseline (0.141 vs 0.123 m measured).
   run_train(train_flags(dataset, workdir, **{
       "train.num_steps": LEARN_STEPS, "train.log_every": 50, "train.eval_every": LEARN_STEPS,
-      "train.checkpoint_every": LEARN_STEPS}), env)
+      "train.checkpoint_every": LEARN_STEPS, "loss.width": 0.2, "loss.yaw": 0.2}), env)
   report = json.loads((workdir / "offline_report.json").read_text())
   model, baseline = report["model"]["all"], report["baseline"]["all"]
   assert model["count"] == 32

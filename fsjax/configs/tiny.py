@@ -30,8 +30,9 @@ def get_config():
   # untrained at this size (seed 0: width RMSE 0.038 m against the mean's 0.036, and half the
   # width error lands on each fingertip). 20 gives 0.013-0.017 m over seeds 0-2, and their mean
   # fingertip distance drops from 0.0433 to 0.0398 m (experiments/RESULTS.md, 2026-12-18); 200
-  # overweights them (width 0.010 m but fingertips 0.061 m). The `forcesight` and `small`
-  # configs keep the original's weights.
+  # overweights them (width 0.010 m but fingertips 0.061 m). Where width and yaw carry no signal
+  # (tests/test_train.py's blob data: two constants) 20 slows a short constant-rate run instead.
+  # The `forcesight` and `small` configs keep the original's weights.
   c.loss.width = 20.0
   c.loss.yaw = 20.0
   c.data.batch_size = 32
