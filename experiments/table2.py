@@ -15,7 +15,8 @@ conditioning, and the predict-the-training-mean baseline (offline only). Writes 
 `results.json` and `table2.png` under --out, plus every run's workdir and episode JSON lines.
 
 Pre-training: without --pretrained_npz no AugReg weights exist here, so the ForceSight row is
-randomly initialised too, and the table says so.
+randomly initialised too, and the table says so; "w/o pre-training" then has ForceSight's config
+exactly, and reuses its training and closed loop instead of repeating them.
 Text: the frozen encoder runs once per process and is shared by every variant; with
 --prompt_embeddings the embeddings come from a file, so the machine needs no text encoder.
 """
@@ -110,7 +111,7 @@ def format_table(rows, machine: str, pretrained: bool) -> str:
                  f"{off['applied_force_rmse']:.3f} | {off['grip_force_rmse']:.3f} | {success} | "
                  f"{r['init']} |")
   note = ("" if pretrained else " No AugReg .npz was given, so every row (ForceSight included) is "
-          "randomly initialised: 'w/o pre-training' equals ForceSight up to training noise.")
+          "randomly initialised: 'w/o pre-training' is ForceSight's own run, reused.")
   lines.append(f"\nOffline columns: the test split (unseen instances). Closed loop: unseen "
                f"instances, the same initial conditions for every variant. Machine: {machine}."
                + note)
@@ -186,26 +187,39 @@ def run(out: str, quick: bool, settings: dict) -> list:
       chunk_steps=0 if quick else 40, video_envs=min(s["videos"], s["num_envs"]))
   tasks = generate.parse_tasks(s["tasks"])
   rows, reports, records = [], {}, {}
+  trained = {}      # resolved config -> workdir name: a row whose config repeats one reuses it
+  closed_loops = {}  # (resolved config, use_forces) -> (row name, summary)
   with shared_text_encoder(encoder):
     for name, workdir_name, overrides in chosen:
       config = base.copy_and_resolve_references()
       apply_overrides(config, overrides)
+      config_key = config.to_json_best_effort(sort_keys=True)
+      # Without an AugReg .npz, "w/o pre-training" is ForceSight's config exactly, so the same
+      # (deterministic) training and rollouts: it reuses them instead of repeating them.
+      workdir_name = trained.setdefault(config_key, workdir_name)
       workdir = os.path.join(out, "runs", workdir_name)
       if workdir_name not in reports:
         print(f"\n=== {name}: training in {workdir}", flush=True)
         reports[workdir_name] = train.train_and_evaluate(config, workdir)
       report = reports[workdir_name]
-      params, _ = checkpoints.load_params(workdir, config, "best")
-      rollout = episodes_lib.rollout_for(config, rc, encoder)[0]  # one per architecture
-      print(f"=== {name}: closed loop, {s['trials']} trial(s) x {len(tasks)} task(s)", flush=True)
-      summary, records[name] = evaluate_policy.evaluate(
-          config, params, os.path.join(out, "closed_loop", name.replace("/", "").replace(" ", "_")),
-          rc, tasks, ("unseen",), s["trials"], s["num_envs"], s["seed"], videos=s["videos"],
-          rollout=rollout,
-          extra={"variant": name}, use_forces=name != "w/o forces", quiet=quick)
+      use_forces = name != "w/o forces"
       init = ("AugReg npz" if config.model.pretrained_npz else "random")
+      same = closed_loops.get((config_key, use_forces))
+      if same:
+        print(f"=== {name}: the same config as {same[0]}; its closed loop is reused", flush=True)
+        summary, records[name] = same[1], records[same[0]]
+      else:
+        params, _ = checkpoints.load_params(workdir, config, "best")
+        rollout = episodes_lib.rollout_for(config, rc, encoder)[0]  # one per architecture
+        print(f"=== {name}: closed loop, {s['trials']} trial(s) x {len(tasks)} task(s)", flush=True)
+        summary, records[name] = evaluate_policy.evaluate(
+            config, params, os.path.join(out, "closed_loop", name.replace("/", "").replace(" ", "_")),
+            rc, tasks, ("unseen",), s["trials"], s["num_envs"], s["seed"], videos=s["videos"],
+            rollout=rollout, extra={"variant": name}, use_forces=use_forces, quiet=quick)
+        closed_loops[(config_key, use_forces)] = (name, summary)
       rows.append(dict(variant=name, offline=report["model"]["all"], init=init,
-                       closed_loop=summary["unseen"]["all"], per_task=summary["unseen"]))
+                       closed_loop=summary["unseen"]["all"], per_task=summary["unseen"],
+                       same_as=same[0] if same else None))
     if "forcesight" in reports:
       rows.append(dict(variant="train-mean baseline", offline=reports["forcesight"]["baseline"]["all"],
                        init="-", closed_loop=None))

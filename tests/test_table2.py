@@ -45,6 +45,12 @@ def test_every_row_and_column(quick_table):
     assert r["offline"]["fingertip_distance"] > 0 and r["init"] == "random"
   # "w/o forces" is the ForceSight model: identical offline columns.
   assert rows[0]["offline"] == rows[1]["offline"]
+  # Without an .npz, "w/o pre-training" is ForceSight's config: its run and rollouts, reused.
+  fs, no_pretraining = rows[0], rows[names.index("w/o pre-training")]
+  assert no_pretraining["same_as"] == "ForceSight" and fs["same_as"] is None
+  assert no_pretraining["closed_loop"] == fs["closed_loop"]
+  assert no_pretraining["offline"] == fs["offline"]
+  assert not os.path.exists(os.path.join(out, "runs", "no_pretraining"))
   table = open(os.path.join(out, "table.md")).read()
   table_lines = [l for l in table.splitlines() if l.startswith("| ")]
   assert len(table_lines) == len(rows) + 1 and "randomly initialised" in table  # header + rows
