@@ -9,7 +9,7 @@ Expected: held-out average fingertip distance under half the predict-the-trainin
   measured 0.0390 m vs 0.0943 m (0.41 of it) on 2026-12-18 with this file's width and yaw
   weights (a fresh clone of 68195b0, closed loop 0/10; 6 min 22 s end to end at c8f1480, fresh
   caches). Seeds 1 and 2 give 0.0394 and 0.0410 m (`experiments/seed_spread.py`). The closed
-  loop is a smoke check at this size: 0-2 of 30 episodes for every variant of Table II.
+  loop is a smoke check at this size: 0-2 of 30 episodes for every variant of the CPU Table II.
 """
 from fsjax.configs import common
 
