@@ -166,21 +166,6 @@ class VideoSaver:
 # Checkpoint -> rollouts.
 
 
-def load_checkpoint(workdir: str, requested_config=None, data_dir: str = "", which: str = "best"):
-  """(config, params) of a checkpoint; a requested config whose model differs is a ValueError."""
-  from fsjax import checkpoints  # pylint: disable=g-import-not-at-top
-  config = checkpoints.load_checkpoint_config(workdir, which)
-  if requested_config is not None:
-    mismatch = checkpoints.model_config_mismatch(config.model, requested_config.model)
-    if mismatch:
-      raise ValueError(f"the checkpoint in {workdir} does not match the requested model: "
-                       f"{mismatch}")
-  if data_dir:
-    config.data.data_dir = data_dir
-  params, _ = checkpoints.load_params(workdir, config, which)
-  return config, params
-
-
 def evaluate(config, params, out_dir: str, rollout_config, tasks="all", splits=("unseen",),
              trials: int = 10, num_envs: int = 20, seed: int = 0, videos: int = 0,
              encoder=None, rollout=None, extra=None, quiet: bool = False, use_forces=None):
@@ -218,10 +203,11 @@ def main(argv):
   from absl import flags  # pylint: disable=g-import-not-at-top
   from envs import env as env_lib  # pylint: disable=g-import-not-at-top
   from envs import rollout as rollout_lib  # pylint: disable=g-import-not-at-top
+  from fsjax import checkpoints  # pylint: disable=g-import-not-at-top
   f = flags.FLAGS
   try:
     requested = f.config if f["config"].present else None
-    config, params = load_checkpoint(f.workdir, requested, f.data_dir, f.which)
+    config, params, _ = checkpoints.load_trained(f.workdir, requested, f.data_dir, f.which)
     encoder = (PrecomputedTextEncoder(f.prompt_embeddings, config.text)
                if f.prompt_embeddings else None)
     rc = rollout_lib.RolloutConfig(

@@ -34,7 +34,6 @@ def config_from_json(data: Mapping[str, Any]) -> ml_collections.ConfigDict:
   return ml_collections.ConfigDict(fix(dict(data)))
 
 
-
 class Checkpoints:
   """The latest checkpoint (every checkpoint_every steps) and the best one by validation loss."""
 
@@ -114,10 +113,13 @@ def _manager_and_step(workdir: str, which: str) -> Tuple[ocp.CheckpointManager, 
   return manager, step
 
 
-def load_checkpoint_config(workdir: str, which: str = "best") -> ml_collections.ConfigDict:
-  manager, step = _manager_and_step(workdir, which)
+def _restore_config(manager: ocp.CheckpointManager, step: int) -> ml_collections.ConfigDict:
   data = manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore())).config
   return config_from_json(data)
+
+
+def load_checkpoint_config(workdir: str, which: str = "best") -> ml_collections.ConfigDict:
+  return _restore_config(*_manager_and_step(workdir, which))
 
 
 def load_params(workdir: str, config: ml_collections.ConfigDict, which: str = "best"):
@@ -126,9 +128,7 @@ def load_params(workdir: str, config: ml_collections.ConfigDict, which: str = "b
   Raises ValueError when the checkpoint's model does not match `config.model`.
   """
   manager, step = _manager_and_step(workdir, which)
-  saved = config_from_json(manager.restore(
-      step, args=ocp.args.Composite(config=ocp.args.JsonRestore())).config)
-  mismatch = model_config_mismatch(saved.model, config.model)
+  mismatch = model_config_mismatch(_restore_config(manager, step).model, config.model)
   if mismatch:
     raise ValueError(f"the checkpoint in {workdir} was trained with a different model: {mismatch}")
   abstract = jax.eval_shape(
@@ -136,6 +136,23 @@ def load_params(workdir: str, config: ml_collections.ConfigDict, which: str = "b
   state = manager.restore(step, args=ocp.args.Composite(
       state=ocp.args.StandardRestore(abstract))).state
   return state.params, step
+
+
+def load_trained(workdir: str, requested_config=None, data_dir: str = "", which: str = "best"):
+  """(config, params, step) of a run's `which` checkpoint, with the config it was trained with.
+
+  A `requested_config` whose model differs is a ValueError; `data_dir` replaces the saved one.
+  """
+  config = load_checkpoint_config(workdir, which)
+  if requested_config is not None:
+    mismatch = model_config_mismatch(config.model, requested_config.model)
+    if mismatch:
+      raise ValueError(f"the checkpoint in {workdir} does not match the requested model: "
+                       f"{mismatch}")
+  if data_dir:
+    config.data.data_dir = data_dir
+  params, step = load_params(workdir, config, which)
+  return config, params, step
 
 
 # Model keys that pick how the same function of the same params is computed: a checkpoint serves

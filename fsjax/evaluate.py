@@ -90,16 +90,7 @@ def evaluate_checkpoint(workdir: str, split: str = "test", data_dir: str = "",
   from fsjax.data import pipeline
   from fsjax.models import forcesight, text
 
-  saved = checkpoints.load_checkpoint_config(workdir, which)
-  config = saved
-  if requested_config is not None:
-    mismatch = checkpoints.model_config_mismatch(saved.model, requested_config.model)
-    if mismatch:
-      raise ValueError(f"the checkpoint in {workdir} does not match the requested model: "
-                       f"{mismatch}")
-  if data_dir:
-    config.data.data_dir = data_dir
-  params, step = checkpoints.load_params(workdir, config, which)
+  config, params, step = checkpoints.load_trained(workdir, requested_config, data_dir, which)
   mesh = train_lib.make_mesh()
   repl, data_sharding = train_lib.replicated(mesh), train_lib.batch_sharding(mesh)
   dataset, info = pipeline.load_split(config, split, train=False)

@@ -134,7 +134,7 @@ def test_mismatched_checkpoint_config_is_a_clear_error(trained):
   other = config.copy_and_resolve_references()
   other.model.use_depth = False
   with pytest.raises(ValueError, match="does not match the requested model: model.use_depth"):
-    evaluate_policy.load_checkpoint(workdir, other)
+    checkpoints.load_trained(workdir, other)
 
 
 def test_trainer_hook_ran_the_closed_loop(trained):
