@@ -13,9 +13,14 @@ rays x triangles for meshes, so keep meshes coarse and hide geoms the camera nev
 
 Frames: MuJoCo cameras look down their -z with +y up; the optical frame is x right, y down,
 z forward, so R_world_from_optical = cam_xmat @ diag(1, -1, -1).
+
+Shading is Lambert under a headlight at the camera plus an ambient term. `Lighting` makes the
+light per-env data: `sample_lighting` draws its brightness, ambient share and colour tint, so a
+dataset can vary the illumination between episodes as real scenes do (`EnvConfig.lighting_jitter`).
 """
 from typing import Optional, Sequence, Tuple
 
+from flax import struct
 import jax
 import jax.numpy as jp
 import mujoco
@@ -28,6 +33,45 @@ D405_SIZE = (480, 640)  # (height, width)
 _OPTICAL_FROM_MUJOCO_CAM = np.diag([1.0, -1.0, -1.0]).astype(np.float32)
 _MESH_TYPE = int(mujoco.mjtGeom.mjGEOM_MESH)
 _CYLINDER_TYPE = int(mujoco.mjtGeom.mjGEOM_CYLINDER)
+DEFAULT_AMBIENT = 0.35  # the shade of a surface seen edge-on, which the headlight does not reach
+
+
+@struct.dataclass
+class Lighting:
+  """The light of one render: a surface of colour c whose normal makes angle a with the view ray
+  is drawn as c * (ambient + diffuse * |cos a|) * gain; the background (no return) as sky * gain."""
+  ambient: jax.Array  # ()
+  diffuse: jax.Array  # ()
+  gain: jax.Array     # (3,) RGB: brightness times colour tint
+
+  @classmethod
+  def neutral(cls, ambient: float = DEFAULT_AMBIENT) -> "Lighting":
+    """White light of unit brightness: renders exactly as a camera without a `Lighting`."""
+    return cls(ambient=jp.float32(ambient), diffuse=jp.float32(1.0 - ambient),
+               gain=jp.ones(3, jp.float32))
+
+
+def check_lighting_jitter(jitter: float, name: str = "lighting jitter") -> None:
+  if not isinstance(jitter, (int, float, np.floating)) or not 0.0 <= jitter < 1.0:
+    raise ValueError(f"{name} must be a number in [0, 1), got {jitter!r}")
+
+
+def sample_lighting(rng: jax.Array, jitter: float, ambient: float = DEFAULT_AMBIENT) -> Lighting:
+  """A random light around `Lighting.neutral(ambient)`; `jitter` in [0, 1) sets how far.
+
+  Brightness is uniform in [1 - jitter, 1 + jitter], the ambient share in ambient x [1 - jitter,
+  1 + jitter] (within [0.05, 0.95]), and each RGB channel's tint in [1 - jitter / 4, 1 + jitter / 4],
+  a white balance as a light's colour temperature shifts it. jitter 0 gives the neutral light.
+  """
+  check_lighting_jitter(jitter)
+  if jitter == 0.0:
+    return Lighting.neutral(ambient)
+  k_brightness, k_ambient, k_tint = jax.random.split(rng, 3)
+  uniform = lambda key, shape, half: jax.random.uniform(key, shape, jp.float32, 1.0 - half,
+                                                        1.0 + half)
+  share = jp.clip(ambient * uniform(k_ambient, (), jitter), 0.05, 0.95)
+  gain = uniform(k_brightness, (), jitter) * uniform(k_tint, (3,), jitter / 4)
+  return Lighting(ambient=share, diffuse=1.0 - share, gain=gain)
 
 
 def scaled_intrinsics(height: int, width: int) -> np.ndarray:
@@ -117,7 +161,7 @@ class RayCamera:
   def __init__(self, mj_model: mujoco.MjModel, camera: str, height: int, width: int, *,
                intrinsics: Optional[Sequence[float]] = None, near: float = 0.01,
                far: float = 3.0, exclude_bodies: Sequence[str] = (),
-               geomgroup: Sequence[int] = (), ambient: float = 0.35,
+               geomgroup: Sequence[int] = (), ambient: float = DEFAULT_AMBIENT,
                sky_rgb: Sequence[float] = (0.62, 0.74, 0.86),
                ground_rgb: Sequence[float] = (0.42, 0.40, 0.38)):
     if height <= 0 or width <= 0:
@@ -215,8 +259,12 @@ class RayCamera:
   def _alpha(self, m: mjx.Model) -> jax.Array:
     return self._rgba(m)[:, 3]
 
-  def render(self, m: mjx.Model, d: mjx.Data) -> Tuple[jax.Array, jax.Array]:
-    """RGB uint8 (H, W, 3) and z-depth float32 (H, W) in metres (0 = no return)."""
+  def render(self, m: mjx.Model, d: mjx.Data,
+             lighting: Optional[Lighting] = None) -> Tuple[jax.Array, jax.Array]:
+    """RGB uint8 (H, W, 3) and z-depth float32 (H, W) in metres (0 = no return), under
+    `lighting` (default: the neutral light of this camera's ambient share)."""
+    if lighting is None:
+      lighting = Lighting.neutral(self.ambient)
     origin, rot = self.camera_pose(d)
     rays_optical = jp.asarray(self._rays)
     dirs = rays_optical @ rot.T                   # world directions, optical z = 1
@@ -236,12 +284,12 @@ class RayCamera:
     lambert = jp.abs(jp.sum(n_world * view, -1))
     is_mesh = jp.asarray(self._geom_type)[safe_geom] == _MESH_TYPE
     lambert = jp.where(is_mesh, self._mesh_lambert(depth), lambert)
-    shade = self.ambient + (1.0 - self.ambient) * lambert
-    colour = self._rgba(m)[safe_geom, :3] * shade[:, None]
+    shade = lighting.ambient + lighting.diffuse * lambert
+    colour = self._rgba(m)[safe_geom, :3] * shade[:, None] * lighting.gain
 
     # No return: a soft sky-to-ground gradient over the world-up component of the ray.
     up = jp.clip(0.5 + 0.5 * view[:, 2], 0.0, 1.0)[:, None]
-    background = up * self._sky + (1.0 - up) * self._ground
+    background = (up * self._sky + (1.0 - up) * self._ground) * lighting.gain
     rgb = jp.where(hit[:, None], colour, background)
     rgb = jp.round(jp.clip(rgb, 0.0, 1.0) * 255.0).astype(jp.uint8)
     return (rgb.reshape(self.height, self.width, 3),

@@ -67,6 +67,11 @@ class EnvConfig:
   # `warp_max_contacts` contacts shared by the whole batch, and `warp_max_constraints` rows per
   # env. An env whose buffer overflows is flagged `diverged` (its contacts were incomplete).
   physics_impl: str = "jax"
+  # How far each episode's light departs from the neutral one (`camera.sample_lighting`: its
+  # brightness, ambient share and colour tint). 0 renders every episode under one light, as the
+  # default dataset is made; in (0, 1) the illumination varies between episodes as it does between
+  # the original's real scenes, which is what the colour-jitter augmentation is there for.
+  lighting_jitter: float = 0.0
   warp_max_contacts: int = 8192 * WARP_CONTACTS_PER_ENV
   warp_max_constraints: int = 256
 
@@ -87,6 +92,7 @@ class EnvConfig:
     scene.check_contact_cap("EnvConfig.max_contact_points", self.max_contact_points)
     if not self.max_joint_speed > 0:
       raise ValueError(f"EnvConfig.max_joint_speed must be > 0, got {self.max_joint_speed!r}")
+    camera_lib.check_lighting_jitter(self.lighting_jitter, "EnvConfig.lighting_jitter")
     if self.physics_impl not in PHYSICS_IMPLS:
       raise ValueError(f"EnvConfig.physics_impl must be one of {PHYSICS_IMPLS}, got "
                        f"{self.physics_impl!r}")
@@ -194,7 +200,7 @@ class StretchEnv:
                                         config.ls_iterations)
     self.index = scene.scene_index(self.mj_model)
     self.model = _put_model(self.mj_model, config.physics_impl)
-    self.sampler = tasks.TaskSampler(self.mj_model, self.index)
+    self.sampler = tasks.TaskSampler(self.mj_model, self.index, config.lighting_jitter)
     self._geom_bounds = (instances.GeomBounds(self.mj_model) if config.physics_impl == "warp"
                          else None)
     self.camera = camera_lib.RayCamera(self.mj_model, sc.CAMERA, config.image_height,
@@ -316,7 +322,7 @@ class StretchEnv:
   # -------------------------------------------------------------------------------- observe --
   def observe(self, state: EnvState) -> Observation:
     model = self.instance_model(state.task)
-    rgb, depth = self.camera.render(model, state.data)
+    rgb, depth = self.camera.render(model, state.data, state.task.lighting)
     return Observation(
         rgb=rgb, depth=depth, intrinsics=jp.asarray(self.camera.intrinsics, jp.float32),
         fingertips=sensors.fingertips(self.model, state.data),

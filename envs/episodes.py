@@ -86,6 +86,14 @@ def architecture_key(model_config) -> str:
   return json.dumps(model, sort_keys=True, default=str)
 
 
+def env_config_for(info) -> env_lib.EnvConfig:
+  """The env that renders scenes as the dataset's were: its image size and, for a simulated
+  dataset, the lighting jitter it was generated with (other datasets: one light)."""
+  generated = dict(info.metadata.get("generate_config") or {})
+  return env_lib.EnvConfig(image_height=info.image_size[0], image_width=info.image_size[1],
+                           lighting_jitter=float(generated.get("lighting_jitter", 0.0)))
+
+
 def rollout_for(config, rollout_config: rollout_lib.RolloutConfig, encoder=None):
   """(Rollout, prompt table) for a trained config; the table covers the dataset's prompts.
 
@@ -106,9 +114,10 @@ def rollout_for(config, rollout_config: rollout_lib.RolloutConfig, encoder=None)
       print(f"Note: {len(unseen)} rollout prompt(s) never appear in the training data: "
             f"{unseen[:4]}{'...' if len(unseen) > 4 else ''}")
     table = text.PromptTable(encoder or text.build_text_encoder(config.text), prompts)
+    env = env_lib.StretchEnv(env_config_for(info))
     _ROLLOUTS[key] = rollout_lib.Rollout(config, rollout_config,
                                          rollout_lib.prompt_id_grid(table.prompts),
-                                         info.image_size[0], table=table)
+                                         info.image_size[0], env=env, table=table)
   rollout = _ROLLOUTS[key]
   return rollout, rollout.table
 

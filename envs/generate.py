@@ -39,6 +39,7 @@ class GenerateConfig:
   views: int = 6                # start views per goal keyframe (more examples, render cost only)
   batch: int = 10               # envs per vmapped rollout
   seconds: float = 9.6          # episode length, 4 chunks (the slowest tasks may end early)
+  lighting_jitter: float = 0.0  # per-episode light (EnvConfig.lighting_jitter); 0: one light
 
 
 # The default small CPU dataset used by `python train.py` (about 4 minutes on 2 cores).
@@ -68,6 +69,8 @@ def check_config(config: GenerateConfig) -> None:
       raise ValueError(f"{name} must be >= -1 (-1: the default count), got "
                        f"{getattr(config, name)}")
   parse_tasks(config.tasks)
+  from envs import camera  # pylint: disable=g-import-not-at-top
+  camera.check_lighting_jitter(config.lighting_jitter, "lighting_jitter")
 
 
 class Generator:
@@ -84,7 +87,8 @@ class Generator:
     self.config, self.tasks_lib = config, tasks_lib
     self.task_ids = [tasks_lib.task_id(t) for t in parse_tasks(config.tasks)]
     s = config.image_size
-    self.env = env_lib.StretchEnv(env_lib.EnvConfig(image_height=s, image_width=s))
+    self.env = env_lib.StretchEnv(env_lib.EnvConfig(image_height=s, image_width=s,
+                                                    lighting_jitter=config.lighting_jitter))
     self.expert = expert_lib.Expert(self.env)
     self.num_steps = expert_lib.episode_steps(self.env.config, config.seconds)
     env, expert, steps = self.env, self.expert, self.num_steps
@@ -100,7 +104,7 @@ class Generator:
       model = env.instance_model(task_params)
       data = env._data0.replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat)  # pylint: disable=protected-access
       data = mjx.camlight(model, mjx.kinematics(model, data))
-      return env.camera.render(model, data)
+      return env.camera.render(model, data, task_params.lighting)
     self._render = jax.jit(jax.vmap(render))
     self._jax, self._jp, self._episode_rngs = jax, jp, env_lib.episode_rngs
 
@@ -264,6 +268,8 @@ def _define_flags():
   flags.DEFINE_integer("seed", 0, "Seed; the output is deterministic given it.")
   flags.DEFINE_integer("views", DEFAULT.views, "Start views per goal keyframe.")
   flags.DEFINE_integer("batch", DEFAULT.batch, "Episodes per vmapped batch.")
+  flags.DEFINE_float("lighting_jitter", DEFAULT.lighting_jitter, "Per-episode lighting variation "
+                     "in [0, 1): brightness, ambient share and tint (0: one light).")
   flags.DEFINE_bool("overwrite", False, "Replace an existing dataset of the same version.")
 
 
@@ -275,7 +281,8 @@ def main(argv):
   config = GenerateConfig(episodes=FLAGS.episodes, test_episodes=FLAGS.test_episodes,
                           val_episodes=FLAGS.val_episodes,
                           tasks=FLAGS.tasks, image_size=FLAGS.image_size, seed=FLAGS.seed,
-                          views=FLAGS.views, batch=FLAGS.batch)
+                          views=FLAGS.views, batch=FLAGS.batch,
+                          lighting_jitter=FLAGS.lighting_jitter)
   try:
     check_config(config)
   except ValueError as e:

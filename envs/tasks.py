@@ -2,7 +2,8 @@
 
 A task is data (`TaskParams`), not code: `TaskSampler.sample_task` is one jit/vmap-able function
 for every task id, so a batch mixes tasks. Object instances (size, colour, mass) and the model
-fields they override come from envs/instances.py.
+fields they override come from envs/instances.py; the scene's light (`camera.Lighting`) is drawn
+per env too when the sampler has a lighting jitter.
 """
 import dataclasses
 from typing import Tuple
@@ -14,6 +15,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from envs import camera
 from envs import instances
 from envs import scene
 from envs import stretch_constants as sc
@@ -107,6 +109,7 @@ class TaskParams:
   # mocap_pos but its children (the drawer, the switch rocker) from the model's body_pos, so both
   # must agree. Their orientation is the model's FIXTURE_YAW for every env (see sample_task).
   body_pos: jax.Array        # (nbody, 3)
+  lighting: camera.Lighting  # the light the wrist camera renders this env under
 
 
 def _yaw_quat(yaw):
@@ -133,10 +136,16 @@ _APPROACH = {PICK: ((0.10, 0.30), (0.08, 0.20), (-0.55, -0.30)),
              PULL: ((0.10, 0.25), (-0.01, 0.04), (-0.15, 0.0))}
 
 
+_LIGHTING_STREAM = 0x4c49  # fold_in tag of the lighting's key
+
+
 class TaskSampler:
   """Samples task parameters and the initial scene for any task id (pure, jit/vmap-able)."""
 
-  def __init__(self, mj_model: mujoco.MjModel, index: scene.SceneIndex):
+  def __init__(self, mj_model: mujoco.MjModel, index: scene.SceneIndex,
+               lighting_jitter: float = 0.0):
+    camera.check_lighting_jitter(lighting_jitter)
+    self.lighting_jitter = float(lighting_jitter)
     self.index = index
     self._mj_model = mj_model
     self.instances = instances.InstanceSampler(mj_model, index)
@@ -311,7 +320,11 @@ class TaskSampler:
         task_id=task, split_id=split, kind=kind, target_object=target_object,
         target_fixture=target_fixture, target_point=target_point, object_start=pos,
         body_pos=jp.asarray(m.body_pos, jp.float32).at[fixture_body].set(
-            mocap_pos[fixture_mocap]), **overrides)
+            mocap_pos[fixture_mocap]),
+        # A key of its own, so a lighting jitter leaves every other draw of the episode as it is.
+        lighting=camera.sample_lighting(jax.random.fold_in(rng, _LIGHTING_STREAM),
+                                        self.lighting_jitter),
+        **overrides)
     return params, qpos, ctrl, mocap_pos, mocap_quat
 
   def place_held_object(self, params: TaskParams, data: mjx.Data) -> mjx.Data:

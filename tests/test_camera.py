@@ -128,6 +128,36 @@ def test_vmap_over_envs_with_instance_overrides(scene):
   assert (blue[:, 2] > blue[:, 0]).all()
 
 
+def test_lighting_is_per_env_data(scene):
+  """The neutral light renders exactly as no light; a jittered one changes colours, not depth."""
+  mx, dx, cam = scene["mx"], scene["dx"], scene["cam"]
+  lights = [camera_lib.Lighting.neutral()] + [
+      camera_lib.sample_lighting(jax.random.PRNGKey(i), 0.5) for i in range(3)]
+  batch = jax.tree_util.tree_map(lambda *x: jp.stack(x), *lights)
+  rgb, depth = jax.jit(jax.vmap(lambda light: cam.render(mx, dx, light)))(batch)
+  rgb, depth = np.asarray(rgb), np.asarray(depth)
+  np.testing.assert_array_equal(rgb[0], scene["rgb"])
+  for i in range(1, 4):
+    np.testing.assert_allclose(depth[i], scene["depth"], atol=1e-5)  # vmapped: float round-off
+    assert np.abs(rgb[i].astype(int) - scene["rgb"]).mean() > 2.0
+  gain = np.asarray(batch.gain)
+  assert (gain >= 0.5 * 0.875 - 1e-6).all() and (gain <= 1.5 * 1.125 + 1e-6).all()
+  np.testing.assert_allclose(np.asarray(batch.ambient + batch.diffuse), 1.0, rtol=1e-6)
+  # Brighter light, brighter image (up to saturation).
+  brightest = 1 + int(np.argmax(gain[1:].mean(-1)))
+  darkest = 1 + int(np.argmin(gain[1:].mean(-1)))
+  assert rgb[brightest].mean() > rgb[darkest].mean()
+
+
+def test_lighting_jitter_is_checked():
+  for bad in (-0.1, 1.0, "0.5", None):
+    with pytest.raises(ValueError, match=r"in \[0, 1\)"):
+      camera_lib.sample_lighting(jax.random.PRNGKey(0), bad)
+  light = camera_lib.sample_lighting(jax.random.PRNGKey(0), 0.0)
+  assert float(light.ambient) == np.float32(camera_lib.DEFAULT_AMBIENT)
+  np.testing.assert_array_equal(np.asarray(light.gain), 1.0)
+
+
 def test_model_without_materials_renders():
   xml = """<mujoco><worldbody>
     <geom type="box" size="0.2 0.2 0.01" rgba="0.8 0.2 0.2 1"/>

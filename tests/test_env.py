@@ -204,10 +204,29 @@ def test_bad_config_and_task_raise(env):
     env_lib.EnvConfig(physics_impl="cpp")
   with pytest.raises(ValueError, match="warp_max_contacts"):
     env_lib.EnvConfig(physics_impl="warp", warp_max_contacts=0)
+  with pytest.raises(ValueError, match="EnvConfig.lighting_jitter"):
+    env_lib.EnvConfig(lighting_jitter=1.5)
   with pytest.raises(ValueError, match="task_id must be in"):
     env.reset(jax.random.PRNGKey(0), 10, 0)
   with pytest.raises(ValueError, match="split_id must be in"):
     env.reset(jax.random.PRNGKey(0), 0, 2)
+
+
+def test_lighting_jitter_draws_only_the_light(env):
+  """A sampler with a lighting jitter draws the same scenes as the default one, each env under
+  its own light; the default one lights every env alike (the neutral light)."""
+  jittered = tasks.TaskSampler(env.mj_model, env.index, lighting_jitter=0.5)
+  ids = jp.arange(4, dtype=jp.int32)
+  rngs = env_lib.episode_rngs(0, ids)
+  sample = lambda sampler: jax.jit(jax.vmap(sampler.sample_task))(rngs, ids, jp.zeros_like(ids))
+  plain, varied = sample(env.sampler), sample(jittered)
+  lights = (plain[0].lighting, varied[0].lighting)
+  plain = (plain[0].replace(lighting=None),) + plain[1:]
+  varied = (varied[0].replace(lighting=None),) + varied[1:]
+  jax.tree_util.tree_map(np.testing.assert_array_equal, plain, varied)
+  np.testing.assert_array_equal(np.asarray(lights[0].gain), 1.0)
+  gains = np.asarray(lights[1].gain)
+  assert len(np.unique(gains[:, 0])) == 4 and not np.allclose(gains, 1.0)
 
 
 def test_warp_physics_needs_warp_lang():

@@ -6,6 +6,7 @@ the closed loop) and one compiled rollout (2 envs, 4 control steps) are shared b
 import json
 import os
 import sys
+import types
 
 import jax
 import jax.numpy as jnp
@@ -120,6 +121,14 @@ def test_episodes_written_as_json_lines_and_summarised(trained, batch, tmp_path)
     lo, hi = split["all"]["wilson"]
     assert 0.0 <= lo <= split["all"]["rate"] <= hi <= 1.0
   assert "Wilson" in evaluate_policy.format_summary(summary)
+
+
+def test_rollout_env_renders_as_the_dataset_was_made():
+  """A simulated dataset's lighting jitter carries to the closed loop; others get one light."""
+  info = lambda metadata: types.SimpleNamespace(image_size=(32, 32), metadata=metadata)
+  config = episodes_lib.env_config_for(info({"generate_config": {"lighting_jitter": 0.3}}))
+  assert (config.image_height, config.image_width, config.lighting_jitter) == (32, 32, 0.3)
+  assert episodes_lib.env_config_for(info({})).lighting_jitter == 0.0
 
 
 def test_wilson_interval_known_values():
