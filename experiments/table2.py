@@ -173,10 +173,14 @@ def run(out: str, quick: bool, settings: dict) -> list:
     base.eval.rollouts_per_task = 0  # the closed loop runs below, for every variant alike
     base.model.pretrained_npz = s["pretrained_npz"]
     if s["data_dir"]:
+      if s.get("lighting_jitter"):
+        raise ValueError("--lighting_jitter applies to a generated dataset; --data_dir's own "
+                         "(its metadata) decides how the closed loop is lit")
       base.data.data_dir = s["data_dir"]
     else:
       size = s["image_size"] or base.model.image_size
-      gen = generate.GenerateConfig(episodes=s["episodes"], image_size=size, seed=0)
+      gen = generate.GenerateConfig(episodes=s["episodes"], image_size=size, seed=0,
+                                    lighting_jitter=float(s.get("lighting_jitter", 0.0)))
       root = os.path.join(out, "data")
       base.data.data_dir = os.fspath(_generate_once(generate, root, gen))
   encoder = (evaluate_policy.PrecomputedTextEncoder(s["prompt_embeddings"], base.text)
@@ -245,8 +249,19 @@ def run(out: str, quick: bool, settings: dict) -> list:
 def _generate_once(generate, root, gen_config):
   """The dataset under `root`, generated on first use (a finished one is reused)."""
   import pathlib  # pylint: disable=g-import-not-at-top
+  import dataclasses  # pylint: disable=g-import-not-at-top
   found = sorted((pathlib.Path(root) / generate.DATASET_NAME).glob("*/dataset_info.json"))
   if found:
+    with open(found[-1].parent / "metadata.json") as f:
+      made_with = json.load(f).get("generate_config") or {}
+    # A setting added since the dataset was made had its default then.
+    made_with = {**dataclasses.asdict(generate.GenerateConfig()), **made_with}
+    wanted = dataclasses.asdict(gen_config)
+    if made_with != wanted:
+      changed = sorted(k for k in set(wanted) | set(made_with)
+                       if made_with.get(k) != wanted.get(k))
+      raise ValueError(f"{found[-1].parent} was generated with other settings ({changed}); "
+                       f"remove it or use another --out")
     return found[-1].parent
   return generate.generate(root, gen_config)
 
@@ -259,6 +274,8 @@ def _define_flags():
   flags.DEFINE_string("data_dir", "", "Existing dataset; '' = generate one under --out/data.")
   flags.DEFINE_integer("episodes", 40, "Train episodes to generate (test: a quarter).")
   flags.DEFINE_integer("image_size", 0, "Render size of the generated dataset (0 = model size).")
+  flags.DEFINE_float("lighting_jitter", 0.0, "Per-episode lighting of the generated dataset and "
+                     "its closed loop, in [0, 1) (envs.camera.sample_lighting; 0: one light).")
   flags.DEFINE_integer("steps", 0, "Train steps per variant (0 = the config's).")
   flags.DEFINE_integer("batch_size", 0, "Train batch size (0 = the config's).")
   flags.DEFINE_integer("trials", 10, "Closed-loop episodes per task (unseen instances).")
@@ -282,8 +299,8 @@ def main(argv):
   from experiments import evaluate_policy  # pylint: disable=g-import-not-at-top
   FLAGS = flags.FLAGS
   settings = {k: FLAGS[k].value for k in (
-      "model_config", "data_dir", "episodes", "image_size", "steps", "batch_size", "trials", "tasks",
-      "num_envs", "max_seconds", "seed", "videos", "pretrained_npz", "prompt_embeddings", "variants")}
+      "model_config", "data_dir", "episodes", "image_size", "lighting_jitter", "steps",
+      "batch_size", "trials", "tasks", "num_envs", "max_seconds", "seed", "videos", "pretrained_npz", "prompt_embeddings", "variants")}
   if FLAGS.quick:
     settings.update({k: v for k, v in QUICK.items() if not FLAGS[k].present})
   start = time.time()

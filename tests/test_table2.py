@@ -101,3 +101,20 @@ def test_precomputed_prompt_embeddings_round_trip(tmp_path):
   other.text.max_length = 16
   with pytest.raises(ValueError, match="length"):
     evaluate_policy.PrecomputedTextEncoder(path, other.text)
+
+
+def test_a_generated_dataset_is_reused_only_with_its_settings(tmp_path):
+  """--out's dataset is reused when it was made with the requested settings (one made before a
+  setting existed had that setting's default), and is a clear error otherwise."""
+  import dataclasses
+  from envs import generate
+  folder = tmp_path / generate.DATASET_NAME / "1.0.0"
+  folder.mkdir(parents=True)
+  (folder / "dataset_info.json").write_text("{}")
+  made = dataclasses.asdict(generate.GenerateConfig(episodes=12))
+  del made["lighting_jitter"]  # a dataset from before the setting
+  (folder / "metadata.json").write_text(json.dumps({"generate_config": made}))
+  assert table2._generate_once(generate, tmp_path, generate.GenerateConfig(episodes=12)) == folder
+  with pytest.raises(ValueError, match=r"other settings \(\['lighting_jitter'\]\)"):
+    table2._generate_once(generate, tmp_path,
+                          generate.GenerateConfig(episodes=12, lighting_jitter=0.5))
