@@ -2,7 +2,7 @@
 
   python -m experiments.table2 --quick --out=DIR        # CPU smoke run, a few minutes
   python -m experiments.table2 --out=DIR --model_config=fsjax/configs/small.py --steps=20000 \
-      --episodes=400 --image_size=112 --trials=10 --num_envs=100 \
+      --episodes=400 --image_size=112 --lighting_jitter=0.5 --trials=10 --num_envs=100 \
       --prompt_embeddings=prompts.npz [--pretrained_npz=augreg.npz]
   python -m experiments.table2 --write_prompt_embeddings=prompts.npz   # on a machine with MiniLM
 
