@@ -18,6 +18,8 @@ def test_bad_arguments_fail_clearly():
     generate.check_config(generate.GenerateConfig(image_size=4))
   with pytest.raises(ValueError, match="val_episodes"):
     generate.check_config(generate.GenerateConfig(val_episodes=-2))
+  with pytest.raises(ValueError, match="lighting_jitter"):
+    generate.check_config(generate.GenerateConfig(lighting_jitter=1.0))
 
 
 @pytest.fixture(scope="module")
