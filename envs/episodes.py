@@ -15,13 +15,15 @@ from envs import env as env_lib
 from envs import rollout as rollout_lib
 from envs import tasks as tasks_lib
 
-EPISODE_ID_BASE = 20_000_000  # rollout scenes never reuse a dataset episode's seed
+# Rollout scenes are ids 20M + split * 1M + task * 1000 + trial, apart from every dataset split's
+# ids (envs.generate.FIRST_EPISODE_ID), so no rollout reuses a dataset episode's scene.
+EPISODE_ID_BASE = 20_000_000
 
 
 def plan_episodes(task_names: Sequence[str], splits: Sequence[str], trials: int) -> list:
   """One dict per episode; the id fixes its initial conditions (paired across variants)."""
-  if trials < 1:
-    raise ValueError(f"trials must be >= 1, got {trials}")
+  if not 1 <= trials <= 1000:
+    raise ValueError(f"trials must be in [1, 1000] (the episode ids of one task), got {trials}")
   plan = []
   for split in splits:
     for name in task_names:

@@ -42,6 +42,12 @@ class GenerateConfig:
   lighting_jitter: float = 0.0  # per-episode light (EnvConfig.lighting_jitter); 0: one light
 
 
+# Each split's episode ids start here (an id names its initial conditions, env.episode_rngs), up
+# to 10M episodes each. The closed loop's scenes are ids 20M-22M (envs.episodes.EPISODE_ID_BASE),
+# so no rollout starts from a scene of the dataset.
+FIRST_EPISODE_ID = {"train": 0, "test": 10_000_000, "val": 30_000_000}
+SPLIT_ID_SPAN = 10_000_000
+
 # The default small CPU dataset used by `python train.py` (about 4 minutes on 2 cores).
 DEFAULT = GenerateConfig()
 DEFAULT_CACHE = pathlib.Path(os.environ.get("FSJAX_CACHE", "~/.cache/fsjax")).expanduser()
@@ -64,6 +70,10 @@ def check_config(config: GenerateConfig) -> None:
   for name in ("episodes", "views", "batch"):
     if getattr(config, name) < 1:
       raise ValueError(f"{name} must be >= 1, got {getattr(config, name)}")
+  for name in ("episodes", "test_episodes", "val_episodes"):
+    if getattr(config, name) >= SPLIT_ID_SPAN:
+      raise ValueError(f"{name} must be under {SPLIT_ID_SPAN:,} (each split's episode ids), got "
+                       f"{getattr(config, name)}")
   for name in ("test_episodes", "val_episodes"):
     if getattr(config, name) < -1:
       raise ValueError(f"{name} must be >= -1 (-1: the default count), got "
@@ -208,8 +218,8 @@ def generate(out_dir, config: GenerateConfig = DEFAULT, overwrite: bool = False,
   test = config.test_episodes if config.test_episodes >= 0 else max(1, config.episodes // 4)
   val = config.val_episodes if config.val_episodes >= 0 else test
   # (split, seen 0 / unseen 1 instances, episodes, first episode id): disjoint episode ids.
-  plan = [("train", 0, config.episodes, 0), ("val", 0, val, 20_000_000),
-          ("test", 1, test, 10_000_000)]
+  plan = [("train", 0, config.episodes, FIRST_EPISODE_ID["train"]),
+          ("val", 0, val, FIRST_EPISODE_ID["val"]), ("test", 1, test, FIRST_EPISODE_ID["test"])]
   plan = [p for p in plan if p[0] != "val" or p[2] > 0]  # val_episodes=0: no val split
   splits = {}
   with tqdm.tqdm(total=sum(p[2] for p in plan), desc="expert episodes", unit="ep") as bar:

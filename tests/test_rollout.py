@@ -131,6 +131,20 @@ def test_rollout_env_renders_as_the_dataset_was_made():
   assert episodes_lib.env_config_for(info({})).lighting_jitter == 0.0
 
 
+def test_rollout_scenes_are_none_of_the_datasets():
+  """Closed-loop episode ids (which fix the scenes) never fall in a dataset split's id range."""
+  from envs import generate
+  plan = episodes_lib.plan_episodes(tasks.TASK_NAMES, tasks.SPLITS, 1000)
+  ids = np.array([p["episode_id"] for p in plan])
+  assert len(np.unique(ids)) == len(ids)
+  for first in generate.FIRST_EPISODE_ID.values():
+    assert not ((ids >= first) & (ids < first + generate.SPLIT_ID_SPAN)).any()
+  with pytest.raises(ValueError, match="trials must be in"):
+    episodes_lib.plan_episodes(tasks.TASK_NAMES, ["unseen"], 1001)
+  with pytest.raises(ValueError, match="under 10,000,000"):
+    generate.check_config(generate.GenerateConfig(val_episodes=10_000_000))
+
+
 def test_wilson_interval_known_values():
   lo, hi = evaluate_policy.wilson_interval(81, 100)
   assert lo == pytest.approx(0.7222, abs=1e-3) and hi == pytest.approx(0.8750, abs=1e-3)
