@@ -22,6 +22,7 @@ Text: the frozen encoder runs once per process and is shared by every variant; w
 """
 import contextlib
 import json
+import math
 import os
 import sys
 import time
@@ -89,27 +90,42 @@ def shared_text_encoder(encoder):
     text.build_text_encoder = original
 
 
+def sign_test_p(only_first: int, only_second: int) -> float:
+  """Exact two-sided sign (McNemar) test of a paired comparison's discordant episodes: the chance
+  that a fair coin splits only_first + only_second at least as unevenly."""
+  n, k = only_first + only_second, min(only_first, only_second)
+  if n == 0:
+    return 1.0
+  return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n)
+
+
 def paired(records_a, records_b) -> dict:
-  """Outcome pairs of two arms over the same episode ids."""
+  """Outcome pairs of two arms over the same episode ids, with the sign test's p-value."""
   b = {r["episode_id"]: r["success"] for r in records_b}
   pairs = [(r["success"], b[r["episode_id"]]) for r in records_a if r["episode_id"] in b]
-  return {"both": sum(x and y for x, y in pairs), "only_forces": sum(x and not y for x, y in pairs),
-          "only_without": sum(y and not x for x, y in pairs), "neither": sum(not (x or y) for x, y in pairs),
-          "episodes": len(pairs)}
+  only_first = sum(x and not y for x, y in pairs)
+  only_second = sum(y and not x for x, y in pairs)
+  return {"both": sum(x and y for x, y in pairs), "only_first": only_first,
+          "only_second": only_second, "neither": sum(not (x or y) for x, y in pairs),
+          "episodes": len(pairs), "sign_test_p": sign_test_p(only_first, only_second)}
 
 
 def format_table(rows, machine: str, pretrained: bool) -> str:
   """Markdown: offline columns (test split), closed-loop success with its 95% Wilson interval."""
   lines = ["| Variant | Avg fingertip dist (m) | RMSE applied (N) | RMSE grip (N) | "
-           "Closed-loop success [95% Wilson] | init |", "|---|---|---|---|---|---|"]
+           "Closed-loop success [95% Wilson] | only ForceSight / only this row (sign test p) | "
+           "init |", "|---|---|---|---|---|---|---|"]
   for r in rows:
     cl = r.get("closed_loop")
     success = (f"{cl['successes']}/{cl['trials']} ({cl['rate']:.0%}) "
                f"[{cl['wilson'][0]:.0%}, {cl['wilson'][1]:.0%}]" if cl else "-")
+    p = r.get("paired_with_forcesight")
+    versus = (f"{p['only_first']} / {p['only_second']} (p = {p['sign_test_p']:.2f})" if p
+              else "-")
     off = r["offline"]
     lines.append(f"| {r['variant']} | {off['fingertip_distance']:.4f} | "
                  f"{off['applied_force_rmse']:.3f} | {off['grip_force_rmse']:.3f} | {success} | "
-                 f"{r['init']} |")
+                 f"{versus} | {r['init']} |")
   note = ("" if pretrained else " No AugReg .npz was given, so every row (ForceSight included) is "
           "randomly initialised: 'w/o pre-training' is ForceSight's own run, reused.")
   lines.append(f"\nOffline columns: the test split (unseen instances). Closed loop: unseen "
@@ -227,6 +243,13 @@ def run(out: str, quick: bool, settings: dict) -> list:
     if "forcesight" in reports:
       rows.append(dict(variant="train-mean baseline", offline=reports["forcesight"]["baseline"]["all"],
                        init="-", closed_loop=None))
+  # Every row's closed loop against ForceSight's on the same initial conditions: the episodes
+  # only one of the two solved decide the comparison (a row reusing ForceSight's has none).
+  for row in rows:
+    name = row["variant"]
+    row["paired_with_forcesight"] = (
+        paired(records["ForceSight"], records[name])
+        if name != "ForceSight" and "ForceSight" in records and name in records else None)
   results = {"rows": rows, "machine": machine_description(), "quick": quick, "settings": s}
   if "ForceSight" in records and "w/o forces" in records:
     results["paired_forces"] = paired(records["ForceSight"], records["w/o forces"])
@@ -234,9 +257,10 @@ def run(out: str, quick: bool, settings: dict) -> list:
   if "paired_forces" in results:
     p = results["paired_forces"]
     table += (f"\nPaired (same initial conditions), with vs without force goals: "
-              f"{p['both'] + p['only_forces']}/{p['episodes']} vs "
-              f"{p['both'] + p['only_without']}/{p['episodes']} (only with forces: "
-              f"{p['only_forces']}, only without: {p['only_without']}).")
+              f"{p['both'] + p['only_first']}/{p['episodes']} vs "
+              f"{p['both'] + p['only_second']}/{p['episodes']} (only with forces: "
+              f"{p['only_first']}, only without: {p['only_second']}; sign test p = "
+              f"{p['sign_test_p']:.2f}).")
   with open(os.path.join(out, "table.md"), "w") as f:
     f.write(table + "\n")
   with open(os.path.join(out, "results.json"), "w") as f:

@@ -57,6 +57,12 @@ def test_every_row_and_column(quick_table):
   assert os.path.getsize(os.path.join(out, "table2.png")) > 1000
   results = json.load(open(os.path.join(out, "results.json")))
   assert results["paired_forces"]["episodes"] == 4
+  assert rows[0]["paired_with_forcesight"] is None and rows[-1]["paired_with_forcesight"] is None
+  for r in rows[1:-1]:
+    p = r["paired_with_forcesight"]
+    assert p["episodes"] == 4 and p["both"] + p["only_first"] == rows[0]["closed_loop"]["successes"]
+    assert p["both"] + p["only_second"] == r["closed_loop"]["successes"]
+  assert "sign test p" in table
   videos = os.listdir(os.path.join(out, "closed_loop", "ForceSight", "videos"))
   assert len([v for v in videos if v.endswith(".mp4")]) == 2
 
@@ -118,3 +124,11 @@ def test_a_generated_dataset_is_reused_only_with_its_settings(tmp_path):
   with pytest.raises(ValueError, match=r"other settings \(\['lighting_jitter'\]\)"):
     table2._generate_once(generate, tmp_path,
                           generate.GenerateConfig(episodes=12, lighting_jitter=0.5))
+
+
+def test_sign_test_known_values():
+  assert table2.sign_test_p(0, 0) == 1.0
+  assert table2.sign_test_p(0, 5) == pytest.approx(0.0625)   # 2 / 2^5
+  assert table2.sign_test_p(3, 10) == pytest.approx(0.0923, abs=1e-4)
+  assert table2.sign_test_p(10, 3) == table2.sign_test_p(3, 10)
+  assert table2.sign_test_p(4, 4) == 1.0
