@@ -2,13 +2,13 @@
 
   python -m experiments.table2 --quick --out=DIR        # CPU smoke run, a few minutes
   python -m experiments.table2 --out=DIR --model_config=fsjax/configs/small.py --steps=20000 \
-      --episodes=400 --image_size=112 --lighting_jitter=0.5 --trials=10 --num_envs=100 \
+      --episodes=400 --image_size=112 --trials=10 --num_envs=100 \
       --prompt_embeddings=prompts.npz [--pretrained_npz=augreg.npz]
   python -m experiments.table2 --write_prompt_embeddings=prompts.npz   # on a machine with MiniLM
 
-One command: generates the dataset (unless --data_dir), trains every variant (resuming finished
-ones), evaluates the offline columns on the test split (unseen instances) and runs closed-loop
-rollouts on unseen instances, --trials per task over every task, all variants from the same
+One command: generates the dataset (unless --data_dir; each episode under its own light, see
+DEFAULT_LIGHTING_JITTER), trains every variant (resuming finished ones), evaluates the offline
+columns on the test split (unseen instances) and runs closed-loop rollouts on unseen instances, --trials per task over every task, all variants from the same
 initial conditions (same seeds). Rows: ForceSight, w/o forces (the same model, the controller
 ignores force goals), w/o augmentation, w/o depth, w/o pre-training (random init), w/o text
 conditioning, and the predict-the-training-mean baseline (offline only). Writes `table.md`,
@@ -40,6 +40,10 @@ VARIANTS = (
     ("w/o pre-training", "no_pretraining", {"model.pretrained_npz": ""}),
     ("w/o text cond.", "no_text", {"model.text_conditioning": False}),
 )
+# The generated dataset varies the light between episodes, as the paper's real scenes do: under
+# one light the colour-jitter augmentation only costs, and the table's ordering does not hold
+# (experiments/RESULTS.md, the CPU tables at 300 episodes).
+DEFAULT_LIGHTING_JITTER = 0.5
 QUICK = dict(episodes=10, image_size=32, steps=30, batch_size=8, trials=1, num_envs=10,
              max_seconds=1.2)
 
@@ -189,14 +193,16 @@ def run(out: str, quick: bool, settings: dict) -> list:
     base.eval.rollouts_per_task = 0  # the closed loop runs below, for every variant alike
     base.model.pretrained_npz = s["pretrained_npz"]
     if s["data_dir"]:
-      if s.get("lighting_jitter"):
+      if s.get("lighting_jitter") is not None:
         raise ValueError("--lighting_jitter applies to a generated dataset; --data_dir's own "
                          "(its metadata) decides how the closed loop is lit")
       base.data.data_dir = s["data_dir"]
     else:
       size = s["image_size"] or base.model.image_size
+      jitter = s.get("lighting_jitter")
       gen = generate.GenerateConfig(episodes=s["episodes"], image_size=size, seed=0,
-                                    lighting_jitter=float(s.get("lighting_jitter", 0.0)))
+                                    lighting_jitter=DEFAULT_LIGHTING_JITTER if jitter is None
+                                    else float(jitter))
       root = os.path.join(out, "data")
       base.data.data_dir = os.fspath(_generate_once(generate, root, gen))
   encoder = (evaluate_policy.PrecomputedTextEncoder(s["prompt_embeddings"], base.text)
@@ -298,8 +304,9 @@ def _define_flags():
   flags.DEFINE_string("data_dir", "", "Existing dataset; '' = generate one under --out/data.")
   flags.DEFINE_integer("episodes", 40, "Train episodes to generate (test: a quarter).")
   flags.DEFINE_integer("image_size", 0, "Render size of the generated dataset (0 = model size).")
-  flags.DEFINE_float("lighting_jitter", 0.0, "Per-episode lighting of the generated dataset and "
-                     "its closed loop, in [0, 1) (envs.camera.sample_lighting; 0: one light).")
+  flags.DEFINE_float("lighting_jitter", None, "Per-episode lighting of the generated dataset and "
+                     "its closed loop, in [0, 1) (envs.camera.sample_lighting; 0: one light). "
+                     f"Default {DEFAULT_LIGHTING_JITTER}; not with --data_dir.")
   flags.DEFINE_integer("steps", 0, "Train steps per variant (0 = the config's).")
   flags.DEFINE_integer("batch_size", 0, "Train batch size (0 = the config's).")
   flags.DEFINE_integer("trials", 10, "Closed-loop episodes per task (unseen instances).")

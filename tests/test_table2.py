@@ -132,3 +132,12 @@ def test_sign_test_known_values():
   assert table2.sign_test_p(3, 10) == pytest.approx(0.0923, abs=1e-4)
   assert table2.sign_test_p(10, 3) == table2.sign_test_p(3, 10)
   assert table2.sign_test_p(4, 4) == 1.0
+
+
+def test_lighting_jitter_is_for_a_generated_dataset(tmp_path):
+  settings = dict(table2.QUICK, model_config="", data_dir=os.fspath(tmp_path), lighting_jitter=0.3,
+                  steps=1, batch_size=1, tasks="all", seed=0, videos=0, pretrained_npz="",
+                  prompt_embeddings="", variants="ForceSight")
+  with pytest.raises(ValueError, match="applies to a generated dataset"):
+    table2.run(os.fspath(tmp_path / "out"), quick=True, settings=settings)
+  assert 0.0 < table2.DEFAULT_LIGHTING_JITTER < 1.0
