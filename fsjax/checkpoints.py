@@ -131,11 +131,14 @@ def load_params(workdir: str, config: ml_collections.ConfigDict, which: str = "b
   mismatch = model_config_mismatch(_restore_config(manager, step).model, config.model)
   if mismatch:
     raise ValueError(f"the checkpoint in {workdir} was trained with a different model: {mismatch}")
+  return _restore_params(manager, step, config), step
+
+
+def _restore_params(manager: ocp.CheckpointManager, step: int, config: ml_collections.ConfigDict):
   abstract = jax.eval_shape(
       lambda: train_lib.create_state(config, train_lib.make_optimizer(config)))
-  state = manager.restore(step, args=ocp.args.Composite(
-      state=ocp.args.StandardRestore(abstract))).state
-  return state.params, step
+  return manager.restore(step, args=ocp.args.Composite(
+      state=ocp.args.StandardRestore(abstract))).state.params
 
 
 def load_trained(workdir: str, requested_config=None, data_dir: str = "", which: str = "best"):
@@ -143,7 +146,8 @@ def load_trained(workdir: str, requested_config=None, data_dir: str = "", which:
 
   A `requested_config` whose model differs is a ValueError; `data_dir` replaces the saved one.
   """
-  config = load_checkpoint_config(workdir, which)
+  manager, step = _manager_and_step(workdir, which)
+  config = _restore_config(manager, step)
   if requested_config is not None:
     mismatch = model_config_mismatch(config.model, requested_config.model)
     if mismatch:
@@ -151,8 +155,9 @@ def load_trained(workdir: str, requested_config=None, data_dir: str = "", which:
                        f"{mismatch}")
   if data_dir:
     config.data.data_dir = data_dir
-  params, step = load_params(workdir, config, which)
-  return config, params, step
+  # The config is the checkpoint's own, so load_params' check against it would only repeat the
+  # restore above.
+  return config, _restore_params(manager, step, config), step
 
 
 # Model keys that pick how the same function of the same params is computed: a checkpoint serves
