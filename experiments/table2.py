@@ -8,11 +8,12 @@
 
 One command: generates the dataset (unless --data_dir; each episode under its own light, see
 DEFAULT_LIGHTING_JITTER), trains every variant (resuming finished ones), evaluates the offline
-columns on the test split (unseen instances) and runs closed-loop rollouts on unseen instances, --trials per task over every task, all variants from the same
-initial conditions (same seeds). Rows: ForceSight, w/o forces (the same model, the controller
-ignores force goals), w/o augmentation, w/o depth, w/o pre-training (random init), w/o text
-conditioning, and the predict-the-training-mean baseline (offline only). Writes `table.md`,
-`results.json` and `table2.png` under --out, plus every run's workdir and episode JSON lines.
+columns on the test split (unseen instances) and runs closed-loop rollouts on unseen instances,
+--trials per task over every task, all variants from the same initial conditions (same seeds). Rows:
+ForceSight, w/o forces (the same model, the controller ignores force goals), w/o augmentation, w/o
+depth, w/o pre-training (random init), w/o text conditioning, and the predict-the-training-mean
+baseline (offline only). Writes `table.md`, `results.json` and `table2.png` under --out, plus every
+run's workdir and episode JSON lines.
 
 Pre-training: without --pretrained_npz no AugReg weights exist here, so the ForceSight row is
 randomly initialised too, and the table says so; "w/o pre-training" then has ForceSight's config
@@ -238,8 +239,9 @@ def run(out: str, quick: bool, settings: dict) -> list:
         params, _ = checkpoints.load_params(workdir, config, "best")
         rollout = episodes_lib.rollout_for(config, rc, encoder)[0]  # one per architecture
         print(f"=== {name}: closed loop, {s['trials']} trial(s) x {len(tasks)} task(s)", flush=True)
+        folder = name.replace("/", "").replace(" ", "_")
         summary, records[name] = evaluate_policy.evaluate(
-            config, params, os.path.join(out, "closed_loop", name.replace("/", "").replace(" ", "_")),
+            config, params, os.path.join(out, "closed_loop", folder),
             rc, tasks, ("unseen",), s["trials"], s["num_envs"], s["seed"], videos=s["videos"],
             rollout=rollout, extra={"variant": name}, use_forces=use_forces, quiet=quick)
         closed_loops[(config_key, use_forces)] = (name, summary)
@@ -257,8 +259,9 @@ def run(out: str, quick: bool, settings: dict) -> list:
         paired(records["ForceSight"], records[name])
         if name != "ForceSight" and "ForceSight" in records and name in records else None)
   results = {"rows": rows, "machine": machine_description(), "quick": quick, "settings": s}
-  if "ForceSight" in records and "w/o forces" in records:
-    results["paired_forces"] = paired(records["ForceSight"], records["w/o forces"])
+  forces_row = next((r for r in rows if r["variant"] == "w/o forces"), None)
+  if forces_row and forces_row["paired_with_forcesight"]:
+    results["paired_forces"] = forces_row["paired_with_forcesight"]
   table = format_table(rows, results["machine"], bool(s["pretrained_npz"]))
   if "paired_forces" in results:
     p = results["paired_forces"]
@@ -331,7 +334,8 @@ def main(argv):
   FLAGS = flags.FLAGS
   settings = {k: FLAGS[k].value for k in (
       "model_config", "data_dir", "episodes", "image_size", "lighting_jitter", "steps",
-      "batch_size", "trials", "tasks", "num_envs", "max_seconds", "seed", "videos", "pretrained_npz", "prompt_embeddings", "variants")}
+      "batch_size", "trials", "tasks", "num_envs", "max_seconds", "seed", "videos",
+      "pretrained_npz", "prompt_embeddings", "variants")}
   if FLAGS.quick:
     settings.update({k: v for k, v in QUICK.items() if not FLAGS[k].present})
   start = time.time()
