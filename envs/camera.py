@@ -60,8 +60,9 @@ def sample_lighting(rng: jax.Array, jitter: float, ambient: float = DEFAULT_AMBI
   """A random light around `Lighting.neutral(ambient)`; `jitter` in [0, 1) sets how far.
 
   Brightness is uniform in [1 - jitter, 1 + jitter], the ambient share in ambient x [1 - jitter,
-  1 + jitter] (within [0.05, 0.95]), and each RGB channel's tint in [1 - jitter / 4, 1 + jitter / 4],
-  a white balance as a light's colour temperature shifts it. jitter 0 gives the neutral light.
+  1 + jitter] (within [0.05, 0.95]), and each RGB channel's tint in [1 - jitter / 4,
+  1 + jitter / 4], a white balance as a light's colour temperature shifts it. jitter 0 gives the
+  neutral light.
   """
   check_lighting_jitter(jitter)
   if jitter == 0.0:
