@@ -115,6 +115,15 @@ def _step_size(norm, step, boost2, boost3_or_4, factor_hi):
   return step * jnp.where(norm > boost3_or_4, factor_hi, jnp.where(norm > boost2, 2.0, 1.0))
 
 
+@struct.dataclass
+class ServoErrors:
+  """What one servo step acted on, for diagnosis: the averaged errors and the two arrival tests."""
+  hand: jax.Array          # () |h|, m; the hand has arrived below config.hand_done
+  gripper: jax.Array       # () g, m; the gripper has arrived while |g| < config.gripper_done
+  width: jax.Array         # (2,) fingertip distance now, goal; m (this frame, not averaged)
+  grip_force: jax.Array    # (2,) grip force now, goal; N (this frame)
+
+
 def control(ctrl_state: ControllerState, observation, goal: Goal,
             config: ControllerConfig = ControllerConfig(),
             base_from_cam: jax.Array | None = None):
@@ -124,6 +133,13 @@ def control(ctrl_state: ControllerState, observation, goal: Goal,
   `grip_force` (); `base_from_cam` is the (3,3) rotation base <- camera (nominal if None).
   Pure and vmappable; the history is cleared when the primitive is done, as in the original.
   """
+  return control_with_errors(ctrl_state, observation, goal, config, base_from_cam)[:3]
+
+
+def control_with_errors(ctrl_state: ControllerState, observation, goal: Goal,
+                        config: ControllerConfig = ControllerConfig(),
+                        base_from_cam: jax.Array | None = None):
+  """`control`, plus the step's `ServoErrors` as a fourth result."""
   from envs.env import Command  # env.py holds ControllerState in its state; import late
   rot = jnp.asarray(NOMINAL_BASE_FROM_CAMERA if base_from_cam is None else base_from_cam,
                     jnp.float32)
@@ -170,4 +186,8 @@ def control(ctrl_state: ControllerState, observation, goal: Goal,
       wrist_pitch=jnp.asarray(config.wrist_pitch, jnp.float32),
       wrist_roll=jnp.asarray(config.wrist_roll, jnp.float32),
   )
-  return command, new_state, done
+  grip_now = jnp.asarray(observation.grip_force, jnp.float32)
+  errors_out = ServoErrors(hand=h_norm, gripper=g, width=jnp.stack([cur_w, goal_w]),
+                           grip_force=jnp.stack([grip_now, jnp.asarray(goal.grip_force,
+                                                                       jnp.float32)]))
+  return command, new_state, done, errors_out

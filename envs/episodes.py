@@ -57,6 +57,9 @@ def run_episodes(rollout: rollout_lib.Rollout, params, prompt_tokens, prompt_mas
     stats = rollout_lib.episode_stats(rollout.env, rs)
     rows = []
     for i, episode in enumerate(batch):
+      primitives = len(tasks_lib.TASKS[episode["task_id"]].primitives)
+      dist_sum = stats.goal_dist_sum[i, :primitives].astype(float)
+      dist_steps = stats.goal_dist_steps[i, :primitives].astype(int)
       rows.append(dict(episode, **(extra or {}), seed=seed,
                        success=bool(stats.success[i]), diverged=bool(stats.diverged[i]),
                        primitives_done=int(stats.primitives_done[i]),
@@ -64,7 +67,10 @@ def run_episodes(rollout: rollout_lib.Rollout, params, prompt_tokens, prompt_mas
                        applied_force_se=float(stats.applied_force_se[i]),
                        grip_force_se=float(stats.grip_force_se[i]),
                        keyframes=int(stats.keyframes[i]),
-                       low_confidence_steps=int(stats.low_confidence_steps[i])))
+                       low_confidence_steps=int(stats.low_confidence_steps[i]),
+                       goal_fingertip_dist=(float(dist_sum.sum() / dist_steps.sum())
+                                            if dist_steps.sum() else None),
+                       goal_dist_sum=dist_sum.tolist(), goal_dist_steps=dist_steps.tolist()))
     if jsonl_path:
       with open(jsonl_path, "a") as f:
         f.writelines(json.dumps(r) + "\n" for r in rows)

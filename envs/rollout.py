@@ -20,6 +20,11 @@ Primitives advance in one of two ways:
   one primitive per step; the controller's arrival ends only the last primitive. With prompts that
   name the primitive, a head that merely echoes the prompt never advances.
 
+On-policy goal error: each moving step, the goal the controller servoes to is compared with the
+scripted expert's keyframe for the same primitive in the same state (envs/expert.py, privileged),
+by the offline metric's fingertip distance. Per primitive, it says how far off the goals are on the
+states the policy itself visits, where the offline metric sees only the dataset's.
+
 Closed-loop force error: at every arrival (a reached keyframe) the achieved applied and grip forces
 are compared with the goal's; `applied_force_se` sums the per-axis mean squared error.
 A diverged env (non-finite or exploding physics) is frozen by the env, reported, and counted as a
@@ -36,8 +41,10 @@ from flax import struct
 
 from envs import controller as ctl
 from envs import env as env_lib
+from envs import expert as expert_lib
 from envs import tasks as tasks_lib
 from fsjax import goals
+from fsjax import metrics
 from fsjax.models import forcesight
 
 ADVANCE_MODES = ("state_machine", "model_head")
@@ -111,6 +118,8 @@ class RolloutState:
   grip_force_se: jax.Array        # (B,)
   keyframes: jax.Array            # (B,) int32 arrivals
   low_confidence_steps: jax.Array  # (B,) int32
+  goal_dist_sum: jax.Array        # (B, MAX_PRIMITIVES) on-policy goal error (m) summed per primitive
+  goal_dist_steps: jax.Array      # (B, MAX_PRIMITIVES) int32 moving steps of each primitive
   step: jax.Array                 # () int32
 
 
@@ -124,6 +133,11 @@ class Frames:
   confidence: jax.Array  # (V,)
   primitive: jax.Array   # (V,) int32
   success: jax.Array     # (V,) bool
+  servo: ctl.ServoErrors  # (V, ...) the controller's errors and arrival tests
+  fingertips: jax.Array       # (V, 2, 3) measured, camera frame (m)
+  goal_fingertips: jax.Array  # (V, 2, 3) the goal the controller servoed to, camera frame
+  target_point: jax.Array     # (V, 3) the task's action point (object, handle, switch), camera
+  expert_fingertips: jax.Array  # (V, 2, 3) the expert's keyframe in this state, camera frame
 
 
 class Rollout:
@@ -150,6 +164,7 @@ class Rollout:
     # does, so both arms of the paired experiment share one compiled scan.
     self.controller = ctl.ControllerConfig(use_forces=True)
     self._base_body = mujoco.mj_name2id(self.env.mj_model, mujoco.mjtObj.mjOBJ_BODY, "base")
+    self.expert = expert_lib.Expert(self.env, self.controller)  # the on-policy goal error's label
     self._num_primitives = jp.asarray(self.env.num_primitives)
     self._intrinsics = self._model_intrinsics()
     # The env reset is jitted on its own, as envs.generate jits it: with a persistent compilation
@@ -188,6 +203,8 @@ class Rollout:
         env=env_state, goal_tips_world=jp.zeros((b, 2, 3)), goal_force_world=jp.zeros((b, 3)),
         goal_grip=zf, has_goal=jp.zeros((b,), bool), finish_step=zi - 1,
         applied_force_se=zf, grip_force_se=zf, keyframes=zi, low_confidence_steps=zi,
+        goal_dist_sum=jp.zeros((b, tasks_lib.MAX_PRIMITIVES), jp.float32),
+        goal_dist_steps=jp.zeros((b, tasks_lib.MAX_PRIMITIVES), jp.int32),
         step=jp.zeros((), jp.int32))
 
   # ------------------------------------------------------------------------------- step --
@@ -207,6 +224,7 @@ class Rollout:
 
   def _step(self, params, tokens, mask, use_forces, rs: RolloutState, video_envs: int):
     rc, s = self.rc, rs.env
+    observed = s
     obs = jax.vmap(self.env.observe)(s)
     goal, affordance = self._policy(params, tokens, mask, obs, s)
     cam_pos, cam_rot = jax.vmap(self.env.camera.camera_pose)(s.data)
@@ -230,8 +248,8 @@ class Rollout:
     servo_target = target.replace(
         applied_force=jp.where(use_forces, target.applied_force, obs.applied_force),
         grip_force=jp.where(use_forces, target.grip_force, obs.grip_force))
-    command, ctrl_state, arrived = jax.vmap(
-        lambda c, o, g, r: ctl.control(c, o, g, self.controller, r))(
+    command, ctrl_state, arrived, servo = jax.vmap(
+        lambda c, o, g, r: ctl.control_with_errors(c, o, g, self.controller, r))(
             s.controller, obs, servo_target, base_from_cam)
 
     num = self._num_primitives[s.task.task_id]
@@ -244,6 +262,14 @@ class Rollout:
     command = jax.tree_util.tree_map(where_moving, command, hold)
     ctrl_state = jax.tree_util.tree_map(where_moving, ctrl_state, s.controller)
     arrived = arrived & moving
+
+    # On-policy goal error against the expert's keyframe of the same primitive and state.
+    expert_goal = jax.vmap(self.expert.goal)(s, obs.applied_force)
+    goal_dist = metrics.fingertip_distance(target.fingertips, expert_goal.fingertips)
+    slot = jax.nn.one_hot(jp.clip(s.primitive_index, 0, tasks_lib.MAX_PRIMITIVES - 1),
+                          tasks_lib.MAX_PRIMITIVES, dtype=jp.int32) * moving[:, None]
+    rs = rs.replace(goal_dist_sum=rs.goal_dist_sum + slot * goal_dist[:, None],
+                    goal_dist_steps=rs.goal_dist_steps + slot)
 
     # Closed-loop force error at each reached keyframe.
     applied_se = jp.mean((obs.applied_force - target.applied_force) ** 2, axis=-1)
@@ -276,7 +302,12 @@ class Rollout:
                       tips_px=project(target.fingertips[v]),
                       arrow_px=project(jp.stack([centroid, tip], axis=1)[v]),
                       confidence=goal.confidence[v], primitive=index[v],
-                      success=(s.succeeded & ~s.diverged)[v])
+                      success=(s.succeeded & ~s.diverged)[v],
+                      servo=jax.tree_util.tree_map(lambda x: x[v], servo),
+                      fingertips=obs.fingertips[v], goal_fingertips=target.fingertips[v],
+                      target_point=jax.vmap(self.env.target_in_camera)(
+                          jax.tree_util.tree_map(lambda x: x[v], observed)),
+                      expert_fingertips=expert_goal.fingertips[v])
     return rs, frames
 
   # ------------------------------------------------------------------------------ drive --
@@ -329,6 +360,8 @@ class EpisodeStats:
   grip_force_se: np.ndarray
   keyframes: np.ndarray
   low_confidence_steps: np.ndarray
+  goal_dist_sum: np.ndarray    # (B, MAX_PRIMITIVES) see RolloutState
+  goal_dist_steps: np.ndarray
 
 
 def episode_stats(env: env_lib.StretchEnv, rs: RolloutState) -> EpisodeStats:
@@ -339,4 +372,5 @@ def episode_stats(env: env_lib.StretchEnv, rs: RolloutState) -> EpisodeStats:
       primitives_done=np.asarray(s.primitive_index), finish_step=np.asarray(rs.finish_step),
       steps=np.full(s.diverged.shape, int(rs.step)),
       applied_force_se=np.asarray(rs.applied_force_se), grip_force_se=np.asarray(rs.grip_force_se),
-      keyframes=np.asarray(rs.keyframes), low_confidence_steps=np.asarray(rs.low_confidence_steps))
+      keyframes=np.asarray(rs.keyframes), low_confidence_steps=np.asarray(rs.low_confidence_steps),
+      goal_dist_sum=np.asarray(rs.goal_dist_sum), goal_dist_steps=np.asarray(rs.goal_dist_steps))

@@ -7,11 +7,13 @@ Restores `<workdir>/checkpoints/best` with the config saved in it (with --config
 model must match the checkpoint's, or it is an error), builds the prompt table over the
 checkpoint's dataset prompts, and runs every (split, task, trial) episode in vmapped batches (see
 envs/rollout.py). Prints, per split and task, the success rate with its 95% Wilson interval, the
-closed-loop RMSE between achieved and goal forces at reached keyframes, and diverged envs.
+closed-loop RMSE between achieved and goal forces at reached keyframes, diverged envs, the
+on-policy goal error (the servoed goal's fingertip distance from the scripted expert's keyframe in
+the states the policy visits, envs/rollout.py) and the primitive each failed episode stopped in.
 Writes under --out (default `<workdir>/closed_loop`): `episodes.jsonl` (one line per episode,
 appended after every batch, so an interrupted run keeps what it finished), `summary.json` and
 `videos/*.mp4` (the policy's view with the affordance map, fingertip targets and the applied-force
-arrow). Episode ids fix the initial conditions, so two runs with the same --seed (e.g. with and
+arrow) and, with --traces, `traces/*.npz` (`TraceSaver`). Episode ids fix the initial conditions, so two runs with the same --seed (e.g. with and
 without --no_forces) start from identical scenes.
 """
 import json
@@ -90,8 +92,31 @@ def summarise(records: Sequence[dict]) -> dict:
       out[split][name] = dict(successes=k, trials=n, rate=k / n, wilson=wilson_interval(k, n),
                               diverged=sum(r["diverged"] for r in group), keyframes=frames,
                               applied_force_rmse=rmse("applied_force_se"),
-                              grip_force_rmse=rmse("grip_force_se"))
+                              grip_force_rmse=rmse("grip_force_se"),
+                              **goal_error_summary(group))
   return out
+
+
+def goal_error_summary(group: Sequence[dict]) -> dict:
+  """The on-policy goal error of a group of episodes, pooled over their moving steps.
+
+  goal_fingertip_dist: m over every primitive (NaN if no step moved); by_primitive: per primitive
+  index (NaN where none ran), across the group's tasks; failed_at: how many failed episodes
+  stopped in each primitive (index = primitives done; the last entry counts those that finished
+  every primitive and still failed)."""
+  width = max(len(r.get("goal_dist_steps", [])) for r in group)
+  sums, steps, failed_at = np.zeros(width), np.zeros(width), np.zeros(width + 1, int)
+  for r in group:
+    n = len(r.get("goal_dist_steps", []))
+    sums[:n] += r.get("goal_dist_sum", [])
+    steps[:n] += r.get("goal_dist_steps", [])
+    if not r["success"]:
+      failed_at[min(r["primitives_done"], width)] += 1
+  with np.errstate(invalid="ignore", divide="ignore"):
+    by_primitive = np.where(steps > 0, sums / steps, np.nan)
+  total = float(sums.sum() / steps.sum()) if steps.sum() else float("nan")
+  return dict(goal_fingertip_dist=total, goal_fingertip_dist_by_primitive=by_primitive.tolist(),
+              failed_at=failed_at.tolist())
 
 
 def format_summary(summary: dict) -> str:
@@ -100,12 +125,13 @@ def format_summary(summary: dict) -> str:
     width = max(len(t) for t in rows)
     lines.append(f"{split} instances:")
     lines.append(f"  {'task':<{width}}  success            95% Wilson    applied RMSE (N)  "
-                 f"grip RMSE (N)  diverged")
+                 f"grip RMSE (N)  diverged  goal dist (m)  failed in primitive 0, 1, ...")
     for task, r in rows.items():
       lo, hi = r["wilson"]
       lines.append(f"  {task:<{width}}  {r['successes']:3d}/{r['trials']:<3d} {r['rate']:6.1%}"
                    f"   [{lo:5.1%}, {hi:5.1%}]  {r['applied_force_rmse']:16.3f}  "
-                   f"{r['grip_force_rmse']:13.3f}  {r['diverged']:8d}")
+                   f"{r['grip_force_rmse']:13.3f}  {r['diverged']:8d}  "
+                   f"{r['goal_fingertip_dist']:13.4f}  {r['failed_at']}")
   return "\n".join(lines)
 
 
@@ -147,6 +173,8 @@ class VideoSaver:
   def __call__(self, batch, frames):
     from envs import tasks as tasks_lib  # pylint: disable=g-import-not-at-top
     from envs import video  # pylint: disable=g-import-not-at-top
+    if self.left <= 0:
+      return
     os.makedirs(self.folder, exist_ok=True)
     scale = max(1, 256 // frames.rgb.shape[2])
     for env in range(min(self.left, frames.rgb.shape[1], len(batch))):
@@ -162,21 +190,64 @@ class VideoSaver:
     self.left -= min(self.left, len(batch))
 
 
+TRACE_FIELDS = ("primitive", "confidence", "success", "fingertips", "goal_fingertips",
+                "expert_fingertips", "target_point")
+
+
+class TraceSaver:
+  """`on_frames` callback: the first `count` episodes' per-step servo record as npz (no images).
+
+  Per control step: the primitive index, the affordance peak, success, the measured, servoed and
+  expert fingertips and the task's action point (camera frame, m), and the controller's |h|, g,
+  width (now, goal) and grip force (now, goal): what says where and why an episode stalled."""
+
+  def __init__(self, folder: str, count: int):
+    self.folder, self.left, self.paths = folder, count, []
+
+  def __call__(self, batch, frames):
+    if self.left <= 0:
+      return
+    os.makedirs(self.folder, exist_ok=True)
+    for env in range(min(self.left, frames.primitive.shape[1], len(batch))):
+      e = batch[env]
+      path = os.path.join(self.folder, f"{e['split']}_{e['task']}_{e['trial']}.npz")
+      record = {k: np.asarray(getattr(frames, k))[:, env] for k in TRACE_FIELDS}
+      record |= {f"servo_{k}": np.asarray(getattr(frames.servo, k))[:, env]
+                 for k in ("hand", "gripper", "width", "grip_force")}
+      np.savez(path, episode=json.dumps(e), **record)
+      self.paths.append(path)
+    self.left -= min(self.left, len(batch))
+
+
+def _both(*callbacks):
+  def call(batch, frames):
+    for c in callbacks:
+      c(batch, frames)
+  return call
+
+
 # ---------------------------------------------------------------------------------------------
 # Checkpoint -> rollouts.
 
 
 def evaluate(config, params, out_dir: str, rollout_config, tasks="all", splits=("unseen",),
              trials: int = 10, num_envs: int = 20, seed: int = 0, videos: int = 0,
-             encoder=None, rollout=None, extra=None, quiet: bool = False, use_forces=None):
-  """Runs the closed-loop evaluation; returns (summary, records). `rollout` reuses a compiled one."""
+             encoder=None, rollout=None, extra=None, quiet: bool = False, use_forces=None,
+             traces: int = 0):
+  """Runs the closed-loop evaluation; returns (summary, records). `rollout` reuses a compiled one.
+
+  videos, traces: how many episodes of each batch's first envs to save as mp4 and as npz traces
+  (`TraceSaver`), counted over the whole plan."""
   import dataclasses  # pylint: disable=g-import-not-at-top
   from tqdm import tqdm  # pylint: disable=g-import-not-at-top
   from envs import episodes as episodes_lib  # pylint: disable=g-import-not-at-top
   from envs import generate  # pylint: disable=g-import-not-at-top
   names = generate.parse_tasks(tasks) if isinstance(tasks, str) else list(tasks)
-  if videos:
-    rollout_config = dataclasses.replace(rollout_config, video_envs=min(videos, num_envs))
+  if videos < 0 or traces < 0:
+    raise ValueError(f"videos and traces must be >= 0, got {videos} and {traces}")
+  if videos or traces:
+    rollout_config = dataclasses.replace(rollout_config,
+                                         video_envs=min(max(videos, traces), num_envs))
   if rollout is None:
     rollout, _ = episodes_lib.rollout_for(config, rollout_config, encoder)
   table = rollout.table
@@ -185,15 +256,17 @@ def evaluate(config, params, out_dir: str, rollout_config, tasks="all", splits=(
   jsonl = os.path.join(out_dir, "episodes.jsonl")
   open(jsonl, "w").close()
   saver = VideoSaver(os.path.join(out_dir, "videos"), videos, rollout.env.config.ctrl_dt)
+  tracer = TraceSaver(os.path.join(out_dir, "traces"), traces)
+  on_frames = _both(saver, tracer) if (videos or traces) else None
   num_envs = min(num_envs, len(plan))
   steps = rollout_config.max_steps * -(-len(plan) // num_envs)
   with tqdm(total=steps, desc="rollout steps", disable=quiet, dynamic_ncols=True) as bar:
     records = episodes_lib.run_episodes(rollout, params, table.tokens, table.mask, plan, num_envs,
-                                       seed, jsonl, extra, saver if videos else None, bar,
-                                       use_forces)
+                                       seed, jsonl, extra, on_frames, bar, use_forces)
   summary = summarise(records)
   with open(os.path.join(out_dir, "summary.json"), "w") as f:
-    json.dump({"summary": summary, "videos": saver.paths, "use_forces": use_forces,
+    json.dump({"summary": summary, "videos": saver.paths, "traces": tracer.paths,
+               "use_forces": use_forces,
                "rollout_config": dataclasses.asdict(rollout_config)}, f, indent=2)
   return summary, records
 
@@ -219,7 +292,8 @@ def main(argv):
     start = time.time()
     summary, _ = evaluate(config, params, out, rc, f.tasks, splits,
                           f.trials or config.eval.rollouts_per_task,
-                          f.num_envs or config.eval.num_envs, f.seed, f.videos, encoder)
+                          f.num_envs or config.eval.num_envs, f.seed, f.videos, encoder,
+                          traces=f.traces)
   except (ValueError, FileNotFoundError, KeyError) as e:
     print(f"evaluate_policy: error: {e}", file=sys.stderr)
     sys.exit(1)
@@ -253,6 +327,8 @@ def _define_flags_and_run():
   flags.DEFINE_float("max_seconds", 14.0, "Episode timeout, simulated seconds.")
   flags.DEFINE_integer("chunk_steps", 40, "Control steps per jitted scan call (progress bar).")
   flags.DEFINE_integer("videos", 2, "Episodes saved as mp4.")
+  flags.DEFINE_integer("traces", 0, "Episodes whose per-step servo record is saved as npz "
+                       "(traces/; the first envs of each batch).")
   flags.DEFINE_integer("seed", 0, "Seed of the initial conditions.")
 
   def parse(argv):

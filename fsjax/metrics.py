@@ -22,6 +22,11 @@ SQUARED_ERRORS = ("applied_force_se", "grip_force_se", "width_se", "yaw_se")
 MEANS = ("fingertip_distance", "primitive_correct")
 
 
+def fingertip_distance(predicted: jnp.ndarray, target: jnp.ndarray) -> jnp.ndarray:
+  """0.5 (|l^ - l| + |r^ - r|) over (..., 2, 3) fingertip pairs (left, right) -> (...)."""
+  return jnp.mean(jnp.linalg.norm(predicted - target, axis=-1), axis=-1)
+
+
 def per_example(goal: goals.VisualForceGoal, batch: Mapping[str, jnp.ndarray]) -> Dict[str, jnp.ndarray]:
   """Predicted goal vs the dataset's goal fields -> dict of (N,) metrics.
 
@@ -30,12 +35,11 @@ def per_example(goal: goals.VisualForceGoal, batch: Mapping[str, jnp.ndarray]) -
   target_tips = jnp.asarray(batch["goal_fingertips"], jnp.float32)
   n = target_tips.shape[0]
   _, target_width, target_yaw = goals.fingertips_to_goal(target_tips)
-  tip_error = jnp.linalg.norm(goal.fingertips - target_tips, axis=-1)  # (N, 2)
   force_error = goal.applied_force - jnp.asarray(batch["goal_applied_force"], jnp.float32)
   grip_error = goal.grip_force - jnp.asarray(batch["goal_grip_force"], jnp.float32)
   correct = goal.primitive == jnp.asarray(batch["primitive_index"], jnp.int32)
   values = {
-      "fingertip_distance": jnp.mean(tip_error, axis=-1),
+      "fingertip_distance": fingertip_distance(goal.fingertips, target_tips),
       "applied_force_se": jnp.mean(force_error ** 2, axis=-1),
       "grip_force_se": grip_error ** 2,
       "width_se": (goal.width - target_width) ** 2,

@@ -112,6 +112,25 @@ def test_gripper_law():
   assert float(cmd.gripper) == 0.0 and bool(done)  # g = -0.005 is inside the dead band
 
 
+def test_servo_errors_are_what_the_arrival_tests_read():
+  config = ctl.ControllerConfig()
+  o, g = obs(width=0.08, grip=1.0), goal(width=0.05, centroid=(0.0, 0.0, 0.03), grip=3.0)
+  cmd, state, done, errors = ctl.control_with_errors(ctl.ControllerState.init(config), o, g,
+                                                     config, IDENTITY)
+  plain = step(o, g, config)
+  for a, b in zip(jax.tree_util.tree_leaves((cmd, state, done)), jax.tree_util.tree_leaves(plain)):
+    np.testing.assert_array_equal(a, b)
+  assert float(errors.hand) == pytest.approx(0.03, abs=1e-6)
+  assert float(errors.gripper) == pytest.approx(-0.03 + 0.013 * (1.0 - 3.0) - 0.005, abs=1e-6)
+  np.testing.assert_allclose(errors.width, [0.08, 0.05], atol=1e-6)
+  np.testing.assert_allclose(errors.grip_force, [1.0, 3.0])
+  # Arrived exactly when both errors are inside their tolerances.
+  _, _, done, errors = ctl.control_with_errors(ctl.ControllerState.init(config), obs(),
+                                               goal(centroid=(0, 0, -0.014)), config, IDENTITY)
+  assert bool(done) and float(errors.hand) < config.hand_done
+  assert abs(float(errors.gripper)) < config.gripper_done
+
+
 def test_small_gripper_error_moves_hand_too():
   cmd, _, _ = step(obs(width=0.05), goal(width=0.04, centroid=(0, 0, 0.05)))
   assert float(cmd.gripper) == pytest.approx(-0.005)  # g = -0.015

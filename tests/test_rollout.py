@@ -103,6 +103,54 @@ def test_frames_and_videos(batch):
   np.testing.assert_allclose(frames.affordance[:, 1].sum(axis=(-1, -2)), 1.0, rtol=1e-4)
   assert frames.tips_px.shape == (4, 2, 2, 2) and np.all(np.isfinite(frames.tips_px[:, 1]))
   assert len(saver.paths) == 2 and all(os.path.getsize(p) > 0 for p in saver.paths)
+  for name in ("fingertips", "goal_fingertips", "expert_fingertips"):
+    assert getattr(frames, name).shape == (4, 2, 2, 3)
+    assert np.all(np.isfinite(getattr(frames, name)[:, 1]))
+  assert frames.target_point.shape == (4, 2, 3)
+  assert frames.servo.hand.shape == frames.servo.gripper.shape == (4, 2)
+  assert frames.servo.width.shape == frames.servo.grip_force.shape == (4, 2, 2)
+  # The measured width is the servo's "now" width, and |h| is a norm.
+  np.testing.assert_allclose(frames.servo.width[:, 1, 0],
+                             np.linalg.norm(frames.fingertips[:, 1, 1] - frames.fingertips[:, 1, 0],
+                                            axis=-1), atol=1e-5)
+  assert np.all(frames.servo.hand[:, 1] >= 0)
+
+
+def test_on_policy_goal_error_sums_the_recorded_steps(batch):
+  """Env 1 moved every step: its summed goal error is the frames' servoed-vs-expert distance."""
+  _, _, _, _, final, frames, _ = batch
+  per_step = 0.5 * np.linalg.norm(frames.goal_fingertips[:, 1] - frames.expert_fingertips[:, 1],
+                                  axis=-1).sum(-1)
+  assert int(final.goal_dist_steps[1].sum()) == 4
+  np.testing.assert_allclose(final.goal_dist_sum[1].sum(), per_step.sum(), rtol=1e-5)
+  assert np.all(per_step > 0)  # an untrained model is not the expert
+
+
+def test_goal_error_summary_pools_steps_across_tasks():
+  records = [dict(success=False, primitives_done=1, goal_dist_sum=[0.2, 0.1],
+                  goal_dist_steps=[4, 2]),
+             dict(success=True, primitives_done=1, goal_dist_sum=[0.3], goal_dist_steps=[3]),
+             dict(success=False, primitives_done=2, goal_dist_sum=[0.0, 0.0],
+                  goal_dist_steps=[0, 0])]
+  out = evaluate_policy.goal_error_summary(records)
+  assert out["goal_fingertip_dist"] == pytest.approx(0.6 / 9)
+  np.testing.assert_allclose(out["goal_fingertip_dist_by_primitive"], [0.5 / 7, 0.1 / 2])
+  assert out["failed_at"] == [0, 1, 1]
+  old = evaluate_policy.goal_error_summary([dict(success=False, primitives_done=0)])
+  assert np.isnan(old["goal_fingertip_dist"]) and old["failed_at"] == [1]
+
+
+def test_traces_hold_each_episodes_servo_record(batch, tmp_path):
+  _, _, plan, _, _, frames, _ = batch
+  saver = evaluate_policy.TraceSaver(os.fspath(tmp_path / "traces"), 1)
+  saver(plan, frames)
+  saver(plan, frames)  # the count is spent: nothing more is written
+  assert len(saver.paths) == 1
+  trace = np.load(saver.paths[0])
+  assert json.loads(str(trace["episode"]))["task"] == plan[0]["task"]
+  np.testing.assert_array_equal(trace["expert_fingertips"], frames.expert_fingertips[:, 0])
+  np.testing.assert_array_equal(trace["servo_width"], frames.servo.width[:, 0])
+  assert trace["primitive"].shape == (4,)
 
 
 def test_episodes_written_as_json_lines_and_summarised(trained, batch, tmp_path):
@@ -121,6 +169,10 @@ def test_episodes_written_as_json_lines_and_summarised(trained, batch, tmp_path)
     lo, hi = split["all"]["wilson"]
     assert 0.0 <= lo <= split["all"]["rate"] <= hi <= 1.0
   assert "Wilson" in evaluate_policy.format_summary(summary)
+  for r in lines:  # every step moved (no confidence gate), so each primitive's steps add up
+    primitives = len(tasks.TASKS[r["task_id"]].primitives)
+    assert len(r["goal_dist_sum"]) == len(r["goal_dist_steps"]) == primitives
+    assert sum(r["goal_dist_steps"]) == r["steps"] and r["goal_fingertip_dist"] > 0
 
 
 def test_rollout_env_renders_as_the_dataset_was_made():
