@@ -312,17 +312,20 @@ class Rollout:
 
   # ------------------------------------------------------------------------------ drive --
   def run(self, params, prompt_tokens, prompt_mask, rs: RolloutState, progress=None,
-          use_forces: Optional[bool] = None):
+          use_forces: Optional[bool] = None, on_chunk=None):
     """Runs `rs` to the timeout (or until every env succeeded or diverged).
 
-    use_forces: None = the rollout config's. Returns (final RolloutState, Frames stacked over
-    steps as numpy, or None).
+    use_forces: None = the rollout config's. on_chunk(rs): called with the state each chunk of
+    `chunk_steps` starts from (the snapshots that envs.dagger labels). Returns (final
+    RolloutState, Frames stacked over steps as numpy, or None).
     """
     frames, remaining = [], self.rc.max_steps
     tokens, mask = jp.asarray(prompt_tokens), jp.asarray(prompt_mask)
     use_forces = jp.asarray(self.rc.use_forces if use_forces is None else use_forces, bool)
     while remaining > 0:
       steps = min(self.rc.chunk, remaining)
+      if on_chunk is not None:
+        on_chunk(rs)
       rs, chunk_frames = self._scan(params, tokens, mask, use_forces, rs, steps)
       remaining -= steps
       if progress is not None:

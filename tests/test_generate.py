@@ -63,3 +63,89 @@ def test_an_empty_split_is_a_clear_error(tmp_path, generator):
   with pytest.raises(RuntimeError, match="no example for the 'test' split"):
     generate.generate(tmp_path, TINY, generator=NoTest(generator))
   assert not list(tmp_path.iterdir())  # nothing half-written
+
+
+# ---------------------------------------------------------------------------------------------
+# DAgger labels (envs/dagger.py): the dataset's labelling rule on states the caller chooses.
+
+
+@pytest.fixture(scope="module")
+def labeller(generator):
+  from envs import dagger
+  return dagger.Labeller(generator.env, label_steps=generator.num_steps)
+
+
+def test_dagger_label_of_a_reset_state_is_the_datasets_first_view(generator, labeller):
+  """A reset state is every episode's first start view, so its label is the generated one."""
+  import jax
+  import jax.numpy as jnp
+  from envs import env as env_lib
+  from envs import tasks
+  episode = dict(task_id=tasks.task_id("pick_apple"), episode_id=0)
+  state = jax.jit(jax.vmap(generator.env.reset))(
+      env_lib.episode_rngs(TINY.seed, [0]), jnp.asarray([episode["task_id"]]),
+      jnp.zeros(1, jnp.int32))
+  (key, label), = labeller.examples(state, [episode], step=0, seed=TINY.seed)
+  generated = dict(generator.examples(0, 1, 0))
+  reference = generated["0_0_0"]  # episode 0, primitive 0, frame 0
+  assert key == "dagger_0_0_0"
+  for field in ("goal_fingertips", "goal_applied_force", "goal_grip_force", "fingertips",
+                "applied_force", "grip_force", "intrinsics"):
+    np.testing.assert_allclose(label[field], reference[field], atol=1e-4, err_msg=field)
+  for field in ("prompt", "task", "primitive", "primitive_index", "episode_id", "scene_seed"):
+    assert label[field] == reference[field], field
+  # The generator renders from the recorded joint positions, the labeller from the state.
+  assert np.abs(label["rgb"].astype(int) - reference["rgb"]).mean() < 2.0
+  np.testing.assert_allclose(label["depth"], reference["depth"], atol=0.01)
+  schema.validate_example(label, key, image_size=TINY.image_size)
+
+
+def test_dagger_gives_no_label_to_finished_or_diverged_states(generator, labeller):
+  import jax
+  import jax.numpy as jnp
+  from envs import env as env_lib
+  state = jax.jit(jax.vmap(generator.env.reset))(
+      env_lib.episode_rngs(TINY.seed, [0, 0]), jnp.zeros(2, jnp.int32), jnp.zeros(2, jnp.int32))
+  state = state.replace(primitive_index=jnp.asarray([3, 0], jnp.int32),  # pick: 3 primitives
+                        diverged=jnp.asarray([False, True]))
+  episodes = [dict(task_id=0, episode_id=0), dict(task_id=0, episode_id=0)]
+  assert labeller.examples(state, episodes, step=0, seed=TINY.seed) == []
+
+
+def test_dagger_training_plan_revisits_the_train_scenes():
+  from envs import dagger
+  config = {"episodes": 4, "tasks": "pick_apple,turn_off_switch"}
+  plan = dagger.training_plan(config, 3)
+  assert [e["episode_id"] for e in plan] == [0, 1, 2]
+  assert [e["task"] for e in plan] == ["pick_apple", "turn_off_switch", "pick_apple"]
+  assert {e["split"] for e in plan} == {"seen"}
+  with pytest.raises(ValueError, match="train episodes"):
+    dagger.training_plan(config, 5)
+
+
+def test_dagger_aggregate_adds_to_train_only(tmp_path):
+  import json
+  import os
+  import sys
+  sys.path.insert(0, os.path.dirname(__file__))
+  import data_fixtures
+  from envs import dagger
+  base = data_fixtures.write_synthetic_dataset(tmp_path / "base", num_examples=6, image_size=16)
+  extra = [(f"dagger_{i}", data_fixtures.synthetic_example(np.random.default_rng(i), i, 16))
+           for i in range(2)]
+  out = dagger.aggregate(base, extra, tmp_path / "out", info={"round": 1})
+  new, old = tfds.builder_from_directory(str(out)), tfds.builder_from_directory(str(base))
+  assert new.info.splits["train"].num_examples == old.info.splits["train"].num_examples + 2
+  for split in ("val", "test"):
+    assert new.info.splits[split].num_examples == old.info.splits[split].num_examples
+  # tfds orders examples by their keys' hashes, so compare the splits as multisets.
+  fingerprint = lambda e: (int(e["scene_seed"]), int(e["rgb"].astype(np.int64).sum()),
+                           float(e["goal_fingertips"].sum()))
+  new_train, old_train = new.as_data_source("train"), old.as_data_source("train")
+  assert sorted(fingerprint(new_train[i]) for i in range(len(new_train))) == sorted(
+      [fingerprint(old_train[i]) for i in range(len(old_train))] + [fingerprint(e)
+                                                                    for _, e in extra])
+  with open(os.path.join(out, "metadata.json")) as f:
+    metadata = json.load(f)
+  assert metadata["dagger"]["added_examples"] == 2 and metadata["dagger"]["round"] == 1
+  assert metadata["seed"] == 0  # the base dataset's metadata is kept

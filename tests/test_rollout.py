@@ -126,6 +126,19 @@ def test_on_policy_goal_error_sums_the_recorded_steps(batch):
   assert np.all(per_step > 0)  # an untrained model is not the expert
 
 
+def test_run_hands_each_chunks_start_state_to_on_chunk(trained, batch):
+  _, params, _, _ = trained
+  rollout, table, _, start, final, _, _ = batch
+  kept = []
+  again, _ = rollout.run(params, table.tokens, table.mask, start,
+                         on_chunk=lambda rs: kept.append(jax.device_get(rs)))
+  assert [int(rs.step) for rs in kept] == [0]  # one chunk: the trainer hook's config
+  np.testing.assert_array_equal(kept[0].env.data.qpos, start.env.data.qpos)
+  # Env 1 runs as it did beside the diverging env 0 (here env 0 starts healthy).
+  np.testing.assert_allclose(jax.device_get(again).env.data.qpos[1], final.env.data.qpos[1],
+                             atol=1e-5)
+
+
 def test_goal_error_summary_pools_steps_across_tasks():
   records = [dict(success=False, primitives_done=1, goal_dist_sum=[0.2, 0.1],
                   goal_dist_steps=[4, 2]),

@@ -43,6 +43,7 @@ def test_every_row_and_column(quick_table):
     lo, hi = r["closed_loop"]["wilson"]
     assert 0.0 <= lo <= r["closed_loop"]["rate"] <= hi <= 1.0
     assert r["offline"]["fingertip_distance"] > 0 and r["init"] == "random"
+    assert r["closed_loop"]["goal_fingertip_dist"] > 0  # every step moved, none is the expert
   # "w/o forces" is the ForceSight model: identical offline columns.
   assert rows[0]["offline"] == rows[1]["offline"]
   # Without an .npz, "w/o pre-training" is ForceSight's config: its run and rollouts, reused.
@@ -62,7 +63,7 @@ def test_every_row_and_column(quick_table):
     p = r["paired_with_forcesight"]
     assert p["episodes"] == 4 and p["both"] + p["only_first"] == rows[0]["closed_loop"]["successes"]
     assert p["both"] + p["only_second"] == r["closed_loop"]["successes"]
-  assert "sign test p" in table
+  assert "sign test p" in table and "on-policy goal dist" in table
   videos = os.listdir(os.path.join(out, "closed_loop", "ForceSight", "videos"))
   assert len([v for v in videos if v.endswith(".mp4")]) == 2
 

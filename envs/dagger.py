@@ -1,0 +1,180 @@
+"""Dataset aggregation (DAgger): the scripted expert labels the states a trained policy visits.
+
+The offline metric sees only the expert's own states, and a policy that errs drifts off them
+(experiments/RESULTS.md, "where the closed loop fails"). One round here:
+
+1. `collect_states` rolls the policy out on training scenes and keeps the state every chunk of
+   control steps starts from (`Rollout.run(on_chunk=...)`).
+2. `Labeller` runs the expert from each kept state (its own controller history, the state's
+   primitive) until that primitive's keyframe, exactly as `envs.generate` labels a start view:
+   the keyframe's fingertips, applied force and grip force, in the kept state's camera frame.
+   A state whose primitive the expert does not finish within `label_steps` gets no label, nor
+   does a diverged or finished one, or one whose goal is out of view (the dataset's filter).
+3. `aggregate` writes a new dataset: the base dataset's splits, with the labelled states added
+   to its train split. Val and test stay as they were, so checkpoints are chosen and reported as
+   before.
+
+Labels for a state at a dataset view are the dataset's own (tests/test_rollout.py checks it
+against `envs.generate` on a reset state).
+"""
+from typing import Optional, Sequence
+
+import jax
+import jax.numpy as jp
+import numpy as np
+from flax import struct
+
+from envs import controller as ctl
+from envs import env as env_lib
+from envs import expert as expert_lib
+from envs import tasks as tasks_lib
+
+KEY_PREFIX = "dagger"
+
+
+@struct.dataclass
+class Label:
+  """The expert's keyframe from one state; world frame except where said."""
+  valid: jax.Array            # () bool
+  tips_world: jax.Array       # (2, 3)
+  force_world: jax.Array      # (3,) applied force at the keyframe
+  grip_force: jax.Array       # ()
+  steps: jax.Array            # () int32 expert steps to the keyframe
+
+
+class Labeller:
+  """Jitted, vmapped expert runs from a batch of states to their primitive's keyframe."""
+
+  def __init__(self, env: env_lib.StretchEnv, label_steps: int):
+    if label_steps < 1:
+      raise ValueError(f"label_steps must be >= 1, got {label_steps}")
+    self.env, self.label_steps = env, int(label_steps)
+    self.expert = expert_lib.Expert(env)
+    num_primitives = jp.asarray(env.num_primitives)
+
+    def label(state: env_lib.EnvState) -> Label:
+      primitive = state.primitive_index
+      start = state.replace(controller=ctl.ControllerState.init(self.expert.controller))
+      _, rec = jax.lax.scan(lambda s, _: self.expert.step(s), start, None,
+                            length=self.label_steps)
+      done = rec.primitive_done & (rec.primitive_index == primitive)
+      key = jp.argmax(done)
+      valid = (done.any() & ~state.diverged
+               & (primitive < num_primitives[state.task.task_id]))
+      return Label(valid=valid, tips_world=rec.fingertips_world[key],
+                   force_world=rec.camera_rot[key] @ rec.applied_force[key],
+                   grip_force=rec.grip_force[key], steps=key.astype(jp.int32) + 1)
+
+    self._label = jax.jit(jax.vmap(label))
+    self._observe = jax.jit(jax.vmap(lambda s: (env.observe(s), env.camera.camera_pose(s.data))))
+
+  def examples(self, states: env_lib.EnvState, episodes: Sequence[dict], step: int,
+               seed: int) -> list:
+    """(key, example dict) of every labelled state of a batch; episodes[i] describes env i
+    (its task_id and episode_id), `step` is the control step the states were kept at."""
+    label = jax.device_get(self._label(states))
+    obs, (cam_pos, cam_rot) = jax.device_get(self._observe(states))
+    primitive = np.asarray(jax.device_get(states.primitive_index))
+    intrinsics = np.asarray(self.env.camera.intrinsics, np.float32)
+    out = []
+    for i, episode in enumerate(episodes):
+      if not label.valid[i]:
+        continue
+      pos, rot = cam_pos[i], cam_rot[i]
+      goal_tips = (label.tips_world[i] - pos) @ rot
+      if np.any(goal_tips[:, 2] <= 0.01) or not _inside(goal_tips.mean(0), intrinsics,
+                                                         obs.rgb.shape[1:3]):
+        continue
+      task, k = tasks_lib.TASKS[episode["task_id"]], int(primitive[i])
+      out.append((f"{KEY_PREFIX}_{episode['episode_id']}_{k}_{step}", {
+          "rgb": obs.rgb[i], "depth": obs.depth[i],
+          "prompt": f"{task.prompt}, {task.primitives[k]}", "task": task.prompt,
+          "primitive": task.primitives[k], "primitive_index": np.int32(k),
+          "goal_fingertips": goal_tips.astype(np.float32),
+          "goal_applied_force": (label.force_world[i] @ rot).astype(np.float32),
+          "goal_grip_force": np.float32(label.grip_force[i]),
+          "fingertips": obs.fingertips[i].astype(np.float32),
+          "applied_force": obs.applied_force[i].astype(np.float32),
+          "grip_force": np.float32(obs.grip_force[i]),
+          "intrinsics": intrinsics,
+          "episode_id": np.int64(episode["episode_id"]),
+          "scene_seed": np.int64(seed * 1_000_003 + episode["episode_id"])}))
+    return out
+
+
+def _inside(point, intrinsics, hw) -> bool:
+  fx, fy, cx, cy = intrinsics
+  u, v = fx * point[0] / point[2] + cx, fy * point[1] / point[2] + cy
+  return bool(0 <= u < hw[1] and 0 <= v < hw[0])
+
+
+def training_plan(generate_config: dict, episodes: int) -> list:
+  """The first `episodes` train-split scenes of a generated dataset, as a rollout plan (seen
+  instances, the generator's episode ids and task assignment), so that the policy revisits the
+  scenes it was trained on and never a val, test or closed-loop one."""
+  from envs import generate  # pylint: disable=g-import-not-at-top
+  available = int(generate_config["episodes"])
+  if not 1 <= episodes <= available:
+    raise ValueError(f"episodes must be in [1, {available}] (the dataset's train episodes), "
+                     f"got {episodes}")
+  task_ids = [tasks_lib.task_id(t) for t in generate.parse_tasks(generate_config["tasks"])]
+  first = generate.FIRST_EPISODE_ID["train"]
+  plan = []
+  for n in range(episodes):
+    t = task_ids[(first + n) % len(task_ids)]
+    plan.append(dict(task=tasks_lib.TASKS[t].name, task_id=t, split="seen",
+                     split_id=tasks_lib.split_id("seen"), trial=n, episode_id=first + n))
+  return plan
+
+
+def collect(rollout, labeller: Labeller, params, prompt_tokens, prompt_mask, plan: Sequence[dict],
+            num_envs: int, seed: int, progress=None) -> list:
+  """Rolls `plan` out in batches of `num_envs` and labels the state every chunk starts from."""
+  examples = []
+  for start in range(0, len(plan), num_envs):
+    batch = list(plan[start:start + num_envs])
+    padded = batch + [batch[-1]] * (num_envs - len(batch))
+    rs = rollout.reset(env_lib.episode_rngs(seed, [e["episode_id"] for e in padded]),
+                       jp.asarray([e["task_id"] for e in padded], jp.int32),
+                       jp.asarray([e["split_id"] for e in padded], jp.int32))
+    kept = []
+    rollout.run(params, prompt_tokens, prompt_mask, rs, progress,
+                on_chunk=lambda r: kept.append((int(r.step), r.env)))
+    from tqdm import tqdm  # pylint: disable=g-import-not-at-top
+    for step, states in tqdm(kept, desc="expert labels", disable=progress is None):
+      examples += labeller.examples(states, batch, step, seed)  # not the padding's repeats
+  return examples
+
+
+def read_split(data_dir: str, split: str) -> list:
+  """(key, example dict) of one split of a written dataset, in its stored order."""
+  import tensorflow_datasets as tfds  # pylint: disable=g-import-not-at-top
+  source = tfds.builder_from_directory(data_dir).as_data_source(split=split)
+  out = []
+  for i in range(len(source)):
+    example = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in source[i].items()}
+    out.append((f"base_{i}", example))
+  return out
+
+
+def aggregate(base_dir: str, extra: Sequence, out_dir: str, info: Optional[dict] = None):
+  """Writes base_dir's splits with `extra` examples added to train; returns the tfds folder."""
+  import json  # pylint: disable=g-import-not-at-top
+  import os  # pylint: disable=g-import-not-at-top
+  import tensorflow_datasets as tfds  # pylint: disable=g-import-not-at-top
+  from envs import generate  # pylint: disable=g-import-not-at-top
+  from fsjax.data import writer  # pylint: disable=g-import-not-at-top
+  builder = tfds.builder_from_directory(base_dir)
+  with open(os.path.join(base_dir, "metadata.json")) as f:
+    metadata = json.load(f)
+  splits = {}
+  for split in builder.info.splits:
+    rows = read_split(base_dir, split)
+    if split == "train":
+      rows = rows + list(extra)
+    splits[split] = lambda rows=rows: iter(rows)
+  image_size = builder.info.features["rgb"].shape[:2]
+  metadata["dagger"] = dict(info or {}, base_dir=os.fspath(base_dir), added_examples=len(extra))
+  return writer.write_dataset(out_dir, generate.DATASET_NAME, splits, image_size=tuple(image_size),
+                              description=builder.info.description + " Plus one DAgger round.",
+                              metadata=metadata)
