@@ -118,7 +118,7 @@ class RolloutState:
   grip_force_se: jax.Array        # (B,)
   keyframes: jax.Array            # (B,) int32 arrivals
   low_confidence_steps: jax.Array  # (B,) int32
-  goal_dist_sum: jax.Array        # (B, MAX_PRIMITIVES) on-policy goal error (m) summed per primitive
+  goal_dist_sum: jax.Array        # (B, MAX_PRIMITIVES) on-policy goal error (m), summed
   goal_dist_steps: jax.Array      # (B, MAX_PRIMITIVES) int32 moving steps of each primitive
   step: jax.Array                 # () int32
 

@@ -28,7 +28,11 @@ from absl import app, flags, logging
 
 def _collect(config, params, s, out_data):
   from tqdm import tqdm  # pylint: disable=g-import-not-at-top
-  from envs import dagger, env as env_lib, episodes as episodes_lib, rollout as rollout_lib  # pylint: disable=g-import-not-at-top,multiple-imports
+  # pylint: disable=g-import-not-at-top
+  from envs import dagger
+  from envs import env as env_lib
+  from envs import episodes as episodes_lib
+  from envs import rollout as rollout_lib
   from fsjax.data import pipeline  # pylint: disable=g-import-not-at-top
   _, info = pipeline.open_dataset(config)
   generated = info.metadata.get("generate_config")
@@ -57,7 +61,9 @@ def _collect(config, params, s, out_data):
 
 
 def _closed_loop(config, params, s, out, name):
-  from envs import env as env_lib, rollout as rollout_lib  # pylint: disable=g-import-not-at-top,multiple-imports
+  # pylint: disable=g-import-not-at-top
+  from envs import env as env_lib
+  from envs import rollout as rollout_lib
   from experiments import evaluate_policy  # pylint: disable=g-import-not-at-top
   steps = max(1, int(round(s["max_seconds"] / env_lib.EnvConfig().ctrl_dt)))
   rc = rollout_lib.RolloutConfig(max_steps=steps, chunk_steps=steps)

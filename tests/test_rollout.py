@@ -139,6 +139,23 @@ def test_run_hands_each_chunks_start_state_to_on_chunk(trained, batch):
                              atol=1e-5)
 
 
+def test_dagger_collect_labels_the_states_the_policy_started_chunks_from(trained, batch):
+  """The trainer hook's rollout runs one chunk, so the kept states are the reset states, from
+  which the expert reaches each task's approach keyframe."""
+  from envs import dagger
+  _, params, _, _ = trained
+  rollout, table, plan, _, _, _, _ = batch
+  labeller = dagger.Labeller(rollout.env, label_steps=150)
+  examples = dagger.collect(rollout, labeller, params, table.tokens, table.mask, plan[:1],
+                            num_envs=2, seed=0)  # one episode, padded to the compiled batch
+  assert [k for k, _ in examples] == [f"dagger_{plan[0]['episode_id']}_0_0"]
+  example = examples[0][1]
+  assert example["prompt"] == "pick up the apple, approach"
+  assert example["goal_fingertips"][:, 2].min() > 0.01 and example["rgb"].shape == (32, 32, 3)
+  # The label is the approach keyframe: ahead of the fingertips, which stay where they are.
+  assert np.linalg.norm(example["goal_fingertips"].mean(0) - example["fingertips"].mean(0)) > 0.05
+
+
 def test_goal_error_summary_pools_steps_across_tasks():
   records = [dict(success=False, primitives_done=1, goal_dist_sum=[0.2, 0.1],
                   goal_dist_steps=[4, 2]),
