@@ -75,8 +75,9 @@ def labeller(generator):
   return dagger.Labeller(generator.env, label_steps=generator.num_steps)
 
 
-def test_dagger_label_of_a_reset_state_is_the_datasets_first_view(generator, labeller):
-  """A reset state is every episode's first start view, so its label is the generated one."""
+@pytest.fixture(scope="module")
+def apple_reset(generator):
+  """Episode 0 (pick_apple) reset, a batch of one: the first start view of the dataset."""
   import jax
   import jax.numpy as jnp
   from envs import env as env_lib
@@ -85,6 +86,13 @@ def test_dagger_label_of_a_reset_state_is_the_datasets_first_view(generator, lab
   state = jax.jit(jax.vmap(generator.env.reset))(
       env_lib.episode_rngs(TINY.seed, [0]), jnp.asarray([episode["task_id"]]),
       jnp.zeros(1, jnp.int32))
+  return episode, state
+
+
+def test_dagger_label_of_a_reset_state_is_the_datasets_first_view(generator, labeller,
+                                                                   apple_reset):
+  """A reset state is every episode's first start view, so its label is the generated one."""
+  episode, state = apple_reset
   (key, label), = labeller.examples(state, [episode], step=0, seed=TINY.seed)
   generated = dict(generator.examples(0, 1, 0))
   reference = generated["0_0_0"]  # episode 0, primitive 0, frame 0
@@ -100,16 +108,13 @@ def test_dagger_label_of_a_reset_state_is_the_datasets_first_view(generator, lab
   schema.validate_example(label, key, image_size=TINY.image_size)
 
 
-def test_dagger_gives_no_label_to_finished_or_diverged_states(generator, labeller):
-  import jax
+def test_dagger_gives_no_label_to_finished_or_diverged_states(labeller, apple_reset):
   import jax.numpy as jnp
-  from envs import env as env_lib
-  state = jax.jit(jax.vmap(generator.env.reset))(
-      env_lib.episode_rngs(TINY.seed, [0, 0]), jnp.zeros(2, jnp.int32), jnp.zeros(2, jnp.int32))
-  state = state.replace(primitive_index=jnp.asarray([3, 0], jnp.int32),  # pick: 3 primitives
-                        diverged=jnp.asarray([False, True]))
-  episodes = [dict(task_id=0, episode_id=0), dict(task_id=0, episode_id=0)]
-  assert labeller.examples(state, episodes, step=0, seed=TINY.seed) == []
+  episode, state = apple_reset
+  finished = state.replace(primitive_index=jnp.asarray([3], jnp.int32))  # pick: 3 primitives
+  diverged = state.replace(diverged=jnp.asarray([True]))
+  for bad in (finished, diverged):
+    assert labeller.examples(bad, [episode], step=0, seed=TINY.seed) == []
 
 
 def test_dagger_training_plan_revisits_the_train_scenes():
