@@ -13,8 +13,8 @@ the states the policy visits, envs/rollout.py) and the primitive each failed epi
 Writes under --out (default `<workdir>/closed_loop`): `episodes.jsonl` (one line per episode,
 appended after every batch, so an interrupted run keeps what it finished), `summary.json` and
 `videos/*.mp4` (the policy's view with the affordance map, fingertip targets and the applied-force
-arrow) and, with --traces, `traces/*.npz` (`TraceSaver`). Episode ids fix the initial conditions, so two runs with the same --seed (e.g. with and
-without --no_forces) start from identical scenes.
+arrow) and, with --traces, `traces/*.npz` (`TraceSaver`). Episode ids fix the initial conditions,
+so two runs with the same --seed (e.g. with and without --no_forces) start from identical scenes.
 """
 import json
 import math
@@ -101,9 +101,8 @@ def goal_error_summary(group: Sequence[dict]) -> dict:
   """The on-policy goal error of a group of episodes, pooled over their moving steps.
 
   goal_fingertip_dist: m over every primitive (NaN if no step moved); by_primitive: per primitive
-  index (NaN where none ran), across the group's tasks; failed_at: how many failed episodes
-  stopped in each primitive (index = primitives done; the last entry counts those that finished
-  every primitive and still failed)."""
+  index (NaN where none ran), across the group's tasks; failed_at[k]: failed episodes that had
+  completed k primitives (for one task, k = its number of primitives: all done, still failed)."""
   width = max(len(r.get("goal_dist_steps", [])) for r in group)
   sums, steps, failed_at = np.zeros(width), np.zeros(width), np.zeros(width + 1, int)
   for r in group:
