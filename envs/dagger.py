@@ -3,7 +3,7 @@
 The offline metric sees only the expert's own states, and a policy that errs drifts off them
 (experiments/RESULTS.md, "where the closed loop fails"). One round here:
 
-1. `collect_states` rolls the policy out on training scenes and keeps the state every chunk of
+1. `collect` rolls the policy out on training scenes and keeps the state every chunk of
    control steps starts from (`Rollout.run(on_chunk=...)`).
 2. `Labeller` runs the expert from each kept state (its own controller history, the state's
    primitive) until that primitive's keyframe, exactly as `envs.generate` labels a start view:
@@ -14,8 +14,8 @@ The offline metric sees only the expert's own states, and a policy that errs dri
    to its train split. Val and test stay as they were, so checkpoints are chosen and reported as
    before.
 
-Labels for a state at a dataset view are the dataset's own (tests/test_rollout.py checks it
-against `envs.generate` on a reset state).
+Both label through `envs.generate.start_view_example`; tests/test_generate.py checks that a reset
+state's label is the generated dataset's own.
 """
 from typing import Optional, Sequence
 
@@ -39,7 +39,6 @@ class Label:
   tips_world: jax.Array       # (2, 3)
   force_world: jax.Array      # (3,) applied force at the keyframe
   grip_force: jax.Array       # ()
-  steps: jax.Array            # () int32 expert steps to the keyframe
 
 
 class Labeller:
@@ -63,7 +62,7 @@ class Labeller:
                & (primitive < num_primitives[state.task.task_id]))
       return Label(valid=valid, tips_world=rec.fingertips_world[key],
                    force_world=rec.camera_rot[key] @ rec.applied_force[key],
-                   grip_force=rec.grip_force[key], steps=key.astype(jp.int32) + 1)
+                   grip_force=rec.grip_force[key])
 
     self._label = jax.jit(jax.vmap(label))
     self._observe = jax.jit(jax.vmap(lambda s: (env.observe(s), env.camera.camera_pose(s.data))))
@@ -72,40 +71,22 @@ class Labeller:
                seed: int) -> list:
     """(key, example dict) of every labelled state of a batch; episodes[i] describes env i
     (its task_id and episode_id), `step` is the control step the states were kept at."""
+    from envs import generate  # pylint: disable=g-import-not-at-top
     label = jax.device_get(self._label(states))
     obs, (cam_pos, cam_rot) = jax.device_get(self._observe(states))
     primitive = np.asarray(jax.device_get(states.primitive_index))
-    intrinsics = np.asarray(self.env.camera.intrinsics, np.float32)
     out = []
     for i, episode in enumerate(episodes):
       if not label.valid[i]:
         continue
-      pos, rot = cam_pos[i], cam_rot[i]
-      goal_tips = (label.tips_world[i] - pos) @ rot
-      if np.any(goal_tips[:, 2] <= 0.01) or not _inside(goal_tips.mean(0), intrinsics,
-                                                         obs.rgb.shape[1:3]):
-        continue
-      task, k = tasks_lib.TASKS[episode["task_id"]], int(primitive[i])
-      out.append((f"{KEY_PREFIX}_{episode['episode_id']}_{k}_{step}", {
-          "rgb": obs.rgb[i], "depth": obs.depth[i],
-          "prompt": f"{task.prompt}, {task.primitives[k]}", "task": task.prompt,
-          "primitive": task.primitives[k], "primitive_index": np.int32(k),
-          "goal_fingertips": goal_tips.astype(np.float32),
-          "goal_applied_force": (label.force_world[i] @ rot).astype(np.float32),
-          "goal_grip_force": np.float32(label.grip_force[i]),
-          "fingertips": obs.fingertips[i].astype(np.float32),
-          "applied_force": obs.applied_force[i].astype(np.float32),
-          "grip_force": np.float32(obs.grip_force[i]),
-          "intrinsics": intrinsics,
-          "episode_id": np.int64(episode["episode_id"]),
-          "scene_seed": np.int64(seed * 1_000_003 + episode["episode_id"])}))
+      k = int(primitive[i])
+      example = generate.start_view_example(
+          self.env, episode["task_id"], k, obs.rgb[i], obs.depth[i], label.tips_world[i],
+          label.force_world[i], label.grip_force[i], cam_pos[i], cam_rot[i], obs.fingertips[i],
+          obs.applied_force[i], obs.grip_force[i], episode["episode_id"], seed)
+      if example is not None:
+        out.append((f"{KEY_PREFIX}_{episode['episode_id']}_{k}_{step}", example))
     return out
-
-
-def _inside(point, intrinsics, hw) -> bool:
-  fx, fy, cx, cy = intrinsics
-  u, v = fx * point[0] / point[2] + cx, fy * point[1] / point[2] + cy
-  return bool(0 <= u < hw[1] and 0 <= v < hw[0])
 
 
 def training_plan(generate_config: dict, episodes: int) -> list:

@@ -156,7 +156,7 @@ class Generator:
 
   def examples(self, split_id: int, count: int, offset: int, progress=None):
     """All examples of one split as (key, example dict)."""
-    c, tl = self.config, self.tasks_lib
+    c = self.config
     out = []
     for episode_id, task_id, final, rec in self._episodes(split_id, count, offset):
       if progress is not None:
@@ -176,33 +176,48 @@ class Generator:
       params = self._jax.tree_util.tree_map(tile, final.task)
       rgb, depth = self._jax.device_get(self._render(
           params, tile(final.data.mocap_pos), tile(final.data.mocap_quat), rec.qpos[frames]))
-      task = tl.TASKS[task_id]
       for i, (t, key, k) in enumerate(pairs):
         pos, rot = rec.camera_pos[t], rec.camera_rot[t]
-        goal_tips = (rec.fingertips_world[key] - pos) @ rot
-        if np.any(goal_tips[:, 2] <= 0.01) or not _inside(goal_tips.mean(0), self.env, rgb.shape):
-          continue
-        force_world = rec.camera_rot[key] @ rec.applied_force[key]
-        out.append((f"{episode_id}_{k}_{t}", {
-            "rgb": rgb[i], "depth": depth[i],
-            "prompt": f"{task.prompt}, {task.primitives[k]}", "task": task.prompt,
-            "primitive": task.primitives[k], "primitive_index": np.int32(k),
-            "goal_fingertips": goal_tips.astype(np.float32),
-            "goal_applied_force": (force_world @ rot).astype(np.float32),
-            "goal_grip_force": np.float32(rec.grip_force[key]),
-            "fingertips": ((rec.fingertips_world[t] - pos) @ rot).astype(np.float32),
-            "applied_force": rec.applied_force[t].astype(np.float32),
-            "grip_force": np.float32(rec.grip_force[t]),
-            "intrinsics": np.asarray(self.env.camera.intrinsics, np.float32),
-            "episode_id": np.int64(episode_id),
-            "scene_seed": np.int64(c.seed * 1_000_003 + episode_id)}))
+        example = start_view_example(
+            self.env, task_id, k, rgb[i], depth[i], rec.fingertips_world[key],
+            rec.camera_rot[key] @ rec.applied_force[key], rec.grip_force[key], pos, rot,
+            (rec.fingertips_world[t] - pos) @ rot, rec.applied_force[t], rec.grip_force[t],
+            episode_id, c.seed)
+        if example is not None:
+          out.append((f"{episode_id}_{k}_{t}", example))
     return out
 
 
-def _inside(point, env, image_shape) -> bool:
+def start_view_example(env, task_id: int, primitive: int, rgb, depth, key_tips_world,
+                       key_force_world, key_grip_force, camera_pos, camera_rot, fingertips,
+                       applied_force, grip_force, episode_id: int, seed: int):
+  """One example: a keyframe (fingertips and applied force in the world, grip force) as the goal
+  of a start view (its image, camera pose and camera-frame readings). None when the goal is out
+  of view, the original's filter. envs.generate and envs.dagger both label with this."""
+  from envs import tasks as tasks_lib  # pylint: disable=g-import-not-at-top
+  goal_tips = (key_tips_world - camera_pos) @ camera_rot
+  if np.any(goal_tips[:, 2] <= 0.01) or not _inside(goal_tips.mean(0), env, rgb.shape[:2]):
+    return None
+  task = tasks_lib.TASKS[task_id]
+  return {
+      "rgb": rgb, "depth": depth,
+      "prompt": f"{task.prompt}, {task.primitives[primitive]}", "task": task.prompt,
+      "primitive": task.primitives[primitive], "primitive_index": np.int32(primitive),
+      "goal_fingertips": goal_tips.astype(np.float32),
+      "goal_applied_force": (key_force_world @ camera_rot).astype(np.float32),
+      "goal_grip_force": np.float32(key_grip_force),
+      "fingertips": np.asarray(fingertips).astype(np.float32),
+      "applied_force": np.asarray(applied_force).astype(np.float32),
+      "grip_force": np.float32(grip_force),
+      "intrinsics": np.asarray(env.camera.intrinsics, np.float32),
+      "episode_id": np.int64(episode_id),
+      "scene_seed": np.int64(seed * 1_000_003 + episode_id)}
+
+
+def _inside(point, env, image_hw) -> bool:
   fx, fy, cx, cy = env.camera.intrinsics
   u, v = fx * point[0] / point[2] + cx, fy * point[1] / point[2] + cy
-  h, w = image_shape[1], image_shape[2]
+  h, w = image_hw
   return bool(0 <= u < w and 0 <= v < h)
 
 

@@ -16,6 +16,7 @@ Steps (each reused if its output exists under --out, so a stopped run resumes):
 Writes `table.md` and `results.json` under --out. Runtime on a 2-core CPU with the tiny config
 at 64 px and the defaults: about 50 min (collect 15, train 10, two closed loops 10 each).
 """
+import collections
 import json
 import os
 import sys
@@ -30,7 +31,6 @@ def _collect(config, params, s, out_data):
   from tqdm import tqdm  # pylint: disable=g-import-not-at-top
   # pylint: disable=g-import-not-at-top
   from envs import dagger
-  from envs import env as env_lib
   from envs import episodes as episodes_lib
   from envs import rollout as rollout_lib
   from fsjax.data import pipeline  # pylint: disable=g-import-not-at-top
@@ -40,7 +40,7 @@ def _collect(config, params, s, out_data):
     raise ValueError(f"{info.data_dir} is not a simulated dataset (no generate_config in its "
                      f"metadata): DAgger needs the scenes and the expert of envs.generate")
   plan = dagger.training_plan(generated, s["episodes"])
-  steps = max(1, int(round(s["max_seconds"] / env_lib.EnvConfig().ctrl_dt)))
+  steps = _episode_steps(s)
   rc = rollout_lib.RolloutConfig(max_steps=steps, chunk_steps=s["every"])
   rollout, table = episodes_lib.rollout_for(config, rc)
   labeller = dagger.Labeller(rollout.env, s["label_steps"])
@@ -48,9 +48,7 @@ def _collect(config, params, s, out_data):
   with tqdm(total=steps * -(-len(plan) // num_envs), desc="policy steps (collect)") as bar:
     labelled = dagger.collect(rollout, labeller, params, table.tokens, table.mask, plan,
                               num_envs, int(generated["seed"]), bar)
-  by_primitive = {}
-  for _, e in labelled:
-    by_primitive[int(e["primitive_index"])] = by_primitive.get(int(e["primitive_index"]), 0) + 1
+  by_primitive = dict(collections.Counter(int(e["primitive_index"]) for _, e in labelled))
   extra = [(f"{k}_r{r}", e) for r in range(s["repeat"]) for k, e in labelled]
   folder = dagger.aggregate(info.data_dir, extra, out_data,
                             info=dict(s, labelled_states=len(labelled),
@@ -60,12 +58,16 @@ def _collect(config, params, s, out_data):
   return folder
 
 
+def _episode_steps(s) -> int:
+  from envs import env as env_lib  # pylint: disable=g-import-not-at-top
+  from envs import expert  # pylint: disable=g-import-not-at-top
+  return max(1, expert.episode_steps(env_lib.EnvConfig(), s["max_seconds"]))
+
+
 def _closed_loop(config, params, s, out, name):
-  # pylint: disable=g-import-not-at-top
-  from envs import env as env_lib
-  from envs import rollout as rollout_lib
+  from envs import rollout as rollout_lib  # pylint: disable=g-import-not-at-top
   from experiments import evaluate_policy  # pylint: disable=g-import-not-at-top
-  steps = max(1, int(round(s["max_seconds"] / env_lib.EnvConfig().ctrl_dt)))
+  steps = _episode_steps(s)
   rc = rollout_lib.RolloutConfig(max_steps=steps, chunk_steps=steps)
   folder = os.path.join(out, "closed_loop", name)
   summary, records = evaluate_policy.evaluate(config, params, folder, rc, "all", ("unseen",),
@@ -88,7 +90,7 @@ def run(workdir: str, out: str, s: dict) -> dict:
   collected = time.time()
 
   retrained = config.copy_and_resolve_references()
-  retrained.data.data_dir = os.fspath(data_dir)
+  retrained.data.data_dir = data_dir
   retrained.eval.rollouts_per_task = 0  # step 3 runs the closed loop of both
   if s["steps"]:
     tc = retrained.train
