@@ -252,18 +252,58 @@ def generate(out_dir, config: GenerateConfig = DEFAULT, overwrite: bool = False,
       metadata={"generate_config": dataclasses.asdict(config)}, overwrite=overwrite)
 
 
+def _local_module_file(root: pathlib.Path, dotted: str):
+  """The file of module `dotted` under `root` (a module or a package's __init__), or None."""
+  base = root.joinpath(*dotted.split("."))
+  for candidate in (base.with_suffix(".py"), base / "__init__.py"):
+    if candidate.is_file():
+      return candidate
+  return None
+
+
+def generation_sources() -> list[pathlib.Path]:
+  """The project's source files that generation can run: envs/generate.py and, transitively,
+  every `envs` or `fsjax` module it imports (function-level imports included), read statically.
+
+  Modules that only consume the data (rollout, episodes, dagger, video) are not among them, so an
+  edit to those keeps the cached default dataset.
+  """
+  import ast  # pylint: disable=g-import-not-at-top
+  root = pathlib.Path(__file__).resolve().parent.parent
+  local = ("envs", "fsjax")
+  pending, seen = [pathlib.Path(__file__).resolve()], set()
+  while pending:
+    source = pending.pop()
+    if source in seen:
+      continue
+    seen.add(source)
+    for node in ast.walk(ast.parse(source.read_text(), str(source))):
+      if isinstance(node, ast.Import):
+        names = [alias.name for alias in node.names]
+      elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+        # `from envs import camera` names module envs.camera; `from envs.x import y`, envs.x.
+        names = [f"{node.module}.{alias.name}" for alias in node.names] + [node.module]
+      else:
+        continue
+      for name in names:
+        if name.split(".")[0] in local:
+          found = _local_module_file(root, name)
+          if found is not None:
+            pending.append(found)
+  return sorted(seen)
+
+
 def sim_fingerprint() -> str:
-  """Hash of everything that decides what the generator writes (sim code, assets, defaults).
+  """Hash of everything that decides what the generator writes (its sources, assets, defaults).
 
   The default dataset's cache folder carries it, so a changed expert, scene or task regenerates
   the data instead of silently reusing a stale copy.
   """
   import hashlib  # pylint: disable=g-import-not-at-top
-  envs_dir = pathlib.Path(__file__).resolve().parent
+  root = pathlib.Path(__file__).resolve().parent.parent
   digest = hashlib.sha256(repr(dataclasses.asdict(DEFAULT)).encode())
-  for source in sorted(envs_dir.glob("*.py")) + sorted((envs_dir / "assets").glob("*.xml")):
-    if source.name not in ("rollout.py", "video.py", "__init__.py"):
-      digest.update(source.name.encode() + source.read_bytes())
+  for source in generation_sources() + sorted((root / "envs" / "assets").glob("*.xml")):
+    digest.update(str(source.relative_to(root)).encode() + source.read_bytes())
   return digest.hexdigest()[:12]
 
 

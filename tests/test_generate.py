@@ -1,4 +1,6 @@
 """A tiny dataset generation: written, read back through tfds, validated; deterministic."""
+import pathlib
+
 import numpy as np
 import pytest
 import tensorflow_datasets as tfds
@@ -20,6 +22,20 @@ def test_bad_arguments_fail_clearly():
     generate.check_config(generate.GenerateConfig(val_episodes=-2))
   with pytest.raises(ValueError, match="lighting_jitter"):
     generate.check_config(generate.GenerateConfig(lighting_jitter=1.0))
+
+
+def test_fingerprint_covers_what_generation_runs_and_only_that():
+  root = pathlib.Path(generate.__file__).resolve().parents[1]
+  names = {str(p.relative_to(root)) for p in generate.generation_sources()}
+  # Every module on the generation path, through function-level imports too.
+  assert {"envs/generate.py", "envs/env.py", "envs/expert.py", "envs/scene.py", "envs/tasks.py",
+          "envs/camera.py", "envs/controller.py", "fsjax/data/writer.py",
+          "fsjax/data/schema.py"} <= names
+  # Modules that only consume the data: an edit to them keeps the cached default dataset.
+  assert not names & {"envs/rollout.py", "envs/episodes.py", "envs/dagger.py", "envs/video.py",
+                      "fsjax/train_lib.py"}
+  assert generate.sim_fingerprint() == generate.sim_fingerprint()
+  assert len(generate.sim_fingerprint()) == 12
 
 
 @pytest.fixture(scope="module")
