@@ -139,7 +139,9 @@ def read_split(data_dir: str, split: str) -> list:
 
 
 def aggregate(base_dir: str, extra: Sequence, out_dir: str, info: Optional[dict] = None):
-  """Writes base_dir's splits with `extra` examples added to train; returns the tfds folder."""
+  """Writes base_dir's splits with `extra` examples added to train; returns the tfds folder.
+
+  The metadata's `dagger_rounds` lists every round that built the dataset, this one last."""
   import json  # pylint: disable=g-import-not-at-top
   import os  # pylint: disable=g-import-not-at-top
   import tensorflow_datasets as tfds  # pylint: disable=g-import-not-at-top
@@ -155,7 +157,12 @@ def aggregate(base_dir: str, extra: Sequence, out_dir: str, info: Optional[dict]
       rows = rows + list(extra)
     splits[split] = lambda rows=rows: iter(rows)
   image_size = builder.info.features["rgb"].shape[:2]
-  metadata["dagger"] = dict(info or {}, base_dir=os.fspath(base_dir), added_examples=len(extra))
+  # A base that is itself aggregated keeps its rounds' records: round n+1 appends to them.
+  rounds = list(metadata.get("dagger_rounds", []))
+  rounds.append(dict(info or {}, round=len(rounds) + 1, base_dir=os.fspath(base_dir),
+                     added_examples=len(extra)))
+  metadata["dagger_rounds"] = rounds
+  description = builder.info.description.split(" Plus DAgger round")[0]
   return writer.write_dataset(out_dir, generate.DATASET_NAME, splits, image_size=tuple(image_size),
-                              description=builder.info.description + " Plus one DAgger round.",
+                              description=f"{description} Plus DAgger round {len(rounds)}.",
                               metadata=metadata)

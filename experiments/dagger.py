@@ -13,7 +13,9 @@ Steps (each reused if its output exists under --out, so a stopped run resumes):
    --steps to change them);
 3. roll both out on the same unseen-instance episodes (the closed-loop plan of Table II) and pair
    them: successes, the on-policy goal error, and the exact sign test.
-Writes `table.md` and `results.json` under --out. Runtime on a 2-core CPU with the tiny config
+Writes `table.md` and `results.json` under --out. A further round starts from this one's policy
+and dataset: `--policy=OUT/run --data_dir=OUT/data/forcesight_sim/1.0.0 --out=OUT2` (the
+dataset's metadata lists every round, `dagger_rounds`). Runtime on a 2-core CPU with the tiny config
 at 64 px and the defaults: about 50 min (collect 15, train 10, two closed loops 10 each).
 """
 import collections

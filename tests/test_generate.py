@@ -154,7 +154,7 @@ def test_dagger_aggregate_adds_to_train_only(tmp_path):
   base = data_fixtures.write_synthetic_dataset(tmp_path / "base", num_examples=6, image_size=16)
   extra = [(f"dagger_{i}", data_fixtures.synthetic_example(np.random.default_rng(i), i, 16))
            for i in range(2)]
-  out = dagger.aggregate(base, extra, tmp_path / "out", info={"round": 1})
+  out = dagger.aggregate(base, extra, tmp_path / "out", info={"labelled_states": 2})
   new, old = tfds.builder_from_directory(str(out)), tfds.builder_from_directory(str(base))
   assert new.info.splits["train"].num_examples == old.info.splits["train"].num_examples + 2
   for split in ("val", "test"):
@@ -168,5 +168,13 @@ def test_dagger_aggregate_adds_to_train_only(tmp_path):
                                                                     for _, e in extra])
   with open(os.path.join(out, "metadata.json")) as f:
     metadata = json.load(f)
-  assert metadata["dagger"]["added_examples"] == 2 and metadata["dagger"]["round"] == 1
+  assert metadata["dagger_rounds"] == [dict(labelled_states=2, round=1, base_dir=str(base),
+                                             added_examples=2)]
   assert metadata["seed"] == 0  # the base dataset's metadata is kept
+  # A second round on the aggregated dataset keeps the first round's record and its examples.
+  again = dagger.aggregate(out, extra[:1], tmp_path / "out2", info={"labelled_states": 1})
+  with open(os.path.join(again, "metadata.json")) as f:
+    rounds = json.load(f)["dagger_rounds"]
+  assert [r["round"] for r in rounds] == [1, 2] and rounds[1]["base_dir"] == str(out)
+  assert tfds.builder_from_directory(str(again)).info.splits["train"].num_examples == (
+      new.info.splits["train"].num_examples + 1)
