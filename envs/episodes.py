@@ -60,6 +60,7 @@ def run_episodes(rollout: rollout_lib.Rollout, params, prompt_tokens, prompt_mas
       primitives = len(tasks_lib.TASKS[episode["task_id"]].primitives)
       dist_sum = stats.goal_dist_sum[i, :primitives].astype(float)
       dist_steps = stats.goal_dist_steps[i, :primitives].astype(int)
+      miss = stats.approach_arrival_miss[i]  # NaN: the approach never ended
       rows.append(dict(episode, **(extra or {}), seed=seed,
                        success=bool(stats.success[i]), diverged=bool(stats.diverged[i]),
                        primitives_done=int(stats.primitives_done[i]),
@@ -70,7 +71,10 @@ def run_episodes(rollout: rollout_lib.Rollout, params, prompt_tokens, prompt_mas
                        low_confidence_steps=int(stats.low_confidence_steps[i]),
                        goal_fingertip_dist=(float(dist_sum.sum() / dist_steps.sum())
                                             if dist_steps.sum() else None),
-                       goal_dist_sum=dist_sum.tolist(), goal_dist_steps=dist_steps.tolist()))
+                       goal_dist_sum=dist_sum.tolist(), goal_dist_steps=dist_steps.tolist(),
+                       approach_far_steps=int(stats.approach_far_steps[i]),
+                       approach_on_hand_steps=int(stats.approach_on_hand_steps[i]),
+                       approach_arrival_miss=float(miss) if np.isfinite(miss) else None))
     if jsonl_path:
       with open(jsonl_path, "a") as f:
         f.writelines(json.dumps(r) + "\n" for r in rows)

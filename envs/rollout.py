@@ -25,6 +25,12 @@ scripted expert's keyframe for the same primitive in the same state (envs/expert
 by the offline metric's fingertip distance. Per primitive, it says how far off the goals are on the
 states the policy itself visits, where the offline metric sees only the dataset's.
 
+Where the approach goes wrong (the approach is every task's first primitive): of its moving steps
+with the expert's keyframe still far from the hand (over `APPROACH_FAR_M`), how many servoed a goal
+on the hand itself (within `GOAL_ON_HAND_M` of the fingertips), which ends the approach where the
+hand is; and at the arrival that ends the approach, how far the fingertips are from the expert's
+keyframe (fingertip centroids, m).
+
 Closed-loop force error: at every arrival (a reached keyframe) the achieved applied and grip forces
 are compared with the goal's; `applied_force_se` sums the per-axis mean squared error.
 A diverged env (non-finite or exploding physics) is frozen by the env, reported, and counted as a
@@ -50,6 +56,11 @@ from fsjax.models import forcesight
 ADVANCE_MODES = ("state_machine", "model_head")
 LOW_CONFIDENCE_MODES = ("hold", "stop")
 FORCE_ARROW_M_PER_N = 0.01  # drawn length of the applied-force arrow in videos
+# A far approach step: the expert's keyframe over 8 cm from the fingertips, more than the pads'
+# length and twice the arrival test's reach. Its goal is on the hand within 3 cm: about the
+# fingertips' own spread, so arrival is a step or two away although the keyframe is not.
+APPROACH_FAR_M = 0.08
+GOAL_ON_HAND_M = 0.03
 
 
 def task_prompts(task_names: Sequence[str] = tasks_lib.TASK_NAMES) -> list:
@@ -120,6 +131,9 @@ class RolloutState:
   low_confidence_steps: jax.Array  # (B,) int32
   goal_dist_sum: jax.Array        # (B, MAX_PRIMITIVES) on-policy goal error (m), summed
   goal_dist_steps: jax.Array      # (B, MAX_PRIMITIVES) int32 moving steps of each primitive
+  approach_far_steps: jax.Array   # (B,) int32 moving approach steps, keyframe > APPROACH_FAR_M away
+  approach_on_hand_steps: jax.Array  # (B,) int32 ... of them with the goal on the hand
+  approach_arrival_miss: jax.Array   # (B,) m, fingertips to keyframe as the approach ended; NaN
   step: jax.Array                 # () int32
 
 
@@ -205,6 +219,7 @@ class Rollout:
         applied_force_se=zf, grip_force_se=zf, keyframes=zi, low_confidence_steps=zi,
         goal_dist_sum=jp.zeros((b, tasks_lib.MAX_PRIMITIVES), jp.float32),
         goal_dist_steps=jp.zeros((b, tasks_lib.MAX_PRIMITIVES), jp.int32),
+        approach_far_steps=zi, approach_on_hand_steps=zi, approach_arrival_miss=zf + jp.nan,
         step=jp.zeros((), jp.int32))
 
   # ------------------------------------------------------------------------------- step --
@@ -270,6 +285,16 @@ class Rollout:
                           tasks_lib.MAX_PRIMITIVES, dtype=jp.int32) * moving[:, None]
     rs = rs.replace(goal_dist_sum=rs.goal_dist_sum + slot * goal_dist[:, None],
                     goal_dist_steps=rs.goal_dist_steps + slot)
+    hand = obs.fingertips.mean(axis=1)
+    keyframe_away = jp.linalg.norm(expert_goal.fingertips.mean(axis=1) - hand, axis=-1)
+    approaching = moving & (s.primitive_index == 0)
+    far = approaching & (keyframe_away > APPROACH_FAR_M)
+    on_hand = jp.linalg.norm(target.fingertips.mean(axis=1) - hand, axis=-1) < GOAL_ON_HAND_M
+    rs = rs.replace(
+        approach_far_steps=rs.approach_far_steps + far.astype(jp.int32),
+        approach_on_hand_steps=rs.approach_on_hand_steps + (far & on_hand).astype(jp.int32),
+        approach_arrival_miss=jp.where(approaching & arrived, keyframe_away,
+                                       rs.approach_arrival_miss))
 
     # Closed-loop force error at each reached keyframe.
     applied_se = jp.mean((obs.applied_force - target.applied_force) ** 2, axis=-1)
@@ -365,6 +390,9 @@ class EpisodeStats:
   low_confidence_steps: np.ndarray
   goal_dist_sum: np.ndarray    # (B, MAX_PRIMITIVES) see RolloutState
   goal_dist_steps: np.ndarray
+  approach_far_steps: np.ndarray      # (B,) see RolloutState
+  approach_on_hand_steps: np.ndarray
+  approach_arrival_miss: np.ndarray
 
 
 def episode_stats(env: env_lib.StretchEnv, rs: RolloutState) -> EpisodeStats:
@@ -376,4 +404,7 @@ def episode_stats(env: env_lib.StretchEnv, rs: RolloutState) -> EpisodeStats:
       steps=np.full(s.diverged.shape, int(rs.step)),
       applied_force_se=np.asarray(rs.applied_force_se), grip_force_se=np.asarray(rs.grip_force_se),
       keyframes=np.asarray(rs.keyframes), low_confidence_steps=np.asarray(rs.low_confidence_steps),
-      goal_dist_sum=np.asarray(rs.goal_dist_sum), goal_dist_steps=np.asarray(rs.goal_dist_steps))
+      goal_dist_sum=np.asarray(rs.goal_dist_sum), goal_dist_steps=np.asarray(rs.goal_dist_steps),
+      approach_far_steps=np.asarray(rs.approach_far_steps),
+      approach_on_hand_steps=np.asarray(rs.approach_on_hand_steps),
+      approach_arrival_miss=np.asarray(rs.approach_arrival_miss))

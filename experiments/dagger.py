@@ -131,13 +131,16 @@ def _offline(workdir: str) -> dict:
 
 def format_table(rows, pair) -> str:
   lines = ["| Variant | Avg fingertip dist, test (m) | Closed-loop success [95% Wilson] | "
-           "on-policy goal dist (m) | by primitive (m) |", "|---|---|---|---|---|"]
+           "on-policy goal dist (m) | by primitive (m) | approach goal on hand | approach "
+           "arrivals over 5 cm off (median miss) |", "|---|---|---|---|---|---|---|"]
   for r in rows:
     cl, off = r["closed_loop"], r["offline"]
     by = ", ".join("-" if x != x else f"{x:.3f}" for x in cl["goal_fingertip_dist_by_primitive"])
     lines.append(f"| {r['variant']} | {off['fingertip_distance']:.4f} | {cl['successes']}/"
                  f"{cl['trials']} ({cl['rate']:.0%}) [{cl['wilson'][0]:.0%}, "
-                 f"{cl['wilson'][1]:.0%}] | {cl['goal_fingertip_dist']:.4f} | {by} |")
+                 f"{cl['wilson'][1]:.0%}] | {cl['goal_fingertip_dist']:.4f} | {by} | "
+                 f"{cl['approach_goal_on_hand']:.1%} | {cl['approach_arrivals_off']} of "
+                 f"{cl['approach_arrivals']} ({cl['approach_arrival_miss']:.3f} m) |")
   lines.append(f"\nPaired on the same initial conditions: only with DAgger {pair['only_first']}, "
                f"only without {pair['only_second']} of {pair['episodes']} (sign test p = "
                f"{pair['sign_test_p']:.2f}).")

@@ -93,7 +93,7 @@ def summarise(records: Sequence[dict]) -> dict:
                               diverged=sum(r["diverged"] for r in group), keyframes=frames,
                               applied_force_rmse=rmse("applied_force_se"),
                               grip_force_rmse=rmse("grip_force_se"),
-                              **goal_error_summary(group))
+                              **goal_error_summary(group), **approach_summary(group))
   return out
 
 
@@ -118,19 +118,42 @@ def goal_error_summary(group: Sequence[dict]) -> dict:
               failed_at=failed_at.tolist())
 
 
+ARRIVAL_OFF_M = 0.05  # an approach that ended further than this from its keyframe missed it
+
+
+def approach_summary(group: Sequence[dict]) -> dict:
+  """Where the approaches of a group of episodes went wrong (envs/rollout.py's module docstring).
+
+  approach_goal_on_hand: share of the far approach steps whose goal was on the hand (NaN if no
+  step was far); approach_arrivals: episodes whose approach ended; approach_arrival_miss: their
+  median fingertip-to-keyframe distance (m, NaN if none); approach_arrivals_off: how many of them
+  ended over ARRIVAL_OFF_M from the keyframe."""
+  far = sum(r.get("approach_far_steps", 0) for r in group)
+  on_hand = sum(r.get("approach_on_hand_steps", 0) for r in group)
+  misses = [r["approach_arrival_miss"] for r in group
+            if r.get("approach_arrival_miss") is not None]
+  return dict(approach_goal_on_hand=on_hand / far if far else float("nan"),
+              approach_arrivals=len(misses),
+              approach_arrival_miss=float(np.median(misses)) if misses else float("nan"),
+              approach_arrivals_off=sum(m > ARRIVAL_OFF_M for m in misses))
+
+
 def format_summary(summary: dict) -> str:
   lines = []
   for split, rows in summary.items():
     width = max(len(t) for t in rows)
     lines.append(f"{split} instances:")
     lines.append(f"  {'task':<{width}}  success            95% Wilson    applied RMSE (N)  "
-                 f"grip RMSE (N)  diverged  goal dist (m)  failed in primitive 0, 1, ...")
+                 f"grip RMSE (N)  diverged  goal dist (m)  approach goal on hand  "
+                 f"arrival miss (m), >5 cm  failed in primitive 0, 1, ...")
     for task, r in rows.items():
       lo, hi = r["wilson"]
       lines.append(f"  {task:<{width}}  {r['successes']:3d}/{r['trials']:<3d} {r['rate']:6.1%}"
                    f"   [{lo:5.1%}, {hi:5.1%}]  {r['applied_force_rmse']:16.3f}  "
                    f"{r['grip_force_rmse']:13.3f}  {r['diverged']:8d}  "
-                   f"{r['goal_fingertip_dist']:13.4f}  {r['failed_at']}")
+                   f"{r['goal_fingertip_dist']:13.4f}  {r['approach_goal_on_hand']:21.1%}  "
+                   f"{r['approach_arrival_miss']:16.3f}, {r['approach_arrivals_off']:2d} of "
+                   f"{r['approach_arrivals']:<3d}  {r['failed_at']}")
   return "\n".join(lines)
 
 

@@ -119,7 +119,8 @@ def format_table(rows, machine: str, pretrained: bool) -> str:
   """Markdown: offline columns (test split), closed-loop success with its 95% Wilson interval."""
   lines = ["| Variant | Avg fingertip dist (m) | RMSE applied (N) | RMSE grip (N) | "
            "Closed-loop success [95% Wilson] | only ForceSight / only this row (sign test p) | "
-           "on-policy goal dist (m) | init |", "|---|---|---|---|---|---|---|---|"]
+           "on-policy goal dist (m) | approach goal on hand | init |",
+           "|---|---|---|---|---|---|---|---|---|"]
   for r in rows:
     cl = r.get("closed_loop")
     success = (f"{cl['successes']}/{cl['trials']} ({cl['rate']:.0%}) "
@@ -129,16 +130,20 @@ def format_table(rows, machine: str, pretrained: bool) -> str:
               else "-")
     on_policy = (f"{cl['goal_fingertip_dist']:.4f}"
                  if cl and math.isfinite(cl.get("goal_fingertip_dist", math.nan)) else "-")
+    on_hand = (f"{cl['approach_goal_on_hand']:.1%}"
+               if cl and math.isfinite(cl.get("approach_goal_on_hand", math.nan)) else "-")
     off = r["offline"]
     lines.append(f"| {r['variant']} | {off['fingertip_distance']:.4f} | "
                  f"{off['applied_force_rmse']:.3f} | {off['grip_force_rmse']:.3f} | {success} | "
-                 f"{versus} | {on_policy} | {r['init']} |")
+                 f"{versus} | {on_policy} | {on_hand} | {r['init']} |")
   note = ("" if pretrained else " No AugReg .npz was given, so every row (ForceSight included) is "
           "randomly initialised: 'w/o pre-training' is ForceSight's own run, reused.")
   lines.append(f"\nOffline columns: the test split (unseen instances). Closed loop: unseen "
                f"instances, the same initial conditions for every variant. On-policy goal dist: "
                f"the servoed goal's fingertip distance from the scripted expert's keyframe in "
-               f"the states the closed loop visited. Machine: {machine}." + note)
+               f"the states the closed loop visited. Approach goal on hand: the share of approach "
+               f"steps, with the expert's keyframe over 8 cm away, whose goal was within 3 cm of "
+               f"the fingertips. Machine: {machine}." + note)
   return "\n".join(lines)
 
 

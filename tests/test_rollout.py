@@ -126,6 +126,39 @@ def test_on_policy_goal_error_sums_the_recorded_steps(batch):
   assert np.all(per_step > 0)  # an untrained model is not the expert
 
 
+def test_approach_counters_match_the_recorded_steps(batch):
+  """Env 1's far and goal-on-hand approach steps, recomputed from its frames."""
+  _, _, _, _, final, frames, _ = batch
+  before = np.concatenate([[0], frames.primitive[:-1, 1]])  # frames hold the index after a step
+  hand = frames.fingertips[:, 1].mean(1)
+  away = np.linalg.norm(frames.expert_fingertips[:, 1].mean(1) - hand, axis=-1)
+  goal_near = np.linalg.norm(frames.goal_fingertips[:, 1].mean(1) - hand, axis=-1)
+  far = (before == 0) & (away > rollout_lib.APPROACH_FAR_M)
+  assert far.sum() >= 1  # the drawer's handle is out of reach at reset
+  assert int(final.approach_far_steps[1]) == far.sum()
+  on_hand = far & (goal_near < rollout_lib.GOAL_ON_HAND_M)
+  assert int(final.approach_on_hand_steps[1]) == on_hand.sum()
+  ended = np.flatnonzero((before == 0) & (frames.primitive[:, 1] > 0))
+  if ended.size:  # the miss is taken on the step the approach ended
+    np.testing.assert_allclose(final.approach_arrival_miss[1], away[ended[0]], rtol=1e-5)
+  else:
+    assert np.isnan(final.approach_arrival_miss[1])
+
+
+def test_approach_summary_pools_steps_and_arrivals():
+  records = [dict(approach_far_steps=10, approach_on_hand_steps=1, approach_arrival_miss=0.02),
+             dict(approach_far_steps=30, approach_on_hand_steps=3, approach_arrival_miss=0.09),
+             dict(approach_far_steps=0, approach_on_hand_steps=0, approach_arrival_miss=0.07),
+             dict(approach_far_steps=5, approach_on_hand_steps=5, approach_arrival_miss=None)]
+  out = evaluate_policy.approach_summary(records)
+  assert out["approach_goal_on_hand"] == pytest.approx(9 / 45)
+  assert out["approach_arrivals"] == 3 and out["approach_arrivals_off"] == 2
+  assert out["approach_arrival_miss"] == pytest.approx(0.07)
+  old = evaluate_policy.approach_summary([dict(success=False)])  # an older episodes.jsonl
+  assert np.isnan(old["approach_goal_on_hand"]) and old["approach_arrivals"] == 0
+  assert np.isnan(old["approach_arrival_miss"])
+
+
 def test_run_hands_each_chunks_start_state_to_on_chunk(trained, batch):
   _, params, _, _ = trained
   rollout, table, _, start, final, _, _ = batch
@@ -203,6 +236,8 @@ def test_episodes_written_as_json_lines_and_summarised(trained, batch, tmp_path)
     primitives = len(tasks.TASKS[r["task_id"]].primitives)
     assert len(r["goal_dist_sum"]) == len(r["goal_dist_steps"]) == primitives
     assert sum(r["goal_dist_steps"]) == r["steps"] and r["goal_fingertip_dist"] > 0
+    assert 0 <= r["approach_on_hand_steps"] <= r["approach_far_steps"] <= r["steps"]
+  assert "approach goal on hand" in evaluate_policy.format_summary(summary)
 
 
 def test_rollout_env_renders_as_the_dataset_was_made():
