@@ -56,9 +56,9 @@ from fsjax.models import forcesight
 ADVANCE_MODES = ("state_machine", "model_head")
 LOW_CONFIDENCE_MODES = ("hold", "stop")
 FORCE_ARROW_M_PER_N = 0.01  # drawn length of the applied-force arrow in videos
-# A far approach step: the expert's keyframe over 8 cm from the fingertips, more than the pads'
-# length and twice the arrival test's reach. Its goal is on the hand within 3 cm: about the
-# fingertips' own spread, so arrival is a step or two away although the keyframe is not.
+# A far approach step: the expert's keyframe over 8 cm from the fingertips, five times the arrival
+# test's 1.5 cm. A goal within 3 cm of the fingertips is on the hand: two arrival radii, so the
+# approach ends there within a few steps although the keyframe is far (RESULTS.md's thresholds).
 APPROACH_FAR_M = 0.08
 GOAL_ON_HAND_M = 0.03
 
