@@ -130,9 +130,11 @@ def _offline(workdir: str) -> dict:
 
 
 def format_table(rows, pair) -> str:
+  from experiments import evaluate_policy  # pylint: disable=g-import-not-at-top
   lines = ["| Variant | Avg fingertip dist, test (m) | Closed-loop success [95% Wilson] | "
            "on-policy goal dist (m) | by primitive (m) | approach goal on hand | approach "
-           "arrivals over 5 cm off (median miss) |", "|---|---|---|---|---|---|---|"]
+           f"arrivals over {100 * evaluate_policy.ARRIVAL_OFF_M:g} cm off (median miss) |",
+           "|---|---|---|---|---|---|---|"]
   for r in rows:
     cl, off = r["closed_loop"], r["offline"]
     by = ", ".join("-" if x != x else f"{x:.3f}" for x in cl["goal_fingertip_dist_by_primitive"])

@@ -145,7 +145,7 @@ def format_summary(summary: dict) -> str:
     lines.append(f"{split} instances:")
     lines.append(f"  {'task':<{width}}  success            95% Wilson    applied RMSE (N)  "
                  f"grip RMSE (N)  diverged  goal dist (m)  approach goal on hand  "
-                 f"arrival miss (m), >5 cm  failed in primitive 0, 1, ...")
+                 f"arrival miss (m), >{100 * ARRIVAL_OFF_M:g} cm  failed in primitive 0, 1, ...")
     for task, r in rows.items():
       lo, hi = r["wilson"]
       lines.append(f"  {task:<{width}}  {r['successes']:3d}/{r['trials']:<3d} {r['rate']:6.1%}"

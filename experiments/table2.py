@@ -117,6 +117,7 @@ def paired(records_a, records_b) -> dict:
 
 def format_table(rows, machine: str, pretrained: bool) -> str:
   """Markdown: offline columns (test split), closed-loop success with its 95% Wilson interval."""
+  from envs import rollout as rollout_lib  # pylint: disable=g-import-not-at-top
   lines = ["| Variant | Avg fingertip dist (m) | RMSE applied (N) | RMSE grip (N) | "
            "Closed-loop success [95% Wilson] | only ForceSight / only this row (sign test p) | "
            "on-policy goal dist (m) | approach goal on hand | init |",
@@ -141,9 +142,11 @@ def format_table(rows, machine: str, pretrained: bool) -> str:
   lines.append(f"\nOffline columns: the test split (unseen instances). Closed loop: unseen "
                f"instances, the same initial conditions for every variant. On-policy goal dist: "
                f"the servoed goal's fingertip distance from the scripted expert's keyframe in "
-               f"the states the closed loop visited. Approach goal on hand: the share of approach "
-               f"steps, with the expert's keyframe over 8 cm away, whose goal was within 3 cm of "
-               f"the fingertips. Machine: {machine}." + note)
+               f"the states the closed loop visited. Approach goal on hand: the share of "
+               f"approach steps, with the expert's keyframe over "
+               f"{100 * rollout_lib.APPROACH_FAR_M:g} cm away, whose goal was within "
+               f"{100 * rollout_lib.GOAL_ON_HAND_M:g} cm of the fingertips. "
+               f"Machine: {machine}." + note)
   return "\n".join(lines)
 
 
