@@ -6,8 +6,10 @@ variant of an experiment (Table II's rows, with and without forces) runs the sam
 batch's records to a JSON-lines file as soon as it ends, so an interrupted evaluation keeps what
 it finished. `rollout_for` builds (and caches) the rollout of a trained config.
 """
+import dataclasses
 from typing import Optional, Sequence
 
+import jax
 import jax.numpy as jp
 import numpy as np
 
@@ -34,6 +36,42 @@ def plan_episodes(task_names: Sequence[str], splits: Sequence[str], trials: int)
   return plan
 
 
+@dataclasses.dataclass(frozen=True)
+class EpisodeStats:
+  """Per env outcome of one batch (numpy after `episode_stats`)."""
+  success: np.ndarray
+  diverged: np.ndarray
+  primitives_done: np.ndarray
+  finish_step: np.ndarray
+  steps: np.ndarray
+  applied_force_se: np.ndarray
+  grip_force_se: np.ndarray
+  keyframes: np.ndarray
+  low_confidence_steps: np.ndarray
+  goal_dist_sum: np.ndarray    # (B, MAX_PRIMITIVES) see rollout.RolloutState
+  goal_dist_steps: np.ndarray
+  approach_far_steps: np.ndarray      # (B,) see rollout.RolloutState
+  approach_on_hand_steps: np.ndarray
+  approach_arrival_miss: np.ndarray
+  regrasps: np.ndarray                # (B,) int32 approaches restarted after a grasp on air
+
+
+def episode_stats(rs: rollout_lib.RolloutState) -> EpisodeStats:
+  rs = jax.device_get(rs)
+  s = rs.env
+  return EpisodeStats(
+      success=np.asarray(s.succeeded & ~s.diverged), diverged=np.asarray(s.diverged),
+      primitives_done=np.asarray(s.primitive_index), finish_step=np.asarray(rs.finish_step),
+      steps=np.full(s.diverged.shape, int(rs.step)),
+      applied_force_se=np.asarray(rs.applied_force_se), grip_force_se=np.asarray(rs.grip_force_se),
+      keyframes=np.asarray(rs.keyframes), low_confidence_steps=np.asarray(rs.low_confidence_steps),
+      goal_dist_sum=np.asarray(rs.goal_dist_sum), goal_dist_steps=np.asarray(rs.goal_dist_steps),
+      approach_far_steps=np.asarray(rs.approach_far_steps),
+      approach_on_hand_steps=np.asarray(rs.approach_on_hand_steps),
+      approach_arrival_miss=np.asarray(rs.approach_arrival_miss),
+      regrasps=np.asarray(rs.regrasp.regrasps))
+
+
 def run_episodes(rollout: rollout_lib.Rollout, params, prompt_tokens, prompt_mask, plan: Sequence[dict],
                  num_envs: int, seed: int = 0, jsonl_path: Optional[str] = None,
                  extra: Optional[dict] = None, on_frames=None, progress=None,
@@ -54,7 +92,7 @@ def run_episodes(rollout: rollout_lib.Rollout, params, prompt_tokens, prompt_mas
     rs = rollout.reset(rngs, jp.asarray([e["task_id"] for e in padded], jp.int32),
                        jp.asarray([e["split_id"] for e in padded], jp.int32))
     rs, frames = rollout.run(params, prompt_tokens, prompt_mask, rs, progress, use_forces)
-    stats = rollout_lib.episode_stats(rollout.env, rs)
+    stats = episode_stats(rs)
     rows = []
     for i, episode in enumerate(batch):
       primitives = len(tasks_lib.TASKS[episode["task_id"]].primitives)
@@ -74,7 +112,8 @@ def run_episodes(rollout: rollout_lib.Rollout, params, prompt_tokens, prompt_mas
                        goal_dist_sum=dist_sum.tolist(), goal_dist_steps=dist_steps.tolist(),
                        approach_far_steps=int(stats.approach_far_steps[i]),
                        approach_on_hand_steps=int(stats.approach_on_hand_steps[i]),
-                       approach_arrival_miss=float(miss) if np.isfinite(miss) else None))
+                       approach_arrival_miss=float(miss) if np.isfinite(miss) else None,
+                       regrasps=int(stats.regrasps[i])))
     if jsonl_path:
       with open(jsonl_path, "a") as f:
         f.writelines(json.dumps(r) + "\n" for r in rows)

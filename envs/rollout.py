@@ -31,6 +31,10 @@ on the hand itself (within `GOAL_ON_HAND_M` of the fingertips), which ends the a
 hand is; and at the arrival that ends the approach, how far the fingertips are from the expert's
 keyframe (fingertip centroids, m).
 
+Grasps that closed on air stall the paper's state machine; `max_regrasps` > 0 restarts the
+approach instead, up to that many times per episode (envs/regrasp.py). The arrival miss is then the
+last approach's.
+
 Closed-loop force error: at every arrival (a reached keyframe) the achieved applied and grip forces
 are compared with the goal's; `applied_force_se` sums the per-axis mean squared error.
 A diverged env (non-finite or exploding physics) is frozen by the env, reported, and counted as a
@@ -48,6 +52,7 @@ from flax import struct
 from envs import controller as ctl
 from envs import env as env_lib
 from envs import expert as expert_lib
+from envs import regrasp as regrasp_lib
 from envs import tasks as tasks_lib
 from fsjax import goals
 from fsjax import metrics
@@ -98,12 +103,13 @@ class RolloutConfig:
   low_confidence: str = "hold"     # 'hold' the last confident goal or 'stop' moving
   advance: str = "state_machine"   # or 'model_head'
   use_forces: bool = True          # False: the controller ignores force goals ("w/o forces")
+  max_regrasps: int = 0            # approaches restarted after a grasp on air; 0 = the paper's
   video_envs: int = 0              # the first N envs of a batch record frames
 
   def __post_init__(self):
-    if self.max_steps < 1 or self.chunk_steps < 0:
-      raise ValueError(f"need max_steps >= 1 and chunk_steps >= 0, got {self.max_steps}, "
-                       f"{self.chunk_steps}")
+    if self.max_steps < 1 or self.chunk_steps < 0 or self.max_regrasps < 0:
+      raise ValueError(f"need max_steps >= 1, chunk_steps >= 0 and max_regrasps >= 0, got "
+                       f"{self.max_steps}, {self.chunk_steps}, {self.max_regrasps}")
     if self.advance not in ADVANCE_MODES:
       raise ValueError(f"advance must be one of {ADVANCE_MODES}, got {self.advance!r}")
     if self.low_confidence not in LOW_CONFIDENCE_MODES:
@@ -134,6 +140,7 @@ class RolloutState:
   approach_far_steps: jax.Array   # (B,) int32 moving approach steps, keyframe > APPROACH_FAR_M away
   approach_on_hand_steps: jax.Array  # (B,) int32 ... of them with the goal on the hand
   approach_arrival_miss: jax.Array   # (B,) m, fingertips to keyframe as the approach ended; NaN
+  regrasp: regrasp_lib.RegraspState  # grasp stalls and restarted approaches
   step: jax.Array                 # () int32
 
 
@@ -180,6 +187,7 @@ class Rollout:
     self._base_body = mujoco.mj_name2id(self.env.mj_model, mujoco.mjtObj.mjOBJ_BODY, "base")
     self.expert = expert_lib.Expert(self.env, self.controller)  # the on-policy goal error's label
     self._num_primitives = jp.asarray(self.env.num_primitives)
+    self._grasp_index = regrasp_lib.grasp_primitive_table()
     self._intrinsics = self._model_intrinsics()
     # The env reset is jitted on its own, as envs.generate jits it: with a persistent compilation
     # cache, a run that generated its dataset reuses the program (a minute on 2 cores).
@@ -220,7 +228,7 @@ class Rollout:
         goal_dist_sum=jp.zeros((b, tasks_lib.MAX_PRIMITIVES), jp.float32),
         goal_dist_steps=jp.zeros((b, tasks_lib.MAX_PRIMITIVES), jp.int32),
         approach_far_steps=zi, approach_on_hand_steps=zi, approach_arrival_miss=zf + jp.nan,
-        step=jp.zeros((), jp.int32))
+        regrasp=regrasp_lib.RegraspState.init(b), step=jp.zeros((), jp.int32))
 
   # ------------------------------------------------------------------------------- step --
   def _policy(self, params, tokens, mask, obs, state: env_lib.EnvState):
@@ -237,7 +245,8 @@ class Rollout:
     affordance = jax.nn.softmax(flat, axis=-1).reshape(outputs.affordance_logits.shape)
     return goal, affordance
 
-  def _step(self, params, tokens, mask, use_forces, rs: RolloutState, video_envs: int):
+  def _step(self, params, tokens, mask, use_forces, max_regrasps, rs: RolloutState,
+            video_envs: int):
     rc, s = self.rc, rs.env
     observed = s
     obs = jax.vmap(self.env.observe)(s)
@@ -277,6 +286,11 @@ class Rollout:
     command = jax.tree_util.tree_map(where_moving, command, hold)
     ctrl_state = jax.tree_util.tree_map(where_moving, ctrl_state, s.controller)
     arrived = arrived & moving
+    grasp_at = self._grasp_index[s.task.task_id]
+    regrasp, restart = regrasp_lib.update(
+        rs.regrasp, moving & ~arrived & (s.primitive_index == grasp_at), servo.gripper,
+        servo.width[:, 0], obs.grip_force, max_regrasps, self.controller.gripper_only)
+    rs = rs.replace(regrasp=regrasp)
 
     # On-policy goal error against the expert's keyframe of the same primitive and state.
     expert_goal = jax.vmap(self.expert.goal)(s, obs.applied_force)
@@ -312,7 +326,12 @@ class Rollout:
       head = jp.clip(goal.primitive, s.primitive_index, jp.minimum(s.primitive_index + 1, num - 1))
       index = jp.where(arrived & (s.primitive_index == num - 1), num,
                        jp.where(moving, head, s.primitive_index))
-    s = s.replace(primitive_index=index)
+    # A restarted approach starts with the controller history a primitive change clears.
+    index = jp.where(restart, grasp_at - 1, index)
+    cleared = jax.tree_util.tree_map(
+        lambda x: jp.where(restart.reshape((-1,) + (1,) * (x.ndim - 1)), jp.zeros_like(x), x),
+        s.controller)
+    s = s.replace(primitive_index=index, controller=cleared)
     newly_done = (index >= num) & (rs.finish_step < 0)
     rs = rs.replace(env=s, finish_step=jp.where(newly_done, rs.step, rs.finish_step),
                     step=rs.step + 1)
@@ -337,21 +356,26 @@ class Rollout:
 
   # ------------------------------------------------------------------------------ drive --
   def run(self, params, prompt_tokens, prompt_mask, rs: RolloutState, progress=None,
-          use_forces: Optional[bool] = None, on_chunk=None):
+          use_forces: Optional[bool] = None, on_chunk=None, max_regrasps: Optional[int] = None):
     """Runs `rs` to the timeout (or until every env succeeded or diverged).
 
-    use_forces: None = the rollout config's. on_chunk(rs): called with the state each chunk of
+    use_forces, max_regrasps: None = the rollout config's (both are arguments of one compiled
+    scan). on_chunk(rs): called with the state each chunk of
     `chunk_steps` starts from (the snapshots that envs.dagger labels). Returns (final
     RolloutState, Frames stacked over steps as numpy, or None).
     """
     frames, remaining = [], self.rc.max_steps
     tokens, mask = jp.asarray(prompt_tokens), jp.asarray(prompt_mask)
     use_forces = jp.asarray(self.rc.use_forces if use_forces is None else use_forces, bool)
+    max_regrasps = self.rc.max_regrasps if max_regrasps is None else max_regrasps
+    if max_regrasps < 0:
+      raise ValueError(f"max_regrasps must be >= 0, got {max_regrasps}")
+    max_regrasps = jp.asarray(max_regrasps, jp.int32)
     while remaining > 0:
       steps = min(self.rc.chunk, remaining)
       if on_chunk is not None:
         on_chunk(rs)
-      rs, chunk_frames = self._scan(params, tokens, mask, use_forces, rs, steps)
+      rs, chunk_frames = self._scan(params, tokens, mask, use_forces, max_regrasps, rs, steps)
       remaining -= steps
       if progress is not None:
         progress.update(steps)
@@ -363,48 +387,15 @@ class Rollout:
     stacked = (jax.tree_util.tree_map(lambda *x: np.concatenate(x), *frames) if frames else None)
     return rs, stacked
 
-  def _scan(self, params, tokens, mask, use_forces, rs, steps):
+  def _scan(self, params, tokens, mask, use_forces, max_regrasps, rs, steps):
     batch = rs.has_goal.shape[0]
     key = (steps, batch)
     if key not in self._scans:
       video = min(self.rc.video_envs, batch)
 
-      def scan(params, tokens, mask, use_forces, rs):
-        return jax.lax.scan(lambda r, _: self._step(params, tokens, mask, use_forces, r, video),
-                            rs, None, length=steps)
+      def scan(params, tokens, mask, use_forces, max_regrasps, rs):
+        return jax.lax.scan(
+            lambda r, _: self._step(params, tokens, mask, use_forces, max_regrasps, r, video),
+            rs, None, length=steps)
       self._scans[key] = jax.jit(scan)
-    return self._scans[key](params, tokens, mask, use_forces, rs)
-
-
-@struct.dataclass
-class EpisodeStats:
-  """Per env outcome of one batch (numpy after `episode_stats`)."""
-  success: np.ndarray
-  diverged: np.ndarray
-  primitives_done: np.ndarray
-  finish_step: np.ndarray
-  steps: np.ndarray
-  applied_force_se: np.ndarray
-  grip_force_se: np.ndarray
-  keyframes: np.ndarray
-  low_confidence_steps: np.ndarray
-  goal_dist_sum: np.ndarray    # (B, MAX_PRIMITIVES) see RolloutState
-  goal_dist_steps: np.ndarray
-  approach_far_steps: np.ndarray      # (B,) see RolloutState
-  approach_on_hand_steps: np.ndarray
-  approach_arrival_miss: np.ndarray
-
-
-def episode_stats(env: env_lib.StretchEnv, rs: RolloutState) -> EpisodeStats:
-  rs = jax.device_get(rs)
-  s = rs.env
-  return EpisodeStats(
-      success=np.asarray(s.succeeded & ~s.diverged), diverged=np.asarray(s.diverged),
-      primitives_done=np.asarray(s.primitive_index), finish_step=np.asarray(rs.finish_step),
-      steps=np.full(s.diverged.shape, int(rs.step)),
-      applied_force_se=np.asarray(rs.applied_force_se), grip_force_se=np.asarray(rs.grip_force_se),
-      keyframes=np.asarray(rs.keyframes), low_confidence_steps=np.asarray(rs.low_confidence_steps),
-      goal_dist_sum=np.asarray(rs.goal_dist_sum), goal_dist_steps=np.asarray(rs.goal_dist_steps),
-      approach_far_steps=np.asarray(rs.approach_far_steps),
-      approach_on_hand_steps=np.asarray(rs.approach_on_hand_steps),
-      approach_arrival_miss=np.asarray(rs.approach_arrival_miss))
+    return self._scans[key](params, tokens, mask, use_forces, max_regrasps, rs)

@@ -170,6 +170,7 @@ def main(argv):
   prompts = rollout_lib.task_prompts()
   prompt_ids = rollout_lib.prompt_id_grid(prompts)
   use_forces = jp.asarray(True, bool)
+  max_regrasps = jp.asarray(0, jp.int32)  # the paper's state machine
   rows, rs0, physics_rate, control_exe, substeps = [], None, {}, {}, None
   _log("\n| " + " | ".join(HEADER) + " |\n|" + "---|" * len(HEADER))
   for name in _CONFIGS.value:
@@ -248,13 +249,15 @@ def main(argv):
           # replaces it there, so `run` uses exactly that program and compile is timed apart.
           start = time.perf_counter()
           # pylint: disable-next=protected-access
-          jax.eval_shape(lambda *a: rollout._scan(*a, steps), params, tokens, mask, use_forces, rs)
+          jax.eval_shape(lambda *a: rollout._scan(*a, steps), params, tokens, mask, use_forces,
+                         max_regrasps, rs)
           scans = rollout._scans  # pylint: disable=protected-access
           scans[(steps, batch)] = scans[(steps, batch)].lower(params, tokens, mask, use_forces,
-                                                              rs).compile()
+                                                              max_regrasps, rs).compile()
           COMPILES.append(("closed-loop scan", *key, time.perf_counter() - start))
           _log(f"  compiled closed-loop scan {key}: {COMPILES[-1][-1]:.1f} s")
-          run = lambda: rollout.run(params, tokens, mask, rs, use_forces=True)[0]
+          run = lambda: rollout.run(params, tokens, mask, rs, use_forces=True,
+                                    max_regrasps=0)[0]
           rate = batch * steps / _seconds(run, calls=1, repeats=repeats)[0]
           if batch in traced and batch in profiled:
             _attempt("closed-loop trace",

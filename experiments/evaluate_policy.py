@@ -1,7 +1,8 @@
 """Closed-loop evaluation of a trained checkpoint: batched MJX rollouts, success with Wilson intervals.
 
   python -m experiments.evaluate_policy --workdir=runs/tiny [--num_envs=20 --trials=10
-      --tasks=all --split=seen,unseen --no_forces --advance=state_machine|model_head --videos=2]
+      --tasks=all --split=seen,unseen --no_forces --advance=state_machine|model_head --videos=2
+      --max_regrasps=0]
 
 Restores `<workdir>/checkpoints/best` with the config saved in it (with --config, that config's
 model must match the checkpoint's, or it is an error), builds the prompt table over the
@@ -10,6 +11,9 @@ envs/rollout.py). Prints, per split and task, the success rate with its 95% Wils
 closed-loop RMSE between achieved and goal forces at reached keyframes, diverged envs, the
 on-policy goal error (the servoed goal's fingertip distance from the scripted expert's keyframe in
 the states the policy visits, envs/rollout.py) and the primitive each failed episode stopped in.
+With --max_regrasps=N a grasp whose fingers closed on air restarts the approach, up to N times an
+episode (envs/regrasp.py; 0, the default, is the paper's state machine); the summary counts the
+episodes that regrasped and how many of them succeeded.
 Writes under --out (default `<workdir>/closed_loop`): `episodes.jsonl` (one line per episode,
 appended after every batch, so an interrupted run keeps what it finished), `summary.json` and
 `videos/*.mp4` (the policy's view with the affordance map, fingertip targets and the applied-force
@@ -93,8 +97,17 @@ def summarise(records: Sequence[dict]) -> dict:
                               diverged=sum(r["diverged"] for r in group), keyframes=frames,
                               applied_force_rmse=rmse("applied_force_se"),
                               grip_force_rmse=rmse("grip_force_se"),
-                              **goal_error_summary(group), **approach_summary(group))
+                              **goal_error_summary(group), **approach_summary(group),
+                              **regrasp_summary(group))
   return out
+
+
+def regrasp_summary(group: Sequence[dict]) -> dict:
+  """regrasped: episodes that restarted their approach at least once (envs/regrasp.py);
+  regrasped_solved: how many of them succeeded; regrasps: restarts in all."""
+  counts = [r.get("regrasps", 0) for r in group]
+  return dict(regrasped=sum(c > 0 for c in counts), regrasps=sum(counts),
+              regrasped_solved=sum(c > 0 and r["success"] for c, r in zip(counts, group)))
 
 
 def goal_error_summary(group: Sequence[dict]) -> dict:
@@ -145,7 +158,8 @@ def format_summary(summary: dict) -> str:
     lines.append(f"{split} instances:")
     lines.append(f"  {'task':<{width}}  success            95% Wilson    applied RMSE (N)  "
                  f"grip RMSE (N)  diverged  goal dist (m)  approach goal on hand  "
-                 f"arrival miss (m), >{100 * ARRIVAL_OFF_M:g} cm  failed in primitive 0, 1, ...")
+                 f"arrival miss (m), >{100 * ARRIVAL_OFF_M:g} cm  regrasped (solved)  "
+                 f"failed in primitive 0, 1, ...")
     for task, r in rows.items():
       lo, hi = r["wilson"]
       lines.append(f"  {task:<{width}}  {r['successes']:3d}/{r['trials']:<3d} {r['rate']:6.1%}"
@@ -153,7 +167,8 @@ def format_summary(summary: dict) -> str:
                    f"{r['grip_force_rmse']:13.3f}  {r['diverged']:8d}  "
                    f"{r['goal_fingertip_dist']:13.4f}  {r['approach_goal_on_hand']:21.1%}  "
                    f"{r['approach_arrival_miss']:16.3f}, {r['approach_arrivals_off']:2d} of "
-                   f"{r['approach_arrivals']:<3d}  {r['failed_at']}")
+                   f"{r['approach_arrivals']:<3d}  {r['regrasped']:12d} "
+                   f"({r['regrasped_solved']:3d})  {r['failed_at']}")
   return "\n".join(lines)
 
 
@@ -308,7 +323,7 @@ def main(argv):
     rc = rollout_lib.RolloutConfig(
         max_steps=max(1, int(round(f.max_seconds / env_lib.EnvConfig().ctrl_dt))), chunk_steps=f.chunk_steps,
         min_confidence=f.min_confidence, low_confidence=f.low_confidence, advance=f.advance,
-        use_forces=not f.no_forces)
+        use_forces=not f.no_forces, max_regrasps=f.max_regrasps)
     splits = [s.strip() for s in f.split.split(",") if s.strip()]
     out = f.out or os.path.join(f.workdir, "closed_loop")
     start = time.time()
@@ -320,7 +335,8 @@ def main(argv):
     print(f"evaluate_policy: error: {e}", file=sys.stderr)
     sys.exit(1)
   print(f"\nClosed-loop evaluation of {f.workdir} ({'no force goals' if f.no_forces else 'forces'},"
-        f" advance={f.advance}, {time.time() - start:.0f} s); results in {out}:")
+        f" advance={f.advance}, max_regrasps={f.max_regrasps}, {time.time() - start:.0f} s); "
+        f"results in {out}:")
   print(format_summary(summary))
 
 
@@ -346,6 +362,8 @@ def _define_flags_and_run():
   flags.DEFINE_float("min_confidence", 0.0, "Affordance-peak confidence gate.")
   flags.DEFINE_enum("low_confidence", "hold", ["hold", "stop"],
                     "Below the gate: hold the last confident goal, or stop moving.")
+  flags.DEFINE_integer("max_regrasps", 0, "Approaches restarted after a grasp closes on air, per "
+                       "episode (envs/regrasp.py); 0 = the paper's state machine.", lower_bound=0)
   flags.DEFINE_float("max_seconds", 14.0, "Episode timeout, simulated seconds.")
   flags.DEFINE_integer("chunk_steps", 40, "Control steps per jitted scan call (progress bar).")
   flags.DEFINE_integer("videos", 2, "Episodes saved as mp4.")

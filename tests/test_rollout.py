@@ -18,10 +18,12 @@ sys.path[:0] = [REPO, os.path.join(REPO, "tests")]  # train.py and the test data
 import data_fixtures  # noqa: E402
 import train  # noqa: E402
 from envs import episodes as episodes_lib
+from envs import regrasp
 from envs import rollout as rollout_lib
 from envs import tasks
 from experiments import evaluate_policy, table2
 from fsjax import checkpoints
+from fsjax import goals
 
 
 def tiny_config(data_dir):
@@ -85,7 +87,7 @@ def test_prompt_vocabulary_keeps_training_ids_first():
 
 def test_diverged_env_is_reported_and_the_batch_goes_on(batch):
   rollout, _, _, start, final, _, _ = batch
-  stats = rollout_lib.episode_stats(rollout.env, final)
+  stats = episodes_lib.episode_stats(final)
   assert stats.diverged.tolist() == [True, False]
   assert not stats.success[0]
   assert int(final.step) == 4
@@ -187,6 +189,82 @@ def test_dagger_collect_labels_the_states_the_policy_started_chunks_from(trained
   assert example["goal_fingertips"][:, 2].min() > 0.01 and example["rgb"].shape == (32, 32, 3)
   # The label is the approach keyframe: ahead of the fingertips, which stay where they are.
   assert np.linalg.norm(example["goal_fingertips"].mean(0) - example["fingertips"].mean(0)) > 0.05
+
+
+def test_regrasp_counts_consecutive_stall_steps_and_caps_restarts():
+  """Env 0 stalls (closing, no force, aperture still) on every step; env 1 stalls but feels
+  force on step 2, which resets its count."""
+  state = regrasp.RegraspState.init(2)
+  grip_forces = [0.0, 0.0, 5.0] + [0.0] * 8
+  restarts = []
+  for grip in grip_forces:
+    state, restart = regrasp.update(
+        state, jnp.array([True, True]), jnp.array([-0.1, -0.1]), jnp.array([0.014, 0.014]),
+        jnp.array([0.0, grip]), max_regrasps=jnp.asarray(1), gripper_only=0.02)
+    restarts.append(np.asarray(restart))
+  restarts = np.array(restarts)
+  # The first step has no previous aperture; env 0 restarts on its 5th still step, env 1 on the
+  # 5th after the force reading, and neither again (max_regrasps=1).
+  assert np.flatnonzero(restarts[:, 0]).tolist() == [regrasp.STALL_STEPS]
+  assert np.flatnonzero(restarts[:, 1]).tolist() == [2 + regrasp.STALL_STEPS]
+  assert state.regrasps.tolist() == [1, 1]
+  for opening, moving_hand in ((0.01, -0.1), (0.0, -0.01)):  # opening; hand not held
+    fresh = regrasp.update(regrasp.RegraspState.init(1), jnp.array([True]),
+                           jnp.array([moving_hand]), jnp.array([0.05]), jnp.array([0.0]),
+                           jnp.asarray(1), 0.02)[0]
+    _, restart = regrasp.update(fresh.replace(stall_steps=jnp.array([9])), jnp.array([True]),
+                                jnp.array([moving_hand]), jnp.array([0.05 + opening]),
+                                jnp.array([0.0]), jnp.asarray(1), 0.02)
+    assert not bool(restart[0])
+  with pytest.raises(ValueError, match="max_regrasps"):
+    rollout_lib.RolloutConfig(max_regrasps=-1)
+
+
+class _CloseOnAir(rollout_lib.Rollout):
+  """A scripted policy: a 9 N grasp of nothing, where the hand is, whatever the primitive."""
+
+  def _policy(self, params, tokens, mask, obs, state):
+    b = obs.fingertips.shape[0]
+    centre, zero = obs.fingertips.mean(axis=1), jnp.zeros((b,))
+    half = jnp.array([0.025, 0.0, 0.0])
+    goal = goals.VisualForceGoal(
+        pixel=jnp.zeros((b, 2)), confidence=zero + 1.0, ray_distance=zero, position=centre,
+        width=zero + 0.05, yaw=zero, fingertips=jnp.stack([centre - half, centre + half], 1),
+        applied_force=jnp.zeros((b, 3)), grip_force=zero + 9.0,
+        primitive=jnp.zeros((b,), jnp.int32))
+    return goal, jnp.zeros((b, self.size, self.size))
+
+
+def test_grasp_closed_on_air_restarts_the_approach(trained, batch):
+  """Both envs start in their grasp with the hand in the air, so the fingers close on nothing.
+  The paper's state machine (max_regrasps=0) stays in the grasp to the timeout; with one regrasp
+  each env goes back to its approach after STALL_STEPS stall steps, as its frames show."""
+  _, params, _, _ = trained
+  rollout, table, _, start, _, _, _ = batch
+  rc = rollout_lib.RolloutConfig(max_steps=45, video_envs=2)
+  scripted = _CloseOnAir(rollout.config, rc, np.asarray(rollout.prompt_ids),
+                         rollout.render_size, env=rollout.env, table=table)
+  in_grasp = start.replace(env=start.env.replace(primitive_index=np.ones(2, np.int32)))
+  runs = {n: scripted.run(params, table.tokens, table.mask, in_grasp, max_regrasps=n)
+          for n in (0, 1)}
+  paper, frames = jax.device_get(runs[0][0]), runs[0][1]
+  assert np.all(frames.primitive == 1) and paper.regrasp.regrasps.tolist() == [0, 0]
+  # The stall: the gripper closed to its limit on nothing and holds the hand still.
+  assert np.all(frames.servo.grip_force[-1, :, 0] < regrasp.AIR_GRIP_N)
+  assert np.all(frames.servo.gripper[-1] <= -scripted.controller.gripper_only)
+  np.testing.assert_allclose(frames.servo.width[-1, :, 0], frames.servo.width[-2, :, 0],
+                             atol=regrasp.STILL_WIDTH_M)
+  assert np.all(paper.regrasp.stall_steps > regrasp.STALL_STEPS)
+  final, frames = jax.device_get(runs[1][0]), runs[1][1]
+  assert final.regrasp.regrasps.tolist() == [1, 1]
+  for env in range(2):
+    restart = np.flatnonzero(frames.primitive[:, env] == 0)[0]  # frames hold the index after
+    assert np.all(frames.primitive[restart:, env] == 0)  # the approach never arrives here
+    width = frames.servo.width[:, env, 0]
+    stalled = (np.abs(np.diff(width)) < regrasp.STILL_WIDTH_M) & (
+        frames.servo.gripper[1:, env] <= -scripted.controller.gripper_only)
+    assert np.all(stalled[restart - regrasp.STALL_STEPS:restart])
+    assert not np.all(stalled[restart - regrasp.STALL_STEPS - 1:restart])
 
 
 def test_goal_error_summary_pools_steps_across_tasks():
