@@ -53,7 +53,8 @@ class EpisodeStats:
   approach_far_steps: np.ndarray      # (B,) see rollout.RolloutState
   approach_on_hand_steps: np.ndarray
   approach_arrival_miss: np.ndarray
-  regrasps: np.ndarray                # (B,) int32 approaches restarted after a grasp on air
+  grasp_stalls: np.ndarray            # (B,) int32 grasps that closed on air (envs/regrasp.py)
+  regrasps: np.ndarray                # (B,) int32 approaches restarted after one
 
 
 def episode_stats(rs: rollout_lib.RolloutState) -> EpisodeStats:
@@ -69,7 +70,7 @@ def episode_stats(rs: rollout_lib.RolloutState) -> EpisodeStats:
       approach_far_steps=np.asarray(rs.approach_far_steps),
       approach_on_hand_steps=np.asarray(rs.approach_on_hand_steps),
       approach_arrival_miss=np.asarray(rs.approach_arrival_miss),
-      regrasps=np.asarray(rs.regrasp.regrasps))
+      grasp_stalls=np.asarray(rs.regrasp.stalls), regrasps=np.asarray(rs.regrasp.regrasps))
 
 
 def run_episodes(rollout: rollout_lib.Rollout, params, prompt_tokens, prompt_mask, plan: Sequence[dict],
@@ -113,6 +114,7 @@ def run_episodes(rollout: rollout_lib.Rollout, params, prompt_tokens, prompt_mas
                        approach_far_steps=int(stats.approach_far_steps[i]),
                        approach_on_hand_steps=int(stats.approach_on_hand_steps[i]),
                        approach_arrival_miss=float(miss) if np.isfinite(miss) else None,
+                       grasp_stalls=int(stats.grasp_stalls[i]),
                        regrasps=int(stats.regrasps[i])))
     if jsonl_path:
       with open(jsonl_path, "a") as f:

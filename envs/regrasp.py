@@ -11,7 +11,8 @@ whose goal opens the gripper and moves the hand anew. `max_regrasps = 0` is the 
 A stall step: a moving step of the grasp primitive in which the controller closes the gripper
 with the hand held still (g <= -gripper_only), the grip force reads under `AIR_GRIP_N`, and the
 fingertip aperture changed by less than `STILL_WIDTH_M` since the previous step. `STALL_STEPS`
-consecutive stall steps restart the approach.
+consecutive stall steps make a stall, which every rollout counts (`stalls`, with max_regrasps = 0
+too: how many grasps closed on air) and which restarts the approach while regrasps are left.
 """
 import jax
 import jax.numpy as jp
@@ -28,12 +29,14 @@ STALL_STEPS = 5       # 0.3 s at the env's 0.06 s control step
 class RegraspState:
   stall_steps: jax.Array  # (B,) int32 consecutive stall steps
   last_width: jax.Array   # (B,) m, fingertip aperture at the previous step
-  regrasps: jax.Array     # (B,) int32 approaches restarted so far
+  stalls: jax.Array       # (B,) int32 grasps that closed on air so far
+  regrasps: jax.Array     # (B,) int32 approaches restarted so far (at most max_regrasps)
 
   @classmethod
   def init(cls, batch: int) -> "RegraspState":
     zi = jp.zeros((batch,), jp.int32)
-    return cls(stall_steps=zi, last_width=jp.full((batch,), jp.nan, jp.float32), regrasps=zi)
+    return cls(stall_steps=zi, last_width=jp.full((batch,), jp.nan, jp.float32), stalls=zi,
+               regrasps=zi)
 
 
 def grasp_primitive_table() -> jax.Array:
@@ -56,7 +59,9 @@ def update(state: RegraspState, in_grasp: jax.Array, gripper_error: jax.Array,
   still = jp.abs(width - state.last_width) < STILL_WIDTH_M  # False on the first step (NaN)
   stalled = in_grasp & (gripper_error <= -gripper_only) & (grip_force < AIR_GRIP_N) & still
   count = jp.where(stalled, state.stall_steps + 1, 0)
-  restart = (count >= STALL_STEPS) & (state.regrasps < max_regrasps)
+  stall = count == STALL_STEPS  # once per stall: the count grows on, or restarts from 0
+  restart = stall & (state.regrasps < max_regrasps)
   return RegraspState(stall_steps=jp.where(restart, 0, count).astype(jp.int32),
                       last_width=width.astype(jp.float32),
+                      stalls=(state.stalls + stall).astype(jp.int32),
                       regrasps=(state.regrasps + restart).astype(jp.int32)), restart

@@ -12,8 +12,9 @@ closed-loop RMSE between achieved and goal forces at reached keyframes, diverged
 on-policy goal error (the servoed goal's fingertip distance from the scripted expert's keyframe in
 the states the policy visits, envs/rollout.py) and the primitive each failed episode stopped in.
 With --max_regrasps=N a grasp whose fingers closed on air restarts the approach, up to N times an
-episode (envs/regrasp.py; 0, the default, is the paper's state machine); the summary counts the
-episodes that regrasped and how many of them succeeded.
+episode (envs/regrasp.py; 0, the default, is the paper's state machine). The summary counts the
+episodes in which a grasp closed on air (with any --max_regrasps), those that regrasped, and how
+many of them succeeded.
 Writes under --out (default `<workdir>/closed_loop`): `episodes.jsonl` (one line per episode,
 appended after every batch, so an interrupted run keeps what it finished), `summary.json` and
 `videos/*.mp4` (the policy's view with the affordance map, fingertip targets and the applied-force
@@ -103,10 +104,12 @@ def summarise(records: Sequence[dict]) -> dict:
 
 
 def regrasp_summary(group: Sequence[dict]) -> dict:
-  """regrasped: episodes that restarted their approach at least once (envs/regrasp.py);
-  regrasped_solved: how many of them succeeded; regrasps: restarts in all."""
+  """grasp_on_air: episodes in which a grasp closed on air (envs/regrasp.py's stall);
+  regrasped: episodes that restarted their approach after one (only with --max_regrasps);
+  regrasped_solved: how many of those succeeded; regrasps: restarts in all."""
   counts = [r.get("regrasps", 0) for r in group]
-  return dict(regrasped=sum(c > 0 for c in counts), regrasps=sum(counts),
+  return dict(grasp_on_air=sum(r.get("grasp_stalls", 0) > 0 for r in group),
+              regrasped=sum(c > 0 for c in counts), regrasps=sum(counts),
               regrasped_solved=sum(c > 0 and r["success"] for c, r in zip(counts, group)))
 
 
@@ -158,8 +161,8 @@ def format_summary(summary: dict) -> str:
     lines.append(f"{split} instances:")
     lines.append(f"  {'task':<{width}}  success            95% Wilson    applied RMSE (N)  "
                  f"grip RMSE (N)  diverged  goal dist (m)  approach goal on hand  "
-                 f"arrival miss (m), >{100 * ARRIVAL_OFF_M:g} cm  regrasped (solved)  "
-                 f"failed in primitive 0, 1, ...")
+                 f"arrival miss (m), >{100 * ARRIVAL_OFF_M:g} cm  grasp on air  "
+                 f"regrasped (solved)  failed in primitive 0, 1, ...")
     for task, r in rows.items():
       lo, hi = r["wilson"]
       lines.append(f"  {task:<{width}}  {r['successes']:3d}/{r['trials']:<3d} {r['rate']:6.1%}"
@@ -167,7 +170,7 @@ def format_summary(summary: dict) -> str:
                    f"{r['grip_force_rmse']:13.3f}  {r['diverged']:8d}  "
                    f"{r['goal_fingertip_dist']:13.4f}  {r['approach_goal_on_hand']:21.1%}  "
                    f"{r['approach_arrival_miss']:16.3f}, {r['approach_arrivals_off']:2d} of "
-                   f"{r['approach_arrivals']:<3d}  {r['regrasped']:12d} "
+                   f"{r['approach_arrivals']:<3d}  {r['grasp_on_air']:12d}  {r['regrasped']:12d} "
                    f"({r['regrasped_solved']:3d})  {r['failed_at']}")
   return "\n".join(lines)
 

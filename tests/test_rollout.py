@@ -208,6 +208,8 @@ def test_regrasp_counts_consecutive_stall_steps_and_caps_restarts():
   assert np.flatnonzero(restarts[:, 0]).tolist() == [regrasp.STALL_STEPS]
   assert np.flatnonzero(restarts[:, 1]).tolist() == [2 + regrasp.STALL_STEPS]
   assert state.regrasps.tolist() == [1, 1]
+  # With no restart left, env 0's second stall (5 steps after its restart) is counted all the same.
+  assert state.stalls.tolist() == [2, 1]
   for opening, moving_hand in ((0.01, -0.1), (0.0, -0.01)):  # opening; hand not held
     fresh = regrasp.update(regrasp.RegraspState.init(1), jnp.array([True]),
                            jnp.array([moving_hand]), jnp.array([0.05]), jnp.array([0.0]),
@@ -249,6 +251,7 @@ def test_grasp_closed_on_air_restarts_the_approach(trained, batch):
           for n in (0, 1)}
   paper, frames = jax.device_get(runs[0][0]), runs[0][1]
   assert np.all(frames.primitive == 1) and paper.regrasp.regrasps.tolist() == [0, 0]
+  assert paper.regrasp.stalls.tolist() == [1, 1]  # counted once, without a restart
   # The stall: the gripper closed to its limit on nothing and holds the hand still.
   assert np.all(frames.servo.grip_force[-1, :, 0] < regrasp.AIR_GRIP_N)
   assert np.all(frames.servo.gripper[-1] <= -scripted.controller.gripper_only)
@@ -256,7 +259,7 @@ def test_grasp_closed_on_air_restarts_the_approach(trained, batch):
                              atol=regrasp.STILL_WIDTH_M)
   assert np.all(paper.regrasp.stall_steps > regrasp.STALL_STEPS)
   final, frames = jax.device_get(runs[1][0]), runs[1][1]
-  assert final.regrasp.regrasps.tolist() == [1, 1]
+  assert final.regrasp.regrasps.tolist() == final.regrasp.stalls.tolist() == [1, 1]
   for env in range(2):
     restart = np.flatnonzero(frames.primitive[:, env] == 0)[0]  # frames hold the index after
     assert np.all(frames.primitive[restart:, env] == 0)  # the approach never arrives here
@@ -265,6 +268,15 @@ def test_grasp_closed_on_air_restarts_the_approach(trained, batch):
         frames.servo.gripper[1:, env] <= -scripted.controller.gripper_only)
     assert np.all(stalled[restart - regrasp.STALL_STEPS:restart])
     assert not np.all(stalled[restart - regrasp.STALL_STEPS - 1:restart])
+
+
+def test_regrasp_summary_counts_episodes():
+  records = [dict(success=False, grasp_stalls=2, regrasps=1),
+             dict(success=True, grasp_stalls=1, regrasps=1),
+             dict(success=False, grasp_stalls=1, regrasps=0),
+             dict(success=True)]  # an older episodes.jsonl
+  assert evaluate_policy.regrasp_summary(records) == dict(
+      grasp_on_air=3, regrasped=2, regrasps=2, regrasped_solved=1)
 
 
 def test_goal_error_summary_pools_steps_across_tasks():
