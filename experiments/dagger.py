@@ -2,13 +2,15 @@
 config, trained again on the dataset plus those labels, is compared with it in closed loop.
 
   python -m experiments.dagger --policy=RUN --out=DIR [--episodes=50 --every=15 \
-      --label_steps=90 --repeat=3 --trials=5 --num_envs=50 --max_seconds=10]
+      --label_steps=90 --repeat=3 --trials=5 --num_envs=50 --max_seconds=10 --collect_regrasps=0]
   python -m experiments.dagger --policy=RUN --out=DIR --quick    # plumbing only, minutes
 
 Steps (each reused if its output exists under --out, so a stopped run resumes):
 1. roll the policy out on the first --episodes train scenes of its (simulated) dataset, keep the
    state every --every control steps, and label each with the expert's keyframe of its primitive
-   (envs/dagger.py); the labelled states, --repeat times each, join the train split (out/data);
+   (envs/dagger.py); the labelled states, --repeat times each, join the train split (out/data).
+   With --collect_regrasps=N a grasp that closes on air restarts the approach (envs/regrasp.py)
+   while collecting, so the states of those second approaches are labelled too;
 2. train the policy's own config on that dataset from scratch, for as many steps (out/run;
    --steps to change them);
 3. roll both out on the same unseen-instance episodes (the closed-loop plan of Table II) and pair
@@ -43,7 +45,8 @@ def _collect(config, params, s, out_data):
                      f"metadata): DAgger needs the scenes and the expert of envs.generate")
   plan = dagger.training_plan(generated, s["episodes"])
   steps = _episode_steps(s)
-  rc = rollout_lib.RolloutConfig(max_steps=steps, chunk_steps=s["every"])
+  rc = rollout_lib.RolloutConfig(max_steps=steps, chunk_steps=s["every"],
+                                 max_regrasps=s["collect_regrasps"])
   rollout, table = episodes_lib.rollout_for(config, rc)
   labeller = dagger.Labeller(rollout.env, s["label_steps"])
   num_envs = min(s["num_envs"], len(plan))
@@ -158,7 +161,8 @@ def main(argv):
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   f = flags.FLAGS
   s = {k: f[k].value for k in ("data_dir", "episodes", "every", "label_steps", "repeat", "trials",
-                               "num_envs", "max_seconds", "seed", "steps", "quick")}
+                               "num_envs", "max_seconds", "seed", "steps", "collect_regrasps",
+                               "quick")}
   if f.quick:
     s.update(QUICK)
   if not f["verbosity"].present:
@@ -186,6 +190,9 @@ if __name__ == "__main__":
   flags.DEFINE_integer("num_envs", 50, "Envs per batch (collect and closed loop).")
   flags.DEFINE_float("max_seconds", 10.0, "Episode timeout, simulated seconds.")
   flags.DEFINE_integer("seed", 0, "Seed of the closed-loop initial conditions.")
+  flags.DEFINE_integer("collect_regrasps", 0, "Approaches restarted after a grasp closes on air "
+                       "while collecting (envs/regrasp.py); the closed loops use the paper's 0.",
+                       lower_bound=0)
   flags.DEFINE_integer("steps", 0, "Training steps of the retrained policy; 0 = its config's.")
   flags.DEFINE_bool("quick", False, "Tiny settings: checks the plumbing in minutes.")
   app.run(main)
