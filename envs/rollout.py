@@ -360,9 +360,9 @@ class Rollout:
     """Runs `rs` to the timeout (or until every env succeeded or diverged).
 
     use_forces, max_regrasps: None = the rollout config's (both are arguments of one compiled
-    scan). on_chunk(rs): called with the state each chunk of
-    `chunk_steps` starts from (the snapshots that envs.dagger labels). Returns (final
-    RolloutState, Frames stacked over steps as numpy, or None).
+    scan). on_chunk(rs): called with the state each chunk of `chunk_steps` starts from (the
+    snapshots that envs.dagger labels). Returns (final RolloutState, Frames stacked over steps as
+    numpy, or None).
     """
     frames, remaining = [], self.rc.max_steps
     tokens, mask = jp.asarray(prompt_tokens), jp.asarray(prompt_mask)
