@@ -68,6 +68,11 @@ APPROACH_FAR_M = 0.08
 GOAL_ON_HAND_M = 0.03
 
 
+def _per_env(mask: jax.Array, new: jax.Array, old: jax.Array) -> jax.Array:
+  """`new` where the (B,) mask holds, else `old`, for arrays of any rank with a leading B."""
+  return jp.where(mask.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+
+
 def task_prompts(task_names: Sequence[str] = tasks_lib.TASK_NAMES) -> list:
   """Every "<task>, <primitive>" prompt of the given tasks, in task then primitive order."""
   return [f"{tasks_lib.TASKS[tasks_lib.task_id(n)].prompt}, {p}"
@@ -257,7 +262,7 @@ class Rollout:
     # The last confident goal, kept in the world frame.
     tips_w = jp.einsum("bij,bkj->bki", cam_rot, goal.fingertips) + cam_pos[:, None]
     force_w = jp.einsum("bij,bj->bi", cam_rot, goal.applied_force)
-    pick = lambda new, old: jp.where(confident.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+    pick = lambda new, old: _per_env(confident, new, old)
     rs = rs.replace(goal_tips_world=pick(tips_w, rs.goal_tips_world),
                     goal_force_world=pick(force_w, rs.goal_force_world),
                     goal_grip=pick(goal.grip_force, rs.goal_grip),
@@ -282,7 +287,7 @@ class Rollout:
     if rc.low_confidence == "stop":
       moving = moving & confident
     hold = jax.vmap(env_lib.Command.hold)(s)
-    where_moving = lambda a, b: jp.where(moving.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+    where_moving = lambda a, b: _per_env(moving, a, b)
     command = jax.tree_util.tree_map(where_moving, command, hold)
     ctrl_state = jax.tree_util.tree_map(where_moving, ctrl_state, s.controller)
     arrived = arrived & moving
@@ -328,9 +333,8 @@ class Rollout:
                        jp.where(moving, head, s.primitive_index))
     # A restarted approach starts with the controller history a primitive change clears.
     index = jp.where(restart, grasp_at - 1, index)
-    cleared = jax.tree_util.tree_map(
-        lambda x: jp.where(restart.reshape((-1,) + (1,) * (x.ndim - 1)), jp.zeros_like(x), x),
-        s.controller)
+    cleared = jax.tree_util.tree_map(lambda x: _per_env(restart, jp.zeros_like(x), x),
+                                     s.controller)
     s = s.replace(primitive_index=index, controller=cleared)
     newly_done = (index >= num) & (rs.finish_step < 0)
     rs = rs.replace(env=s, finish_step=jp.where(newly_done, rs.step, rs.finish_step),

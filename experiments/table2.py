@@ -129,10 +129,10 @@ def format_table(rows, machine: str, pretrained: bool) -> str:
     p = r.get("paired_with_forcesight")
     versus = (f"{p['only_first']} / {p['only_second']} (p = {p['sign_test_p']:.2f})" if p
               else "-")
-    on_policy = (f"{cl['goal_fingertip_dist']:.4f}"
-                 if cl and math.isfinite(cl.get("goal_fingertip_dist", math.nan)) else "-")
-    on_hand = (f"{cl['approach_goal_on_hand']:.1%}"
-               if cl and math.isfinite(cl.get("approach_goal_on_hand", math.nan)) else "-")
+    finite = lambda key, spec: (format(cl[key], spec)
+                                if cl and math.isfinite(cl.get(key, math.nan)) else "-")
+    on_policy = finite("goal_fingertip_dist", ".4f")
+    on_hand = finite("approach_goal_on_hand", ".1%")
     off = r["offline"]
     lines.append(f"| {r['variant']} | {off['fingertip_distance']:.4f} | "
                  f"{off['applied_force_rmse']:.3f} | {off['grip_force_rmse']:.3f} | {success} | "
