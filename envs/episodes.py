@@ -6,7 +6,6 @@ variant of an experiment (Table II's rows, with and without forces) runs the sam
 batch's records to a JSON-lines file as soon as it ends, so an interrupted evaluation keeps what
 it finished. `rollout_for` builds (and caches) the rollout of a trained config.
 """
-import dataclasses
 from typing import Optional, Sequence
 
 import jax
@@ -36,41 +35,45 @@ def plan_episodes(task_names: Sequence[str], splits: Sequence[str], trials: int)
   return plan
 
 
-@dataclasses.dataclass(frozen=True)
-class EpisodeStats:
-  """Per env outcome of one batch (numpy after `episode_stats`)."""
-  success: np.ndarray
-  diverged: np.ndarray
-  primitives_done: np.ndarray
-  finish_step: np.ndarray
-  steps: np.ndarray
-  applied_force_se: np.ndarray
-  grip_force_se: np.ndarray
-  keyframes: np.ndarray
-  low_confidence_steps: np.ndarray
-  goal_dist_sum: np.ndarray    # (B, MAX_PRIMITIVES) see rollout.RolloutState
-  goal_dist_steps: np.ndarray
-  approach_far_steps: np.ndarray      # (B,) see rollout.RolloutState
-  approach_on_hand_steps: np.ndarray
-  approach_arrival_miss: np.ndarray
-  grasp_stalls: np.ndarray            # (B,) int32 grasps that closed on air (envs/regrasp.py)
-  regrasps: np.ndarray                # (B,) int32 approaches restarted after one
+# RolloutState's per-env counters, recorded under their own names (see rollout.RolloutState).
+_COUNTERS = ("finish_step", "applied_force_se", "grip_force_se", "keyframes",
+             "low_confidence_steps", "approach_far_steps", "approach_on_hand_steps",
+             "approach_arrival_miss")
 
 
-def episode_stats(rs: rollout_lib.RolloutState) -> EpisodeStats:
+def episode_stats(rs: rollout_lib.RolloutState) -> dict:
+  """Per env outcome of one batch: {name: numpy array with the batch on axis 0}.
+
+  (B,) arrays become one field each of the episode record; goal_dist_sum and goal_dist_steps
+  are (B, MAX_PRIMITIVES). Grasp stalls and regrasps come from envs/regrasp.py.
+  """
   rs = jax.device_get(rs)
   s = rs.env
-  return EpisodeStats(
-      success=np.asarray(s.succeeded & ~s.diverged), diverged=np.asarray(s.diverged),
-      primitives_done=np.asarray(s.primitive_index), finish_step=np.asarray(rs.finish_step),
-      steps=np.full(s.diverged.shape, int(rs.step)),
-      applied_force_se=np.asarray(rs.applied_force_se), grip_force_se=np.asarray(rs.grip_force_se),
-      keyframes=np.asarray(rs.keyframes), low_confidence_steps=np.asarray(rs.low_confidence_steps),
-      goal_dist_sum=np.asarray(rs.goal_dist_sum), goal_dist_steps=np.asarray(rs.goal_dist_steps),
-      approach_far_steps=np.asarray(rs.approach_far_steps),
-      approach_on_hand_steps=np.asarray(rs.approach_on_hand_steps),
-      approach_arrival_miss=np.asarray(rs.approach_arrival_miss),
-      grasp_stalls=np.asarray(rs.regrasp.stalls), regrasps=np.asarray(rs.regrasp.regrasps))
+  stats = dict(success=s.succeeded & ~s.diverged, diverged=s.diverged,
+               primitives_done=s.primitive_index, steps=np.full(s.diverged.shape, int(rs.step)),
+               goal_dist_sum=rs.goal_dist_sum, goal_dist_steps=rs.goal_dist_steps,
+               grasp_stalls=rs.regrasp.stalls, regrasps=rs.regrasp.regrasps)
+  stats |= {name: getattr(rs, name) for name in _COUNTERS}
+  return {name: np.asarray(value) for name, value in stats.items()}
+
+
+def _json_value(x):
+  """A numpy scalar as JSON: bool, int, or float (None where not finite, e.g. a NaN miss)."""
+  if np.issubdtype(x.dtype, np.bool_):
+    return bool(x)
+  if np.issubdtype(x.dtype, np.integer):
+    return int(x)
+  return float(x) if np.isfinite(x) else None
+
+
+def episode_record(stats: dict, i: int, primitives: int) -> dict:
+  """Env `i`'s outcome as JSON values: each (B,) stat, and the goal error of its `primitives`."""
+  row = {name: _json_value(value[i]) for name, value in stats.items() if value.ndim == 1}
+  dist_sum = stats["goal_dist_sum"][i, :primitives].astype(float)
+  dist_steps = stats["goal_dist_steps"][i, :primitives].astype(int)
+  return row | dict(goal_dist_sum=dist_sum.tolist(), goal_dist_steps=dist_steps.tolist(),
+                    goal_fingertip_dist=(float(dist_sum.sum() / dist_steps.sum())
+                                         if dist_steps.sum() else None))
 
 
 def run_episodes(rollout: rollout_lib.Rollout, params, prompt_tokens, prompt_mask, plan: Sequence[dict],
@@ -94,28 +97,9 @@ def run_episodes(rollout: rollout_lib.Rollout, params, prompt_tokens, prompt_mas
                        jp.asarray([e["split_id"] for e in padded], jp.int32))
     rs, frames = rollout.run(params, prompt_tokens, prompt_mask, rs, progress, use_forces)
     stats = episode_stats(rs)
-    rows = []
-    for i, episode in enumerate(batch):
-      primitives = len(tasks_lib.TASKS[episode["task_id"]].primitives)
-      dist_sum = stats.goal_dist_sum[i, :primitives].astype(float)
-      dist_steps = stats.goal_dist_steps[i, :primitives].astype(int)
-      miss = stats.approach_arrival_miss[i]  # NaN: the approach never ended
-      rows.append(dict(episode, **(extra or {}), seed=seed,
-                       success=bool(stats.success[i]), diverged=bool(stats.diverged[i]),
-                       primitives_done=int(stats.primitives_done[i]),
-                       finish_step=int(stats.finish_step[i]), steps=int(stats.steps[i]),
-                       applied_force_se=float(stats.applied_force_se[i]),
-                       grip_force_se=float(stats.grip_force_se[i]),
-                       keyframes=int(stats.keyframes[i]),
-                       low_confidence_steps=int(stats.low_confidence_steps[i]),
-                       goal_fingertip_dist=(float(dist_sum.sum() / dist_steps.sum())
-                                            if dist_steps.sum() else None),
-                       goal_dist_sum=dist_sum.tolist(), goal_dist_steps=dist_steps.tolist(),
-                       approach_far_steps=int(stats.approach_far_steps[i]),
-                       approach_on_hand_steps=int(stats.approach_on_hand_steps[i]),
-                       approach_arrival_miss=float(miss) if np.isfinite(miss) else None,
-                       grasp_stalls=int(stats.grasp_stalls[i]),
-                       regrasps=int(stats.regrasps[i])))
+    rows = [dict(episode, **(extra or {}), seed=seed,
+                 **episode_record(stats, i, len(tasks_lib.TASKS[episode["task_id"]].primitives)))
+            for i, episode in enumerate(batch)]
     if jsonl_path:
       with open(jsonl_path, "a") as f:
         f.writelines(json.dumps(r) + "\n" for r in rows)

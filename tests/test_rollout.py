@@ -88,8 +88,8 @@ def test_prompt_vocabulary_keeps_training_ids_first():
 def test_diverged_env_is_reported_and_the_batch_goes_on(batch):
   rollout, _, _, start, final, _, _ = batch
   stats = episodes_lib.episode_stats(final)
-  assert stats.diverged.tolist() == [True, False]
-  assert not stats.success[0]
+  assert stats["diverged"].tolist() == [True, False]
+  assert not stats["success"][0]
   assert int(final.step) == 4
   # The healthy env moved on: its simulated clock ran 4 control steps, the frozen one's did not.
   np.testing.assert_allclose(final.env.time, [0.0, 4 * rollout.env.config.ctrl_dt], atol=1e-6)
@@ -327,7 +327,25 @@ def test_episodes_written_as_json_lines_and_summarised(trained, batch, tmp_path)
     assert len(r["goal_dist_sum"]) == len(r["goal_dist_steps"]) == primitives
     assert sum(r["goal_dist_steps"]) == r["steps"] and r["goal_fingertip_dist"] > 0
     assert 0 <= r["approach_on_hand_steps"] <= r["approach_far_steps"] <= r["steps"]
+    assert r["grasp_stalls"] == r["regrasps"] == 0 and r["finish_step"] >= -1
   assert "approach goal on hand" in evaluate_policy.format_summary(summary)
+
+
+def test_episode_record_is_json_values_of_one_env():
+  stats = dict(success=np.array([True, False]), keyframes=np.array([3, 1], np.int32),
+               applied_force_se=np.array([0.5, 2.0], np.float32),
+               approach_arrival_miss=np.array([np.nan, 0.03], np.float32),
+               goal_dist_sum=np.array([[0.2, 0.1, 9.0], [0.0, 0.0, 0.0]], np.float32),
+               goal_dist_steps=np.array([[2, 2, 7], [0, 0, 0]], np.int32))
+  first = episodes_lib.episode_record(stats, 0, primitives=2)  # the third column is padding
+  assert first.pop("goal_dist_sum") == pytest.approx([0.2, 0.1])
+  assert first.pop("goal_fingertip_dist") == pytest.approx(0.075)
+  assert first == dict(success=True, keyframes=3, applied_force_se=0.5, approach_arrival_miss=None,
+                       goal_dist_steps=[2, 2])
+  assert type(first["keyframes"]) is int and type(first["success"]) is bool
+  second = episodes_lib.episode_record(stats, 1, primitives=2)
+  assert second["goal_fingertip_dist"] is None and second["approach_arrival_miss"] == pytest.approx(0.03)
+  json.dumps(first), json.dumps(second)  # plain JSON, no NaN
 
 
 def test_rollout_env_renders_as_the_dataset_was_made():
