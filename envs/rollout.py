@@ -369,7 +369,10 @@ class Rollout:
     numpy, or None).
     """
     frames, remaining = [], self.rc.max_steps
-    tokens, mask = jp.asarray(prompt_tokens), jp.asarray(prompt_mask)
+    # One device for every input: params restored on the training mesh would give the scan's
+    # outputs, the next chunk's inputs, another sharding than reset's, and compile it twice.
+    params, rs, tokens, mask = jax.device_put((params, rs, prompt_tokens, prompt_mask),
+                                              jax.devices()[0])
     use_forces = jp.asarray(self.rc.use_forces if use_forces is None else use_forces, bool)
     max_regrasps = self.rc.max_regrasps if max_regrasps is None else max_regrasps
     if max_regrasps < 0:

@@ -172,6 +172,14 @@ def test_run_hands_each_chunks_start_state_to_on_chunk(trained, batch):
   # Env 1 runs as it did beside the diverging env 0 (here env 0 starts healthy).
   np.testing.assert_allclose(jax.device_get(again).env.data.qpos[1], final.env.data.qpos[1],
                              atol=1e-5)
+  # A next chunk starts from `again` and the first from a reset state: one sharding for both
+  # keeps one compiled scan, though the params were restored on the training mesh.
+  assert {type(x.sharding).__name__ for x in jax.tree_util.tree_leaves(params)} == {
+      "NamedSharding"}
+  reset = rollout.reset(jax.random.split(jax.random.PRNGKey(0), 2), jnp.zeros(2, jnp.int32),
+                        jnp.zeros(2, jnp.int32))
+  shardings = lambda tree: {x.sharding for x in jax.tree_util.tree_leaves(tree)}
+  assert shardings(again) == shardings(reset)
 
 
 def test_dagger_collect_labels_the_states_the_policy_started_chunks_from(trained, batch):
