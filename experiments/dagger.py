@@ -88,10 +88,9 @@ def run(workdir: str, out: str, s: dict) -> dict:
   config, params, _ = checkpoints.load_trained(workdir, None, s["data_dir"], "best")
   os.makedirs(out, exist_ok=True)
   start = time.time()
-  found = [os.path.join(r, "") for r, _, files in os.walk(os.path.join(out, "data"))
-           if "dataset_info.json" in files]
-  data_dir = os.fspath(found[0] if found else _collect(config, params, s,
-                                                      os.path.join(out, "data")))
+  found = [r for r, _, files in os.walk(os.path.join(out, "data")) if "dataset_info.json" in files]
+  data_dir = os.path.normpath(found[0] if found else _collect(config, params, s,
+                                                             os.path.join(out, "data")))
   collected = time.time()
 
   retrained = config.copy_and_resolve_references()
@@ -152,8 +151,10 @@ def format_table(rows, pair) -> str:
   return "\n".join(lines)
 
 
-QUICK = dict(episodes=2, every=2, label_steps=4, repeat=1, trials=1, num_envs=2, max_seconds=0.24,
-             steps=2)
+# Episodes of 4 control steps in one chunk, so that collecting and the closed loops share one
+# compiled rollout; 150 expert steps reach the approach keyframe from a reset state.
+QUICK = dict(episodes=2, every=4, label_steps=150, repeat=1, trials=1, num_envs=2,
+             max_seconds=0.24, steps=2)
 
 
 def main(argv):
