@@ -13,6 +13,7 @@ import jax.numpy as jp
 import numpy as np
 
 from envs import env as env_lib
+from envs import prompts as prompts_lib
 from envs import rollout as rollout_lib
 from envs import tasks as tasks_lib
 
@@ -146,14 +147,14 @@ def rollout_for(config, rollout_config: rollout_lib.RolloutConfig, encoder=None)
   key = (architecture_key(config.model), rollout_config,
          info.data_dir, json.dumps(config.text.to_dict(), sort_keys=True), id(encoder))
   if key not in _ROLLOUTS:
-    prompts, unseen = rollout_lib.prompt_vocabulary(info.prompts)
+    prompts, unseen = prompts_lib.prompt_vocabulary(info.prompts)
     if unseen:
       print(f"Note: {len(unseen)} rollout prompt(s) never appear in the training data: "
             f"{unseen[:4]}{'...' if len(unseen) > 4 else ''}")
     table = text.PromptTable(encoder or text.build_text_encoder(config.text), prompts)
     env = env_lib.StretchEnv(env_config_for(info))
     _ROLLOUTS[key] = rollout_lib.Rollout(config, rollout_config,
-                                         rollout_lib.prompt_id_grid(table.prompts),
+                                         prompts_lib.prompt_id_grid(table.prompts),
                                          info.image_size[0], env=env, table=table)
   rollout = _ROLLOUTS[key]
   return rollout, rollout.table

@@ -41,7 +41,7 @@ A diverged env (non-finite or exploding physics) is frozen by the env, reported,
 failure; the rest of the batch goes on.
 """
 import dataclasses
-from typing import Optional, Sequence
+from typing import Optional
 
 import jax
 import jax.numpy as jp
@@ -71,33 +71,6 @@ GOAL_ON_HAND_M = 0.03
 def _per_env(mask: jax.Array, new: jax.Array, old: jax.Array) -> jax.Array:
   """`new` where the (B,) mask holds, else `old`, for arrays of any rank with a leading B."""
   return jp.where(mask.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
-
-
-def task_prompts(task_names: Sequence[str] = tasks_lib.TASK_NAMES) -> list:
-  """Every "<task>, <primitive>" prompt of the given tasks, in task then primitive order."""
-  return [f"{tasks_lib.TASKS[tasks_lib.task_id(n)].prompt}, {p}"
-          for n in task_names for p in tasks_lib.TASKS[tasks_lib.task_id(n)].primitives]
-
-
-def prompt_vocabulary(dataset_prompts: Sequence[str]) -> tuple:
-  """(prompts for the PromptTable, rollout prompts the model never saw in training).
-
-  The table starts with the dataset's prompts in their stored order (the ids the model was trained
-  with) and appends any task x primitive prompt the dataset lacks.
-  """
-  known = list(dict.fromkeys(dataset_prompts))
-  unseen = [p for p in task_prompts() if p not in known]
-  return known + unseen, unseen
-
-
-def prompt_id_grid(prompts: Sequence[str]) -> np.ndarray:
-  """(NUM_TASKS, MAX_PRIMITIVES) int32 table ids of each task's primitive prompts (padded)."""
-  ids = {p: i for i, p in enumerate(prompts)}
-  grid = np.zeros((tasks_lib.NUM_TASKS, tasks_lib.MAX_PRIMITIVES), np.int32)
-  for t, task in enumerate(tasks_lib.TASKS):
-    row = [ids[f"{task.prompt}, {p}"] for p in task.primitives]
-    grid[t] = row + [row[-1]] * (tasks_lib.MAX_PRIMITIVES - len(row))
-  return grid
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,7 +143,7 @@ class Rollout:
   """Jitted reset and chunked closed-loop scan for one model config and rollout config.
 
   prompt_tokens (P, L, D), prompt_mask (P, L): a PromptTable's arrays, whose prompts cover every
-  task x primitive; prompt_ids: `prompt_id_grid(table.prompts)`. render_size: the dataset's image
+  task x primitive; prompt_ids: `prompts.prompt_id_grid(table.prompts)`. render_size: the dataset's image
   size (images are resized to the model's size as the input pipeline does).
   """
 
@@ -378,31 +351,40 @@ class Rollout:
     if max_regrasps < 0:
       raise ValueError(f"max_regrasps must be >= 0, got {max_regrasps}")
     max_regrasps = jp.asarray(max_regrasps, jp.int32)
+    # A shorter last chunk would be a second compiled scan: where chunks do not divide max_steps,
+    # each runs `chunk` steps and skips those from the stop step on (rs.step counts on from rs).
+    chunk = self.rc.chunk
+    stop = rs.step + remaining if remaining % chunk else None
     while remaining > 0:
-      steps = min(self.rc.chunk, remaining)
+      steps = min(chunk, remaining)
       if on_chunk is not None:
         on_chunk(rs)
-      rs, chunk_frames = self._scan(params, tokens, mask, use_forces, max_regrasps, rs, steps)
+      rs, chunk_frames = self._scan(params, tokens, mask, use_forces, max_regrasps, rs, chunk, stop)
       remaining -= steps
       if progress is not None:
         progress.update(steps)
       if chunk_frames is not None:
-        frames.append(jax.device_get(chunk_frames))
+        frames.append(jax.tree_util.tree_map(lambda x: x[:steps], jax.device_get(chunk_frames)))
       settled = np.asarray(rs.env.succeeded | rs.env.diverged)
       if settled.all():  # every outcome is final: success latches, divergence freezes
         break
     stacked = (jax.tree_util.tree_map(lambda *x: np.concatenate(x), *frames) if frames else None)
     return rs, stacked
 
-  def _scan(self, params, tokens, mask, use_forces, max_regrasps, rs, steps):
+  def _scan(self, params, tokens, mask, use_forces, max_regrasps, rs, steps, stop):
     batch = rs.has_goal.shape[0]
-    key = (steps, batch)
+    key = (steps, batch, stop is None)
     if key not in self._scans:
       video = min(self.rc.video_envs, batch)
 
-      def scan(params, tokens, mask, use_forces, max_regrasps, rs):
+      def scan(params, tokens, mask, use_forces, max_regrasps, rs, stop):
+        step = lambda r: self._step(params, tokens, mask, use_forces, max_regrasps, r, video)
+        if stop is None:
+          return jax.lax.scan(lambda r, _: step(r), rs, None, length=steps)
+        no_frames = jax.tree_util.tree_map(lambda x: jp.zeros(x.shape, x.dtype),
+                                           jax.eval_shape(step, rs)[1])
         return jax.lax.scan(
-            lambda r, _: self._step(params, tokens, mask, use_forces, max_regrasps, r, video),
+            lambda r, _: jax.lax.cond(r.step < stop, step, lambda r: (r, no_frames), r),
             rs, None, length=steps)
       self._scans[key] = jax.jit(scan)
-    return self._scans[key](params, tokens, mask, use_forces, max_regrasps, rs)
+    return self._scans[key](params, tokens, mask, use_forces, max_regrasps, rs, stop)

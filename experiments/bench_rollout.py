@@ -50,6 +50,7 @@ import numpy as np  # noqa: E402
 from envs import controller as ctl  # noqa: E402
 from envs import env as env_lib  # noqa: E402
 from envs import mujoco_c  # noqa: E402
+from envs import prompts as prompts_lib  # noqa: E402
 from envs import rollout as rollout_lib  # noqa: E402
 from envs import tasks as tasks_lib  # noqa: E402
 from experiments import bench_common as bc  # noqa: E402
@@ -167,8 +168,8 @@ def main(argv):
        f"host {platform.machine()}, {os.cpu_count()} cpus, jax {jax.__version__}")
   _log(f"configs {_CONFIGS.value}, image sizes {sizes}, batches {batches}, {steps} control steps "
        f"per scan / calls per stage window, {repeats} windows")
-  prompts = rollout_lib.task_prompts()
-  prompt_ids = rollout_lib.prompt_id_grid(prompts)
+  prompts = prompts_lib.task_prompts()
+  prompt_ids = prompts_lib.prompt_id_grid(prompts)
   use_forces = jp.asarray(True, bool)
   max_regrasps = jp.asarray(0, jp.int32)  # the paper's state machine
   rows, rs0, physics_rate, control_exe, substeps = [], None, {}, {}, None
@@ -249,11 +250,12 @@ def main(argv):
           # replaces it there, so `run` uses exactly that program and compile is timed apart.
           start = time.perf_counter()
           # pylint: disable-next=protected-access
-          jax.eval_shape(lambda *a: rollout._scan(*a, steps), params, tokens, mask, use_forces,
-                         max_regrasps, rs)
+          jax.eval_shape(lambda *a: rollout._scan(*a, steps, None), params, tokens, mask,
+                         use_forces, max_regrasps, rs)  # one chunk: no stop step
           scans = rollout._scans  # pylint: disable=protected-access
-          scans[(steps, batch)] = scans[(steps, batch)].lower(params, tokens, mask, use_forces,
-                                                              max_regrasps, rs).compile()
+          scan_key = (steps, batch, True)
+          scans[scan_key] = scans[scan_key].lower(params, tokens, mask, use_forces,
+                                                  max_regrasps, rs, None).compile()
           COMPILES.append(("closed-loop scan", *key, time.perf_counter() - start))
           _log(f"  compiled closed-loop scan {key}: {COMPILES[-1][-1]:.1f} s")
           run = lambda: rollout.run(params, tokens, mask, rs, use_forces=True,
@@ -262,7 +264,7 @@ def main(argv):
           if batch in traced and batch in profiled:
             _attempt("closed-loop trace",
                      lambda: _trace(f"the closed loop ({steps} control steps, {key})", run,
-                                    hlo_text=scans[(steps, batch)].as_text()))
+                                    hlo_text=scans[scan_key].as_text()))
           return rate
         cells["closed"] = _attempt(f"closed-loop {key}", closed_loop)
 

@@ -340,7 +340,7 @@ def _define_flags():
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  from envs import rollout as rollout_lib  # pylint: disable=g-import-not-at-top
+  from envs import prompts as prompts_lib  # pylint: disable=g-import-not-at-top
   from experiments import evaluate_policy  # pylint: disable=g-import-not-at-top
   FLAGS = flags.FLAGS
   settings = {k: FLAGS[k].value for k in (
@@ -354,7 +354,7 @@ def main(argv):
     if FLAGS.write_prompt_embeddings:
       config = base_config(FLAGS.model_config, FLAGS.quick)
       n = evaluate_policy.write_prompt_embeddings(FLAGS.write_prompt_embeddings, config.text,
-                                                  rollout_lib.task_prompts())
+                                                  prompts_lib.task_prompts())
       print(f"Wrote {n} prompt embeddings ({config.text.encoder}) to "
             f"{FLAGS.write_prompt_embeddings}")
       return

@@ -10,6 +10,8 @@ was written.
 """
 from __future__ import annotations
 
+from typing import Optional
+
 import numpy as np
 
 from fsjax.data import writer
@@ -80,7 +82,9 @@ def eval_split_size(num_examples: int) -> int:
   return max(2, num_examples // 3)
 
 
-def write_synthetic_dataset(directory, num_examples: int, image_size: int, seed: int = 0):
+def write_synthetic_dataset(directory, num_examples: int, image_size: int, seed: int = 0,
+                            metadata: Optional[dict] = None):
+  """`metadata` joins the dataset's (e.g. a `generate_config`, for code that needs one)."""
   sizes = {"train": num_examples, "val": eval_split_size(num_examples),
            "test": eval_split_size(num_examples)}
   splits = {name: (lambda name=name, n=n: split_examples(name, n, image_size, seed))
@@ -88,4 +92,4 @@ def write_synthetic_dataset(directory, num_examples: int, image_size: int, seed:
   return writer.write_dataset(
       directory, DATASET_NAME, splits, image_size, description="synthetic test data",
       metadata={"generator": "tests.data_fixtures", "seed": seed,
-                "unseen_tasks": ["turn off the light switch"]})
+                "unseen_tasks": ["turn off the light switch"], **(metadata or {})})

@@ -12,12 +12,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import tensorflow_datasets as tfds
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:0] = [REPO, os.path.join(REPO, "tests")]  # train.py and the test data helpers
 import data_fixtures  # noqa: E402
 import train  # noqa: E402
 from envs import episodes as episodes_lib
+from envs import prompts as prompts_lib
 from envs import regrasp
 from envs import rollout as rollout_lib
 from envs import tasks
@@ -72,10 +74,10 @@ def batch(trained, tmp_path_factory):
 
 
 def test_prompt_vocabulary_keeps_training_ids_first():
-  prompts, unseen = rollout_lib.prompt_vocabulary(["open the drawer, pull", "x, y"])
+  prompts, unseen = prompts_lib.prompt_vocabulary(["open the drawer, pull", "x, y"])
   assert prompts[:2] == ["open the drawer, pull", "x, y"]
   assert "open the drawer, pull" not in unseen and len(prompts) == 2 + len(unseen)
-  grid = rollout_lib.prompt_id_grid(prompts)
+  grid = prompts_lib.prompt_id_grid(prompts)
   drawer = tasks.task_id("open_drawer")
   assert prompts[grid[drawer, 2]] == "open the drawer, pull"
   pick = tasks.task_id("pick_apple")
@@ -199,6 +201,47 @@ def test_dagger_collect_labels_the_states_the_policy_started_chunks_from(trained
   assert np.linalg.norm(example["goal_fingertips"].mean(0) - example["fingertips"].mean(0)) > 0.05
 
 
+@pytest.mark.slow  # about 5 min on a 2-core CPU: its own rollout, labeller and retraining
+def test_dagger_round_end_to_end(trained, tmp_path, monkeypatch):
+  """experiments/dagger.py --quick on the trained policy: the labelled states join the train split
+  only, both policies run the same paired episodes, and a second run reuses the collected data.
+  The scenes come from the dataset's generate_config (here a synthetic dataset that has one)."""
+  from experiments import dagger as dagger_experiment
+  _, _, workdir, _ = trained
+  tasks_run = "pick_apple,open_drawer"
+  data_dir = os.fspath(data_fixtures.write_synthetic_dataset(
+      tmp_path / "sim", data_fixtures.TINY_RUN["num_examples"], data_fixtures.TINY_RUN["image_size"],
+      metadata={"generate_config": dict(episodes=2, tasks=tasks_run, seed=0,
+                                        lighting_jitter=0.0)}))
+  settings = dict(dagger_experiment.QUICK, data_dir=data_dir, seed=0, collect_regrasps=0,
+                  quick=True)
+  out = os.fspath(tmp_path / "round")
+  results = dagger_experiment.run(workdir, out, dict(settings))
+
+  sizes = lambda d: {k: v.num_examples for k, v in tfds.builder_from_directory(d).info.splits.items()}
+  (record,) = json.load(open(os.path.join(results["data_dir"], "metadata.json")))["dagger_rounds"]
+  assert record["labelled_states"] > 0  # the reset states' approach keyframes
+  assert record["added_examples"] == record["labelled_states"] * settings["repeat"]
+  base = sizes(data_dir)
+  assert sizes(results["data_dir"]) == dict(base, train=base["train"] + record["added_examples"])
+
+  episodes = len(tasks.TASK_NAMES) * settings["trials"]
+  assert [r["variant"] for r in results["rows"]] == ["policy", "policy + DAgger"]
+  assert all(r["closed_loop"]["trials"] == episodes for r in results["rows"])
+  assert results["paired"]["episodes"] == episodes
+  ids = [sorted(json.loads(l)["episode_id"]
+                for l in open(os.path.join(out, "closed_loop", name, "episodes.jsonl")))
+         for name in ("policy", "policy_DAgger")]
+  assert ids[0] == ids[1] and len(ids[0]) == episodes
+  table = open(os.path.join(out, "table.md")).read()
+  assert table.count("\n| policy") == 2 and "sign test p" in table
+  # The labels added no prompt, so the retrained policy ran in the policy's compiled rollout.
+  assert not [k for k in episodes_lib._ROLLOUTS if results["data_dir"] in k]  # pylint: disable=protected-access
+
+  monkeypatch.setattr(dagger_experiment, "_collect", lambda *a: pytest.fail("collected again"))
+  assert dagger_experiment.run(workdir, out, dict(settings))["data_dir"] == results["data_dir"]
+
+
 def test_regrasp_counts_consecutive_stall_steps_and_caps_restarts():
   """Env 0 stalls (closing, no force, aperture still) on every step; env 1 stalls but feels
   force on step 2, which resets its count."""
@@ -248,16 +291,19 @@ class _CloseOnAir(rollout_lib.Rollout):
 def test_grasp_closed_on_air_restarts_the_approach(trained, batch):
   """Both envs start in their grasp with the hand in the air, so the fingers close on nothing.
   The paper's state machine (max_regrasps=0) stays in the grasp to the timeout; with one regrasp
-  each env goes back to its approach after STALL_STEPS stall steps, as its frames show."""
+  each env goes back to its approach after STALL_STEPS stall steps, as its frames show.
+  The 45 steps run in chunks of 20, the last one skipping its 15 steps past the timeout."""
   _, params, _, _ = trained
   rollout, table, _, start, _, _, _ = batch
-  rc = rollout_lib.RolloutConfig(max_steps=45, video_envs=2)
+  rc = rollout_lib.RolloutConfig(max_steps=45, chunk_steps=20, video_envs=2)
   scripted = _CloseOnAir(rollout.config, rc, np.asarray(rollout.prompt_ids),
                          rollout.render_size, env=rollout.env, table=table)
   in_grasp = start.replace(env=start.env.replace(primitive_index=np.ones(2, np.int32)))
   runs = {n: scripted.run(params, table.tokens, table.mask, in_grasp, max_regrasps=n)
           for n in (0, 1)}
   paper, frames = jax.device_get(runs[0][0]), runs[0][1]
+  assert int(paper.step) == 45 and frames.primitive.shape == (45, 2)
+  assert list(scripted._scans) == [(20, 2, False)]  # pylint: disable=protected-access
   assert np.all(frames.primitive == 1) and paper.regrasp.regrasps.tolist() == [0, 0]
   assert paper.regrasp.stalls.tolist() == [1, 1]  # counted once, without a restart
   # The stall: the gripper closed to its limit on nothing and holds the hand still.

@@ -90,12 +90,12 @@ def test_paired_episodes_share_initial_conditions(quick_table):
 
 
 def test_precomputed_prompt_embeddings_round_trip(tmp_path):
-  from envs import rollout as rollout_lib
+  from envs import prompts as prompts_lib
   from experiments import evaluate_policy
   from fsjax.models import text
   config = table2.base_config("", quick=True)
   path = os.fspath(tmp_path / "prompts.npz")
-  prompts = rollout_lib.task_prompts()
+  prompts = prompts_lib.task_prompts()
   assert evaluate_policy.write_prompt_embeddings(path, config.text, prompts) == len(prompts)
   stored = evaluate_policy.PrecomputedTextEncoder(path, config.text)
   tokens, mask = stored.encode(prompts[:3])
