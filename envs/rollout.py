@@ -143,8 +143,8 @@ class Rollout:
   """Jitted reset and chunked closed-loop scan for one model config and rollout config.
 
   prompt_tokens (P, L, D), prompt_mask (P, L): a PromptTable's arrays, whose prompts cover every
-  task x primitive; prompt_ids: `prompts.prompt_id_grid(table.prompts)`. render_size: the dataset's image
-  size (images are resized to the model's size as the input pipeline does).
+  task x primitive; prompt_ids: `prompts.prompt_id_grid(table.prompts)`. render_size: the
+  dataset's image size (images are resized to the model's size as the input pipeline does).
   """
 
   def __init__(self, config, rollout_config: RolloutConfig, prompt_ids: np.ndarray,

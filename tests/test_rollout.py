@@ -210,7 +210,8 @@ def test_dagger_round_end_to_end(trained, tmp_path, monkeypatch):
   _, _, workdir, _ = trained
   tasks_run = "pick_apple,open_drawer"
   data_dir = os.fspath(data_fixtures.write_synthetic_dataset(
-      tmp_path / "sim", data_fixtures.TINY_RUN["num_examples"], data_fixtures.TINY_RUN["image_size"],
+      tmp_path / "sim", data_fixtures.TINY_RUN["num_examples"],
+      data_fixtures.TINY_RUN["image_size"],
       metadata={"generate_config": dict(episodes=2, tasks=tasks_run, seed=0,
                                         lighting_jitter=0.0)}))
   settings = dict(dagger_experiment.QUICK, data_dir=data_dir, seed=0, collect_regrasps=0,
@@ -218,7 +219,8 @@ def test_dagger_round_end_to_end(trained, tmp_path, monkeypatch):
   out = os.fspath(tmp_path / "round")
   results = dagger_experiment.run(workdir, out, dict(settings))
 
-  sizes = lambda d: {k: v.num_examples for k, v in tfds.builder_from_directory(d).info.splits.items()}
+  sizes = lambda d: {k: v.num_examples
+                     for k, v in tfds.builder_from_directory(d).info.splits.items()}
   (record,) = json.load(open(os.path.join(results["data_dir"], "metadata.json")))["dagger_rounds"]
   assert record["labelled_states"] > 0  # the reset states' approach keyframes
   assert record["added_examples"] == record["labelled_states"] * settings["repeat"]
@@ -236,7 +238,8 @@ def test_dagger_round_end_to_end(trained, tmp_path, monkeypatch):
   table = open(os.path.join(out, "table.md")).read()
   assert table.count("\n| policy") == 2 and "sign test p" in table
   # The labels added no prompt, so the retrained policy ran in the policy's compiled rollout.
-  assert not [k for k in episodes_lib._ROLLOUTS if results["data_dir"] in k]  # pylint: disable=protected-access
+  rollouts = episodes_lib._ROLLOUTS  # pylint: disable=protected-access
+  assert not [k for k in rollouts if results["data_dir"] in k]
 
   monkeypatch.setattr(dagger_experiment, "_collect", lambda *a: pytest.fail("collected again"))
   assert dagger_experiment.run(workdir, out, dict(settings))["data_dir"] == results["data_dir"]
@@ -398,7 +401,8 @@ def test_episode_record_is_json_values_of_one_env():
                        goal_dist_steps=[2, 2])
   assert type(first["keyframes"]) is int and type(first["success"]) is bool
   second = episodes_lib.episode_record(stats, 1, primitives=2)
-  assert second["goal_fingertip_dist"] is None and second["approach_arrival_miss"] == pytest.approx(0.03)
+  assert second["goal_fingertip_dist"] is None
+  assert second["approach_arrival_miss"] == pytest.approx(0.03)
   json.dumps(first), json.dumps(second)  # plain JSON, no NaN
 
 
