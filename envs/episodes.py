@@ -135,8 +135,10 @@ def env_config_for(info) -> env_lib.EnvConfig:
 def rollout_for(config, rollout_config: rollout_lib.RolloutConfig, encoder=None):
   """(Rollout, prompt table) for a trained config; the table covers the dataset's prompts.
 
-  Rollouts are cached per (architecture, rollout config, dataset, encoder), so a second call
-  (another variant with the same architecture, the trainer's hook after a test) skips compiling.
+  Rollouts are cached per (architecture, rollout config, encoder) and what the rollout takes from
+  the dataset (its prompts, image size and env), so a second call skips compiling: another
+  variant with the same architecture, the trainer's hook after a test, or a policy retrained on
+  a dataset that added no prompt (a DAgger round).
   """
   import json  # pylint: disable=g-import-not-at-top
   from fsjax.data import pipeline  # pylint: disable=g-import-not-at-top
@@ -144,15 +146,16 @@ def rollout_for(config, rollout_config: rollout_lib.RolloutConfig, encoder=None)
   _, info = pipeline.open_dataset(config)
   if info.image_size[0] != info.image_size[1]:
     raise ValueError(f"rollouts render square images; the dataset is {info.image_size}")
-  key = (architecture_key(config.model), rollout_config,
-         info.data_dir, json.dumps(config.text.to_dict(), sort_keys=True), id(encoder))
+  env_config = env_config_for(info)
+  key = (architecture_key(config.model), rollout_config, tuple(info.prompts), env_config,
+         json.dumps(config.text.to_dict(), sort_keys=True), id(encoder))
   if key not in _ROLLOUTS:
     prompts, unseen = prompts_lib.prompt_vocabulary(info.prompts)
     if unseen:
       print(f"Note: {len(unseen)} rollout prompt(s) never appear in the training data: "
             f"{unseen[:4]}{'...' if len(unseen) > 4 else ''}")
     table = text.PromptTable(encoder or text.build_text_encoder(config.text), prompts)
-    env = env_lib.StretchEnv(env_config_for(info))
+    env = env_lib.StretchEnv(env_config)
     _ROLLOUTS[key] = rollout_lib.Rollout(config, rollout_config,
                                          prompts_lib.prompt_id_grid(table.prompts),
                                          info.image_size[0], env=env, table=table)

@@ -69,27 +69,16 @@ def _episode_steps(s) -> int:
   return max(1, expert.episode_steps(env_lib.EnvConfig(), s["max_seconds"]))
 
 
-def _closed_loop(config, params, s, out, name, rollout=None):
-  """(summary of all unseen episodes, their records, the compiled rollout they ran in)."""
-  from envs import episodes as episodes_lib  # pylint: disable=g-import-not-at-top
+def _closed_loop(config, params, s, out, name):
   from envs import rollout as rollout_lib  # pylint: disable=g-import-not-at-top
   from experiments import evaluate_policy  # pylint: disable=g-import-not-at-top
   steps = _episode_steps(s)
   rc = rollout_lib.RolloutConfig(max_steps=steps, chunk_steps=steps)
-  rollout = rollout or episodes_lib.rollout_for(config, rc)[0]
   folder = os.path.join(out, "closed_loop", name)
   summary, records = evaluate_policy.evaluate(config, params, folder, rc, "all", ("unseen",),
                                               s["trials"], s["num_envs"], s["seed"],
-                                              rollout=rollout, extra={"variant": name},
-                                              quiet=s["quick"])
-  return summary["unseen"]["all"], records, rollout
-
-
-def _same_prompt_ids(config, other) -> bool:
-  """Whether two configs' datasets give their models the same prompt ids (and image size)."""
-  from fsjax.data import pipeline  # pylint: disable=g-import-not-at-top
-  a, b = pipeline.open_dataset(config)[1], pipeline.open_dataset(other)[1]
-  return a.prompts == b.prompts and tuple(a.image_size) == tuple(b.image_size)
+                                              extra={"variant": name}, quiet=s["quick"])
+  return summary["unseen"]["all"], records
 
 
 def run(workdir: str, out: str, s: dict) -> dict:
@@ -120,14 +109,9 @@ def run(workdir: str, out: str, s: dict) -> dict:
   base_offline = _offline(workdir)
   rows = []
   records = {}
-  policy_rollout = None
   for name, cfg, p, offline in (("policy", config, params, base_offline),
                                 ("policy + DAgger", retrained, new_params, report["model"]["all"])):
-    # The retrained policy runs in the policy's compiled rollout where the labels added no prompt.
-    shared = policy_rollout if policy_rollout and _same_prompt_ids(cfg, config) else None
-    cl, records[name], rollout = _closed_loop(
-        cfg, p, s, out, name.replace(" + ", "_").replace(" ", "_"), shared)
-    policy_rollout = policy_rollout or rollout
+    cl, records[name] = _closed_loop(cfg, p, s, out, name.replace(" + ", "_").replace(" ", "_"))
     rows.append(dict(variant=name, offline=offline, closed_loop=cl))
   pair = table2.paired(records["policy + DAgger"], records["policy"])
   results = dict(rows=rows, paired=pair, settings=s, workdir=workdir, data_dir=data_dir,

@@ -217,6 +217,7 @@ def test_dagger_round_end_to_end(trained, tmp_path, monkeypatch):
   settings = dict(dagger_experiment.QUICK, data_dir=data_dir, seed=0, collect_regrasps=0,
                   quick=True)
   out = os.fspath(tmp_path / "round")
+  rollouts_before = len(episodes_lib._ROLLOUTS)  # pylint: disable=protected-access
   results = dagger_experiment.run(workdir, out, dict(settings))
 
   sizes = lambda d: {k: v.num_examples
@@ -237,9 +238,8 @@ def test_dagger_round_end_to_end(trained, tmp_path, monkeypatch):
   assert ids[0] == ids[1] and len(ids[0]) == episodes
   table = open(os.path.join(out, "table.md")).read()
   assert table.count("\n| policy") == 2 and "sign test p" in table
-  # The labels added no prompt, so the retrained policy ran in the policy's compiled rollout.
-  rollouts = episodes_lib._ROLLOUTS  # pylint: disable=protected-access
-  assert not [k for k in rollouts if results["data_dir"] in k]
+  # The labels added no prompt, so collecting and both closed loops ran in one compiled rollout.
+  assert len(episodes_lib._ROLLOUTS) == rollouts_before + 1  # pylint: disable=protected-access
 
   monkeypatch.setattr(dagger_experiment, "_collect", lambda *a: pytest.fail("collected again"))
   assert dagger_experiment.run(workdir, out, dict(settings))["data_dir"] == results["data_dir"]
