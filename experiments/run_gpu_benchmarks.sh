@@ -8,6 +8,9 @@
 # cuDNN-attention rows, and run 11 is run 3 at batch 4096 only, each for a call with under 5
 # minutes of device time left. Runs 12 and 13 are the two profiles alone (one program each: the
 # step's traced kernels, what Done-when asks for) for a call with about 5 minutes: `12,13`.
+# Device time: a failed start costs about 90 s on nvidia-h100-x1 and 180 s on nvidia-h200, and
+# with under about 450 s left an nvidia-h200 call is refused and still costs 180 s, so make the
+# last try an nvidia-h100-x1 one (PERF.md, device record).
 # The device image lacks MuJoCo, MJX, tfds and grain: install the wheels of ../shared/device/
 # wheels.sh first (its printed prelude). Run 9 (MuJoCo Warp against MJX-JAX) also needs warp-lang,
 # which travels in two parts: experiments/warp_kit.sh.
