@@ -222,16 +222,25 @@ def test_dagger_round_end_to_end(trained, tmp_path, monkeypatch):
 
   sizes = lambda d: {k: v.num_examples
                      for k, v in tfds.builder_from_directory(d).info.splits.items()}
-  (record,) = json.load(open(os.path.join(results["data_dir"], "metadata.json")))["dagger_rounds"]
-  assert record["labelled_states"] > 0  # the reset states' approach keyframes
+  metadata = json.load(open(os.path.join(results["data_dir"], "metadata.json")))
+  (record,) = metadata["dagger_rounds"]
+  assert record["round"] == 1 and record["labelled_states"] > 0  # the reset states' approaches
+  assert sum(record["labelled_by_primitive"].values()) == record["labelled_states"]
   assert record["added_examples"] == record["labelled_states"] * settings["repeat"]
   base = sizes(data_dir)
   assert sizes(results["data_dir"]) == dict(base, train=base["train"] + record["added_examples"])
+  assert metadata["generate_config"] == json.load(
+      open(os.path.join(data_dir, "metadata.json")))["generate_config"]  # a further round can run
 
   episodes = len(tasks.TASK_NAMES) * settings["trials"]
   assert [r["variant"] for r in results["rows"]] == ["policy", "policy + DAgger"]
-  assert all(r["closed_loop"]["trials"] == episodes for r in results["rows"])
-  assert results["paired"]["episodes"] == episodes
+  for row in results["rows"]:
+    assert row["closed_loop"]["trials"] == episodes
+    assert 0 <= row["closed_loop"]["successes"] <= episodes
+    assert row["offline"]["fingertip_distance"] > 0
+  pair = results["paired"]
+  assert pair["episodes"] == episodes and 0.0 <= pair["sign_test_p"] <= 1.0
+  assert json.load(open(os.path.join(out, "results.json")))["paired"] == pair
   ids = [sorted(json.loads(l)["episode_id"]
                 for l in open(os.path.join(out, "closed_loop", name, "episodes.jsonl")))
          for name in ("policy", "policy_DAgger")]
@@ -242,7 +251,8 @@ def test_dagger_round_end_to_end(trained, tmp_path, monkeypatch):
   assert len(episodes_lib._ROLLOUTS) == rollouts_before + 1  # pylint: disable=protected-access
 
   monkeypatch.setattr(dagger_experiment, "_collect", lambda *a: pytest.fail("collected again"))
-  assert dagger_experiment.run(workdir, out, dict(settings))["data_dir"] == results["data_dir"]
+  again = dagger_experiment.run(workdir, out, dict(settings))
+  assert again["data_dir"] == results["data_dir"] and again["seconds"]["collect"] < 5
 
 
 def test_regrasp_counts_consecutive_stall_steps_and_caps_restarts():
