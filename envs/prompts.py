@@ -8,12 +8,13 @@ from typing import Sequence
 import numpy as np
 
 from envs import tasks as tasks_lib
+from fsjax.data.schema import primitive_prompt
 
 
 def task_prompts(task_names: Sequence[str] = tasks_lib.TASK_NAMES) -> list:
   """Every "<task>, <primitive>" prompt of the given tasks, in task then primitive order."""
-  return [f"{tasks_lib.TASKS[tasks_lib.task_id(n)].prompt}, {p}"
-          for n in task_names for p in tasks_lib.TASKS[tasks_lib.task_id(n)].primitives]
+  tasks = [tasks_lib.TASKS[tasks_lib.task_id(n)] for n in task_names]
+  return [primitive_prompt(t.prompt, p) for t in tasks for p in t.primitives]
 
 
 def prompt_vocabulary(dataset_prompts: Sequence[str]) -> tuple:
@@ -32,6 +33,6 @@ def prompt_id_grid(prompts: Sequence[str]) -> np.ndarray:
   ids = {p: i for i, p in enumerate(prompts)}
   grid = np.zeros((tasks_lib.NUM_TASKS, tasks_lib.MAX_PRIMITIVES), np.int32)
   for t, task in enumerate(tasks_lib.TASKS):
-    row = [ids[f"{task.prompt}, {p}"] for p in task.primitives]
+    row = [ids[primitive_prompt(task.prompt, p)] for p in task.primitives]
     grid[t] = row + [row[-1]] * (tasks_lib.MAX_PRIMITIVES - len(row))
   return grid

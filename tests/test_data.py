@@ -148,6 +148,7 @@ def _good_example():
     ("episode_id", 1.5, "dtype"),
     ("intrinsics", np.zeros(4, np.float32), "focal"),
     ("prompt", "", "empty"),
+    ("prompt", "pick up the apple, lift", "is not its task and primitive"),
 ])
 def test_validation_names_example_and_field(field, value, message):
   example = _good_example()
@@ -169,6 +170,12 @@ def test_validation_missing_unknown_and_size():
                                      rgb=schema.encode_png(_good_example()["rgb"])), "k")
   assert out["grip_force"].dtype == np.float32 and out["episode_id"].dtype == np.int64
   np.testing.assert_array_equal(out["rgb"], _good_example()["rgb"])
+
+
+def test_primitive_prompt_is_the_originals_format():
+  assert schema.primitive_prompt("pick up the apple", "grasp") == "pick up the apple, grasp"
+  example = _good_example()
+  assert example["prompt"] == f"{example['task']}, {example['primitive']}"
 
 
 def test_writer_rejects_bad_example_before_writing(tmp_path):

@@ -40,7 +40,7 @@ from absl import logging
 from etils import epath
 from PIL import Image
 
-from fsjax.data import pipeline, writer
+from fsjax.data import pipeline, schema, writer
 
 NAME = "forcesight_original"
 IMAGE_WH = (640, 480)
@@ -293,7 +293,7 @@ def transition_examples(t: Transition, image_size: int, episode_id: int,
       example = {
           "rgb": rgb,
           "depth": (depth.astype(np.float64) * DEPTH_SCALE_M).astype(np.float32),
-          "prompt": f"{t.task}, {t.primitive}",
+          "prompt": schema.primitive_prompt(t.task, t.primitive),
           "task": t.task,
           "primitive": t.primitive,
           "primitive_index": np.int32(t.primitive_index),

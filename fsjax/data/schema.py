@@ -35,6 +35,13 @@ NUMERIC_FIELDS: dict[str, tuple[tuple, str, type]] = {
 FIELDS = ("rgb",) + tuple(NUMERIC_FIELDS) + TEXT_FIELDS
 
 
+def primitive_prompt(task: str, primitive: str) -> str:
+  """The model's text input for one primitive of a task, "<task>, <primitive>" as the original's
+  dataset writes it. Every example's "prompt" is this of its "task" and "primitive" (checked on
+  write and read), and the closed loop's prompt table is built with it, so both sides agree."""
+  return f"{task}, {primitive}"
+
+
 def image_hw(image_size) -> tuple[int, int]:
   """`image_size` as (height, width): an int means a square image."""
   if isinstance(image_size, (int, np.integer)):
@@ -114,7 +121,8 @@ def validate_example(example: Mapping[str, Any], key, image_size=None) -> dict[s
   """Checks one example and returns it with canonical numpy dtypes (rgb decoded, text as str).
 
   Raises ValueError naming `key` and the offending field for a missing or unknown field, a wrong
-  shape or dtype, a NaN/Inf value, negative depth, non-positive focal lengths or empty text.
+  shape or dtype, a NaN/Inf value, negative depth, non-positive focal lengths, empty text or a
+  prompt that is not `primitive_prompt(task, primitive)`.
   `image_size` (int or (height, width)), when given, is the exact stored size to expect.
   """
   if not isinstance(example, Mapping):
@@ -145,4 +153,7 @@ def validate_example(example: Mapping[str, Any], key, image_size=None) -> dict[s
     if not value:
       _fail(key, name, "empty text")
     out[name] = value
+  expected = primitive_prompt(out["task"], out["primitive"])
+  if out["prompt"] != expected:
+    _fail(key, "prompt", f"{out['prompt']!r} is not its task and primitive, {expected!r}")
   return out
