@@ -11,15 +11,25 @@ import tempfile  # noqa: E402
 import jax  # noqa: E402
 
 # Identical programs compiled by several test modules (an env's reset or step, a tiny model's
-# train step) are compiled once per process: MJX programs take tens of seconds to compile here.
-# A fresh cache per run keeps every run honest about its compile time. Each pytest-xdist worker
-# makes its own (jax's cache reads and writes without a lock unless eviction is on), and its
-# subprocesses (train.py runs) inherit it through JAX_COMPILATION_CACHE_DIR.
+# train step) are compiled once per run: MJX programs take tens of seconds to compile here. A
+# fresh cache per run keeps every run honest about its compile time. The pytest-xdist workers of
+# one run share it (their run id names it), so a program one worker compiled is a hit for the
+# other; a size cap turns on jax's LRU cache, whose reads and writes take a file lock, so the two
+# processes never read a half-written entry. Subprocesses (train.py runs) inherit both settings.
 _KEPT_CACHE = os.environ.get("FSJAX_TEST_XLA_CACHE")  # a folder to reuse across runs
-os.environ["JAX_COMPILATION_CACHE_DIR"] = (
-    os.path.join(_KEPT_CACHE, os.environ.get("PYTEST_XDIST_WORKER", "main")) if _KEPT_CACHE
-    else tempfile.mkdtemp(prefix="fsjax-xla-"))
+_RUN_ID = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+if _KEPT_CACHE:
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = _KEPT_CACHE
+elif _RUN_ID:
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = os.path.join(tempfile.gettempdir(),
+                                                         f"fsjax-xla-{_RUN_ID}")
+else:
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="fsjax-xla-")
+os.makedirs(os.environ["JAX_COMPILATION_CACHE_DIR"], exist_ok=True)
+os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(16 << 30)
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_compilation_cache_max_size",
+                  int(os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"]))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
