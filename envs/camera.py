@@ -223,6 +223,13 @@ class RayCamera:
     return jp.stack([fx * points_camera[..., 0] / safe_z + cx,
                      fy * points_camera[..., 1] / safe_z + cy], -1)
 
+  def in_view(self, points_camera: jax.Array) -> jax.Array:
+    """(...) bool: the optical-frame points (..., 3) lie ahead of the lens and project inside the
+    image (occlusion is not checked)."""
+    u, v = jp.moveaxis(self.project(points_camera), -1, 0)
+    return ((points_camera[..., 2] > 0) & (u >= 0) & (u < self.width) & (v >= 0)
+            & (v < self.height))
+
   # --------------------------------------------------------------------------------- render --
   def _cast(self, m: mjx.Model, d: mjx.Data, origin, dirs):
     """Nearest hit (t, geom id) per world ray; t = inf and id = -1 on a miss."""

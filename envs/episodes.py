@@ -39,7 +39,7 @@ def plan_episodes(task_names: Sequence[str], splits: Sequence[str], trials: int)
 # RolloutState's per-env counters, recorded under their own names (see rollout.RolloutState).
 _COUNTERS = ("finish_step", "applied_force_se", "grip_force_se", "keyframes",
              "low_confidence_steps", "approach_far_steps", "approach_on_hand_steps",
-             "approach_arrival_miss")
+             "approach_blind_steps", "approach_blind_on_hand_steps", "approach_arrival_miss")
 
 
 def episode_stats(rs: rollout_lib.RolloutState) -> dict:

@@ -29,7 +29,9 @@ Where the approach goes wrong (the approach is every task's first primitive): of
 with the expert's keyframe still far from the hand (over `APPROACH_FAR_M`), how many servoed a goal
 on the hand itself (within `GOAL_ON_HAND_M` of the fingertips), which ends the approach where the
 hand is; and at the arrival that ends the approach, how far the fingertips are from the expert's
-keyframe (fingertip centroids, m).
+keyframe (fingertip centroids, m). Of the far steps, it also counts those with the task's action
+point out of the camera's view (behind the lens or outside the image), the steps that lose the
+target, and their goals on the hand.
 
 Grasps that closed on air stall the paper's state machine; `max_regrasps` > 0 restarts the
 approach instead, up to that many times per episode (envs/regrasp.py). The arrival miss is then the
@@ -117,6 +119,8 @@ class RolloutState:
   goal_dist_steps: jax.Array      # (B, MAX_PRIMITIVES) int32 moving steps of each primitive
   approach_far_steps: jax.Array   # (B,) int32 moving approach steps, keyframe > APPROACH_FAR_M away
   approach_on_hand_steps: jax.Array  # (B,) int32 ... of them with the goal on the hand
+  approach_blind_steps: jax.Array    # (B,) int32 far approach steps, action point out of view
+  approach_blind_on_hand_steps: jax.Array  # (B,) int32 ... of them with the goal on the hand
   approach_arrival_miss: jax.Array   # (B,) m, fingertips to keyframe as the approach ended; NaN
   regrasp: regrasp_lib.RegraspState  # grasp stalls and restarted approaches
   step: jax.Array                 # () int32
@@ -205,7 +209,8 @@ class Rollout:
         applied_force_se=zf, grip_force_se=zf, keyframes=zi, low_confidence_steps=zi,
         goal_dist_sum=jp.zeros((b, tasks_lib.MAX_PRIMITIVES), jp.float32),
         goal_dist_steps=jp.zeros((b, tasks_lib.MAX_PRIMITIVES), jp.int32),
-        approach_far_steps=zi, approach_on_hand_steps=zi, approach_arrival_miss=zf + jp.nan,
+        approach_far_steps=zi, approach_on_hand_steps=zi, approach_blind_steps=zi,
+        approach_blind_on_hand_steps=zi, approach_arrival_miss=zf + jp.nan,
         regrasp=regrasp_lib.RegraspState.init(b), step=jp.zeros((), jp.int32))
 
   # ------------------------------------------------------------------------------- step --
@@ -282,9 +287,14 @@ class Rollout:
     approaching = moving & (s.primitive_index == 0)
     far = approaching & (keyframe_away > APPROACH_FAR_M)
     on_hand = jp.linalg.norm(target.fingertips.mean(axis=1) - hand, axis=-1) < GOAL_ON_HAND_M
+    target_point = jax.vmap(self.env.target_in_camera)(observed)
+    blind = far & ~self.env.camera.in_view(target_point)
     rs = rs.replace(
         approach_far_steps=rs.approach_far_steps + far.astype(jp.int32),
         approach_on_hand_steps=rs.approach_on_hand_steps + (far & on_hand).astype(jp.int32),
+        approach_blind_steps=rs.approach_blind_steps + blind.astype(jp.int32),
+        approach_blind_on_hand_steps=(rs.approach_blind_on_hand_steps
+                                      + (blind & on_hand).astype(jp.int32)),
         approach_arrival_miss=jp.where(approaching & arrived, keyframe_away,
                                        rs.approach_arrival_miss))
 
@@ -326,8 +336,7 @@ class Rollout:
                       success=(s.succeeded & ~s.diverged)[v],
                       servo=jax.tree_util.tree_map(lambda x: x[v], servo),
                       fingertips=obs.fingertips[v], goal_fingertips=target.fingertips[v],
-                      target_point=jax.vmap(self.env.target_in_camera)(
-                          jax.tree_util.tree_map(lambda x: x[v], observed)),
+                      target_point=target_point[v],
                       expert_fingertips=expert_goal.fingertips[v])
     return rs, frames
 

@@ -135,8 +135,9 @@ def format_table(rows, pair) -> str:
   from experiments import evaluate_policy  # pylint: disable=g-import-not-at-top
   lines = ["| Variant | Avg fingertip dist, test (m) | Closed-loop success [95% Wilson] | "
            "on-policy goal dist (m) | by primitive (m) | approach goal on hand | approach "
-           f"arrivals over {100 * evaluate_policy.ARRIVAL_OFF_M:g} cm off (median miss) |",
-           "|---|---|---|---|---|---|---|"]
+           f"arrivals over {100 * evaluate_policy.ARRIVAL_OFF_M:g} cm off (median miss) | "
+           "far approach steps with the target out of view (episodes that lose it, solved) |",
+           "|---|---|---|---|---|---|---|---|"]
   for r in rows:
     cl, off = r["closed_loop"], r["offline"]
     by = ", ".join("-" if x != x else f"{x:.3f}" for x in cl["goal_fingertip_dist_by_primitive"])
@@ -144,7 +145,9 @@ def format_table(rows, pair) -> str:
                  f"{cl['trials']} ({cl['rate']:.0%}) [{cl['wilson'][0]:.0%}, "
                  f"{cl['wilson'][1]:.0%}] | {cl['goal_fingertip_dist']:.4f} | {by} | "
                  f"{cl['approach_goal_on_hand']:.1%} | {cl['approach_arrivals_off']} of "
-                 f"{cl['approach_arrivals']} ({cl['approach_arrival_miss']:.3f} m) |")
+                 f"{cl['approach_arrivals']} ({cl['approach_arrival_miss']:.3f} m) | "
+                 f"{cl['approach_target_out_of_view']:.1%} ({cl['lost_target']}, "
+                 f"{cl['lost_target_solved']}) |")
   lines.append(f"\nPaired on the same initial conditions: only with DAgger {pair['only_first']}, "
                f"only without {pair['only_second']} of {pair['episodes']} (sign test p = "
                f"{pair['sign_test_p']:.2f}).")

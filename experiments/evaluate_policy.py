@@ -143,15 +143,28 @@ def approach_summary(group: Sequence[dict]) -> dict:
   approach_goal_on_hand: share of the far approach steps whose goal was on the hand (NaN if no
   step was far); approach_arrivals: episodes whose approach ended; approach_arrival_miss: their
   median fingertip-to-keyframe distance (m, NaN if none); approach_arrivals_off: how many of them
-  ended over ARRIVAL_OFF_M from the keyframe."""
-  far = sum(r.get("approach_far_steps", 0) for r in group)
-  on_hand = sum(r.get("approach_on_hand_steps", 0) for r in group)
+  ended over ARRIVAL_OFF_M from the keyframe. approach_target_out_of_view: share of the far steps
+  with the task's action point out of view; approach_goal_on_hand_in_view / _out_of_view: the
+  goal-on-hand share of the far steps with it in view / out of view (NaN where there are none);
+  lost_target / lost_target_solved: episodes with such a step, and how many of them succeeded
+  (the shares are NaN and the counts 0 for records written before these counters)."""
+  total = lambda name: sum(r.get(name, 0) for r in group)
+  share = lambda part, whole: part / whole if whole else float("nan")
+  far, on_hand = total("approach_far_steps"), total("approach_on_hand_steps")
+  blind, blind_on_hand = total("approach_blind_steps"), total("approach_blind_on_hand_steps")
+  # Records without the view counters leave the view shares unknown, not zero.
+  far_seen = far if any("approach_blind_steps" in r for r in group) else 0
   misses = [r["approach_arrival_miss"] for r in group
             if r.get("approach_arrival_miss") is not None]
-  return dict(approach_goal_on_hand=on_hand / far if far else float("nan"),
+  lost = [r for r in group if r.get("approach_blind_steps", 0) > 0]
+  return dict(approach_goal_on_hand=share(on_hand, far),
               approach_arrivals=len(misses),
               approach_arrival_miss=float(np.median(misses)) if misses else float("nan"),
-              approach_arrivals_off=sum(m > ARRIVAL_OFF_M for m in misses))
+              approach_arrivals_off=sum(m > ARRIVAL_OFF_M for m in misses),
+              approach_target_out_of_view=share(blind, far_seen),
+              approach_goal_on_hand_in_view=share(on_hand - blind_on_hand, far_seen - blind),
+              approach_goal_on_hand_out_of_view=share(blind_on_hand, blind),
+              lost_target=len(lost), lost_target_solved=sum(bool(r["success"]) for r in lost))
 
 
 def format_summary(summary: dict) -> str:
@@ -161,7 +174,8 @@ def format_summary(summary: dict) -> str:
     lines.append(f"{split} instances:")
     lines.append(f"  {'task':<{width}}  success            95% Wilson    applied RMSE (N)  "
                  f"grip RMSE (N)  diverged  goal dist (m)  approach goal on hand  "
-                 f"arrival miss (m), >{100 * ARRIVAL_OFF_M:g} cm  grasp on air  "
+                 f"arrival miss (m), >{100 * ARRIVAL_OFF_M:g} cm  target out of view (lost, "
+                 f"solved)  grasp on air  "
                  f"regrasped (solved)  failed in primitive 0, 1, ...")
     for task, r in rows.items():
       lo, hi = r["wilson"]
@@ -170,7 +184,9 @@ def format_summary(summary: dict) -> str:
                    f"{r['grip_force_rmse']:13.3f}  {r['diverged']:8d}  "
                    f"{r['goal_fingertip_dist']:13.4f}  {r['approach_goal_on_hand']:21.1%}  "
                    f"{r['approach_arrival_miss']:16.3f}, {r['approach_arrivals_off']:2d} of "
-                   f"{r['approach_arrivals']:<3d}  {r['grasp_on_air']:12d}  {r['regrasped']:12d} "
+                   f"{r['approach_arrivals']:<3d}  {r['approach_target_out_of_view']:18.1%} "
+                   f"({r['lost_target']:3d}, {r['lost_target_solved']:3d})  "
+                   f"{r['grasp_on_air']:12d}  {r['regrasped']:12d} "
                    f"({r['regrasped_solved']:3d})  {r['failed_at']}")
   return "\n".join(lines)
 

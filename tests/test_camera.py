@@ -73,6 +73,17 @@ def test_camera_frame_is_opencv_optical(scene):
   assert scene["depth"][int(round(v)), int(round(u))] == pytest.approx(p_cam[2], abs=3e-3)
 
 
+def test_in_view_is_ahead_of_the_lens_and_inside_the_image(scene):
+  cam = scene["cam"]
+  fx, fy, cx, cy = cam.intrinsics
+  at_pixel = lambda u, v, z: [(u - cx) * z / fx, (v - cy) * z / fy, z]
+  points = np.array([at_pixel(0, 0, 0.3), at_pixel(WIDTH - 0.01, HEIGHT - 0.01, 0.3),
+                     at_pixel(WIDTH, 10, 0.3), at_pixel(10, -0.01, 0.3), [0.0, 0.0, -0.3],
+                     at_pixel(cx, cy, 1e-6)])
+  assert np.asarray(cam.in_view(points)).tolist() == [True, True, False, False, False, True]
+  assert cam.in_view(points.reshape(2, 3, 3)).shape == (2, 3)
+
+
 def test_cylinder_is_seen(scene):
   """mjx.ray skips cylinders; the camera's own intersector must find the can's top cap."""
   m, d, cam = scene["mj_model"], scene["mj_data"], scene["cam"]

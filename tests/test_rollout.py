@@ -142,6 +142,14 @@ def test_approach_counters_match_the_recorded_steps(batch):
   assert int(final.approach_far_steps[1]) == far.sum()
   on_hand = far & (goal_near < rollout_lib.GOAL_ON_HAND_M)
   assert int(final.approach_on_hand_steps[1]) == on_hand.sum()
+  # The action point's view, by the pinhole model written out here.
+  camera = batch[0].env.camera
+  fx, fy, cx, cy = camera.intrinsics
+  point = frames.target_point[:, 1]
+  u, v = fx * point[:, 0] / point[:, 2] + cx, fy * point[:, 1] / point[:, 2] + cy
+  seen = (point[:, 2] > 0) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+  assert int(final.approach_blind_steps[1]) == (far & ~seen).sum()
+  assert int(final.approach_blind_on_hand_steps[1]) == (on_hand & ~seen).sum()
   ended = np.flatnonzero((before == 0) & (frames.primitive[:, 1] > 0))
   if ended.size:  # the miss is taken on the step the approach ended
     np.testing.assert_allclose(final.approach_arrival_miss[1], away[ended[0]], rtol=1e-5)
@@ -154,13 +162,25 @@ def test_approach_summary_pools_steps_and_arrivals():
              dict(approach_far_steps=30, approach_on_hand_steps=3, approach_arrival_miss=0.09),
              dict(approach_far_steps=0, approach_on_hand_steps=0, approach_arrival_miss=0.07),
              dict(approach_far_steps=5, approach_on_hand_steps=5, approach_arrival_miss=None)]
+  views = [(4, 1, True), (0, 0, True), (0, 0, False), (5, 2, False)]  # blind, on hand, success
+  for r, (blind, blind_on_hand, success) in zip(records, views):
+    r.update(approach_blind_steps=blind, approach_blind_on_hand_steps=blind_on_hand,
+             success=success)
   out = evaluate_policy.approach_summary(records)
   assert out["approach_goal_on_hand"] == pytest.approx(9 / 45)
   assert out["approach_arrivals"] == 3 and out["approach_arrivals_off"] == 2
   assert out["approach_arrival_miss"] == pytest.approx(0.07)
+  assert out["approach_target_out_of_view"] == pytest.approx(9 / 45)
+  assert out["approach_goal_on_hand_out_of_view"] == pytest.approx(3 / 9)
+  assert out["approach_goal_on_hand_in_view"] == pytest.approx(6 / 36)
+  assert out["lost_target"] == 2 and out["lost_target_solved"] == 1
   old = evaluate_policy.approach_summary([dict(success=False)])  # an older episodes.jsonl
   assert np.isnan(old["approach_goal_on_hand"]) and old["approach_arrivals"] == 0
   assert np.isnan(old["approach_arrival_miss"])
+  before_views = evaluate_policy.approach_summary(  # records written before the view counters
+      [{k: v for k, v in records[0].items() if "blind" not in k}])
+  assert before_views["approach_goal_on_hand"] == pytest.approx(0.1)
+  assert np.isnan(before_views["approach_target_out_of_view"]) and before_views["lost_target"] == 0
 
 
 def test_run_hands_each_chunks_start_state_to_on_chunk(trained, batch):
@@ -394,6 +414,8 @@ def test_episodes_written_as_json_lines_and_summarised(trained, batch, tmp_path)
     assert len(r["goal_dist_sum"]) == len(r["goal_dist_steps"]) == primitives
     assert sum(r["goal_dist_steps"]) == r["steps"] and r["goal_fingertip_dist"] > 0
     assert 0 <= r["approach_on_hand_steps"] <= r["approach_far_steps"] <= r["steps"]
+    assert 0 <= r["approach_blind_on_hand_steps"] <= r["approach_blind_steps"]
+    assert r["approach_blind_steps"] <= r["approach_far_steps"]
     assert r["grasp_stalls"] == r["regrasps"] == 0 and r["finish_step"] >= -1
   assert "approach goal on hand" in evaluate_policy.format_summary(summary)
 
