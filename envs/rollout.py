@@ -29,9 +29,9 @@ Where the approach goes wrong (the approach is every task's first primitive): of
 with the expert's keyframe still far from the hand (over `APPROACH_FAR_M`), how many servoed a goal
 on the hand itself (within `GOAL_ON_HAND_M` of the fingertips), which ends the approach where the
 hand is; and at the arrival that ends the approach, how far the fingertips are from the expert's
-keyframe (fingertip centroids, m). Of the far steps, it also counts those with the task's action
-point out of the camera's view (behind the lens or outside the image), the steps that lose the
-target, and their goals on the hand.
+keyframe (fingertip centroids, m). Of the far steps, it also counts those on which the camera has
+lost the target (the task's action point behind the lens or outside the image), and of those, the
+ones with the goal on the hand.
 
 Grasps that closed on air stall the paper's state machine; `max_regrasps` > 0 restarts the
 approach instead, up to that many times per episode (envs/regrasp.py). The arrival miss is then the
