@@ -195,14 +195,14 @@ def start_view_example(env, task_id: int, primitive: int, rgb, depth, key_tips_w
   of a start view (its image, camera pose and camera-frame readings). None when the goal is out
   of view, the original's filter. envs.generate and envs.dagger both label with this."""
   from envs import tasks as tasks_lib  # pylint: disable=g-import-not-at-top
-  from fsjax.data import schema  # pylint: disable=g-import-not-at-top
+  from fsjax import text_prompts  # pylint: disable=g-import-not-at-top
   goal_tips = (key_tips_world - camera_pos) @ camera_rot
   if np.any(goal_tips[:, 2] <= 0.01) or not _inside(goal_tips.mean(0), env, rgb.shape[:2]):
     return None
   task = tasks_lib.TASKS[task_id]
   return {
       "rgb": rgb, "depth": depth,
-      "prompt": schema.primitive_prompt(task.prompt, task.primitives[primitive]),
+      "prompt": text_prompts.primitive_prompt(task.prompt, task.primitives[primitive]),
       "task": task.prompt,
       "primitive": task.primitives[primitive], "primitive_index": np.int32(primitive),
       "goal_fingertips": goal_tips.astype(np.float32),

@@ -8,7 +8,7 @@ from typing import Sequence
 import numpy as np
 
 from envs import tasks as tasks_lib
-from fsjax.data.schema import primitive_prompt
+from fsjax.text_prompts import primitive_prompt
 
 
 def task_prompts(task_names: Sequence[str] = tasks_lib.TASK_NAMES) -> list:

@@ -229,7 +229,7 @@ class VideoSaver:
   def __call__(self, batch, frames):
     from envs import tasks as tasks_lib  # pylint: disable=g-import-not-at-top
     from envs import video  # pylint: disable=g-import-not-at-top
-    from fsjax.data import schema  # pylint: disable=g-import-not-at-top
+    from fsjax import text_prompts  # pylint: disable=g-import-not-at-top
     if self.left <= 0:
       return
     os.makedirs(self.folder, exist_ok=True)
@@ -241,7 +241,7 @@ class VideoSaver:
       out = []
       for t in range(frames.rgb.shape[0]):
         k = min(int(frames.primitive[t, env]), len(task.primitives) - 1)
-        prompt = schema.primitive_prompt(task.prompt, task.primitives[k])
+        prompt = text_prompts.primitive_prompt(task.prompt, task.primitives[k])
         out.append(draw_frame(frames, t, env, prompt, scale))
       video.write_mp4(path, out, fps=self.fps)
       self.paths.append(path)

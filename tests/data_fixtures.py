@@ -14,7 +14,8 @@ from typing import Optional
 
 import numpy as np
 
-from fsjax.data import schema, writer
+from fsjax import text_prompts
+from fsjax.data import writer
 
 TASK_PRIMITIVES = {
     "pick up the apple": ("approach", "grasp", "lift"),
@@ -52,7 +53,7 @@ def synthetic_example(rng: np.random.Generator, index: int, image_size: int) -> 
   return {
       "rgb": rgb,
       "depth": depth,
-      "prompt": schema.primitive_prompt(task, primitives[primitive_index]),
+      "prompt": text_prompts.primitive_prompt(task, primitives[primitive_index]),
       "task": task,
       "primitive": primitives[primitive_index],
       "primitive_index": np.int32(primitive_index),

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from fsjax import text_prompts
 from fsjax.configs import tiny
 from fsjax.data import augment, pipeline, schema, writer
 
@@ -173,7 +174,7 @@ def test_validation_missing_unknown_and_size():
 
 
 def test_primitive_prompt_is_the_originals_format():
-  assert schema.primitive_prompt("pick up the apple", "grasp") == "pick up the apple, grasp"
+  assert text_prompts.primitive_prompt("pick up the apple", "grasp") == "pick up the apple, grasp"
   example = _good_example()
   assert example["prompt"] == f"{example['task']}, {example['primitive']}"
 

@@ -16,7 +16,8 @@ import time
 import numpy as np
 import pytest
 
-from fsjax.data import schema, writer
+from fsjax import text_prompts
+from fsjax.data import writer
 
 sys.path.insert(0, os.path.dirname(__file__))
 import data_fixtures  # noqa: E402
@@ -54,7 +55,8 @@ def blob_example(rng: np.random.Generator, index: int) -> dict:
   tips = np.stack([centre - half, centre + half]).astype(np.float32)
   return {
       "rgb": rgb, "depth": depth,
-      "prompt": schema.primitive_prompt(task, TASKS[task][primitive_index]), "task": task,
+      "prompt": text_prompts.primitive_prompt(task, TASKS[task][primitive_index]),
+      "task": task,
       "primitive": TASKS[task][primitive_index], "primitive_index": np.int32(primitive_index),
       "goal_fingertips": tips, "goal_applied_force": np.zeros(3, np.float32) + primitive_index,
       "goal_grip_force": np.float32(2.0 * primitive_index), "fingertips": tips,

@@ -40,7 +40,8 @@ from absl import logging
 from etils import epath
 from PIL import Image
 
-from fsjax.data import pipeline, schema, writer
+from fsjax import text_prompts
+from fsjax.data import pipeline, writer
 
 NAME = "forcesight_original"
 IMAGE_WH = (640, 480)
@@ -293,7 +294,7 @@ def transition_examples(t: Transition, image_size: int, episode_id: int,
       example = {
           "rgb": rgb,
           "depth": (depth.astype(np.float64) * DEPTH_SCALE_M).astype(np.float32),
-          "prompt": schema.primitive_prompt(t.task, t.primitive),
+          "prompt": text_prompts.primitive_prompt(t.task, t.primitive),
           "task": t.task,
           "primitive": t.primitive,
           "primitive_index": np.int32(t.primitive_index),

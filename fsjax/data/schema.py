@@ -14,6 +14,8 @@ import numpy as np
 import tensorflow_datasets as tfds
 from PIL import Image
 
+from fsjax.text_prompts import primitive_prompt
+
 TEXT_FIELDS = ("prompt", "task", "primitive")
 
 # name -> (shape, kind, canonical dtype). '?' is a size fixed by the image; kinds: 'f' any float
@@ -33,13 +35,6 @@ NUMERIC_FIELDS: dict[str, tuple[tuple, str, type]] = {
 }
 
 FIELDS = ("rgb",) + tuple(NUMERIC_FIELDS) + TEXT_FIELDS
-
-
-def primitive_prompt(task: str, primitive: str) -> str:
-  """The model's text input for one primitive of a task, "<task>, <primitive>" as the original's
-  dataset writes it. Every example's "prompt" is this of its "task" and "primitive" (checked on
-  write and read), and the closed loop's prompt table is built with it, so both sides agree."""
-  return f"{task}, {primitive}"
 
 
 def image_hw(image_size) -> tuple[int, int]:
