@@ -3,6 +3,7 @@ import colorsys
 import os
 import subprocess
 import sys
+import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -213,6 +214,14 @@ def test_killed_writer_leftovers_are_ignored_then_removed(tmp_path):
   assert pipeline.resolve_dataset_dir(os.fspath(tmp_path), "forcesight_sim") == path
   with pytest.raises(FileExistsError):
     data_fixtures.write_synthetic_dataset(tmp_path, 4, 16)
+
+
+def test_write_leaves_nothing_in_the_temp_dir(tmp_path, monkeypatch):
+  temp = tmp_path / "temp"
+  temp.mkdir()
+  monkeypatch.setattr(tempfile, "tempdir", os.fspath(temp))
+  data_fixtures.write_synthetic_dataset(tmp_path / "out", 4, 16)
+  assert list(temp.iterdir()) == []
 
 
 def test_overwrite_replaces_the_dataset(tmp_path):

@@ -54,6 +54,18 @@ def _merged_vocabulary(given, seen: set[str]) -> list[str]:
   return given + sorted(seen - set(given))
 
 
+class _LocalDatasetInfo(tfds.core.DatasetInfo):
+  """A DatasetInfo that never looks for the dataset on GCS.
+
+  tfds calls `initialize_from_bucket` whenever a builder's folder holds no dataset yet, as every
+  write's does, and that method makes a `tempfile.mkdtemp("tfds")` folder it never removes: one
+  empty folder left in the temp dir per write. These datasets are local only.
+  """
+
+  def initialize_from_bucket(self) -> None:
+    pass
+
+
 def _make_builder_class(name, version, image_size, description, splits, metadata, seen):
   """A GeneratorBasedBuilder for this one write; unregistered, so any number may be made."""
   hw = schema.image_hw(image_size)
@@ -72,7 +84,7 @@ def _make_builder_class(name, version, image_size, description, splits, metadata
       VERSION = tfds.core.Version(version)
 
       def _info(self):
-        return tfds.core.DatasetInfo(
+        return _LocalDatasetInfo(
             builder=self, description=description, features=schema.features(hw),
             metadata=tfds.core.MetadataDict(metadata))
 
