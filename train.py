@@ -153,13 +153,13 @@ def train_and_evaluate(config, workdir: str) -> dict:
   # ----------------------------------------------------------------------------- loop
   writer = train_lib.MetricWriter(workdir)
   throughput = train_lib.Throughput(config.data.batch_size)
-  batches = pipeline.iterate(train_data, config, start_step)
+  batches = train_lib.prefetch_to_device(pipeline.iterate(train_data, config, start_step),
+                                         data_sharding, int(config.data.device_prefetch))
   history = []  # (step, device metrics) since the last host check
   progress = tqdm(total=tc.num_steps, initial=start_step, desc="train", dynamic_ncols=True)
   try:
     for step in range(start_step + 1, tc.num_steps + 1):
-      state, step_metrics = train_step(state, train_lib.device_batch(next(batches),
-                                                                      data_sharding))
+      state, step_metrics = train_step(state, next(batches))
       history.append((step, step_metrics))
       throughput.tick()
       progress.update()

@@ -5,11 +5,12 @@ and fsjax/checkpoints.py saves and restores the state.
 """
 from __future__ import annotations
 
+import collections
 import json
 import math
 import os
 import time
-from typing import Any, Callable, Dict, Iterable, Mapping, Optional, Tuple
+from typing import Any, Callable, Dict, Iterable, Iterator, Mapping, Optional, Tuple
 
 import flax.struct
 import jax
@@ -117,6 +118,24 @@ def device_batch(batch: Mapping[str, np.ndarray], sharding: NamedSharding) -> Di
   numeric = {k: v for k, v in batch.items()
              if isinstance(v, np.ndarray) and v.dtype.kind in "biuf"}
   return jax.device_put(numeric, sharding)
+
+
+def prefetch_to_device(batches: Iterable[Mapping[str, np.ndarray]], sharding: NamedSharding,
+                       size: int) -> Iterator[Dict[str, jax.Array]]:
+  """`device_batch` of each host batch, with `size` more already sent to the device.
+
+  The copies are asynchronous, so a batch's host-to-device transfer runs while the steps before
+  it compute, and the step that takes it does not wait for it; size 0 sends each when it is taken.
+  """
+  if size < 0:
+    raise ValueError(f"device prefetch size must be >= 0, got {size}")
+  queue = collections.deque()
+  for batch in batches:
+    queue.append(device_batch(batch, sharding))
+    if len(queue) > size:
+      yield queue.popleft()
+  while queue:
+    yield queue.popleft()
 
 
 # ---------------------------------------------------------------------------------------------

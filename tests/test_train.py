@@ -199,6 +199,28 @@ def test_a_few_steps_lower_the_loss_on_a_fixed_batch(dataset):
   assert all(x.dtype == np.float32 for x in jax.tree.leaves(state.params))
 
 
+def test_device_prefetch_keeps_order_and_runs_ahead_by_its_size():
+  import jax
+  from fsjax import train_lib
+  taken = []
+
+  def host_batches(n):
+    for i in range(n):
+      taken.append(i)
+      yield {"x": np.full((2, 3), i, np.float32), "prompt": np.array(["a", "b"])}
+
+  for size in (0, 2):
+    taken.clear()
+    device = train_lib.prefetch_to_device(host_batches(5), None, size)
+    first = next(device)
+    assert isinstance(first["x"], jax.Array) and sorted(first) == ["x"]  # numeric fields only
+    assert taken == list(range(size + 1))  # the ones in flight were already sent
+    rest = [int(b["x"][0, 0]) for b in device]
+    assert [int(first["x"][0, 0])] + rest == [0, 1, 2, 3, 4]
+  with pytest.raises(ValueError, match="device prefetch size must be >= 0"):
+    next(train_lib.prefetch_to_device(host_batches(1), None, -1))
+
+
 def test_resume_after_sigkill_matches_an_uninterrupted_run(dataset, env, reference_run,
                                                            tmp_path):
   workdir = tmp_path / "killed"
