@@ -20,6 +20,8 @@ from fsjax import _platform  # noqa: F401  (XLA flags, before jax is imported)
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from fsjax import compile_cache
+
 
 
 def _exit_with_flag_error(argv, error: Exception):
@@ -41,10 +43,7 @@ try:  # The config file is loaded, and --config.* overrides applied, as the flag
 except (AttributeError, KeyError, ValueError, TypeError) as e:
   _exit_with_flag_error(sys.argv, e)
 _WORKDIR = flags.DEFINE_string("workdir", "runs/tiny", "Checkpoints, logs and the saved config.")
-_CACHE = flags.DEFINE_string(
-    "compilation_cache", "~/.cache/fsjax/xla",
-    "Persistent XLA compilation cache ('' = off); a restart or rerun skips most compile time. "
-    "The JAX_COMPILATION_CACHE_DIR environment variable, when set, wins.")
+compile_cache.define_flag()
 
 
 def closed_loop_summary(config, params, workdir):
@@ -236,14 +235,8 @@ def main(argv):
   if not flags.FLAGS["verbosity"].present:
     logging.set_verbosity(logging.WARNING)  # Orbax, tfds and jax are chatty at INFO.
     std_logging.getLogger("jax").setLevel(std_logging.WARNING)
-  import jax
   from fsjax import train_lib
-  cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.expanduser(_CACHE.value)
-  if cache:
-    jax.config.update("jax_compilation_cache_dir", cache)
-    # Cache even quick compiles: eager init runs many small ones on the first call.
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+  compile_cache.enable()
   try:
     train_and_evaluate(config, _WORKDIR.value)
   except (train_lib.NonFiniteLossError, ValueError, FileNotFoundError) as e:

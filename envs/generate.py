@@ -23,6 +23,7 @@ from absl import flags
 from absl import logging
 
 from fsjax import _platform  # noqa: F401  (XLA flags before jax)
+from fsjax import compile_cache
 
 DATASET_NAME = "forcesight_sim"
 CHUNK_STEPS = 40  # control steps per jitted call of the expert (2.4 s of simulated time)
@@ -325,6 +326,7 @@ def ensure_default_dataset(path=None) -> pathlib.Path:
 
 def _define_flags():
   """Flags exist only when run as a script (other entry points import this module)."""
+  compile_cache.define_flag()
   flags.DEFINE_string("out", None, "Output folder (the dataset lands in <out>/forcesight_sim/<v>).")
   flags.DEFINE_integer("episodes", DEFAULT.episodes, "Train episodes (test: a quarter).")
   flags.DEFINE_integer("test_episodes", -1, "Test episodes (-1: a quarter of --episodes).")
@@ -343,6 +345,7 @@ def _define_flags():
 def main(argv):
   del argv
   FLAGS = flags.FLAGS
+  compile_cache.enable()
   if not FLAGS.out:
     sys.exit("--out is required")
   config = GenerateConfig(episodes=FLAGS.episodes, test_episodes=FLAGS.test_episodes,

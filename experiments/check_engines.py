@@ -26,9 +26,11 @@ from envs import expert as expert_lib  # noqa: E402
 from envs import mujoco_c  # noqa: E402
 from envs import tasks  # noqa: E402
 from experiments import bench_common  # noqa: E402
+from fsjax import compile_cache  # noqa: E402
 
 ENGINES = mujoco_c.ENGINES
 _ENGINES = flags.DEFINE_list("engines", ["jax", "c"], f"engines to compare, of {ENGINES}")
+compile_cache.define_flag()
 _PER_TASK = flags.DEFINE_integer("episodes_per_task", 2, "episodes of each of the ten tasks")
 _STEPS = flags.DEFINE_integer("steps", 160, "control steps per episode")
 _SEED = flags.DEFINE_integer("seed", 7, "episode seed")
@@ -47,6 +49,7 @@ def expert_episodes(engine: str, seed: int, episodes_per_task: int, steps: int):
 
 def main(argv):
   del argv
+  compile_cache.enable()
   engines = _ENGINES.value
   unknown = [e for e in engines if e not in ENGINES]
   if unknown or not engines:

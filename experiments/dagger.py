@@ -30,6 +30,8 @@ from fsjax import _platform  # noqa: F401  (XLA flags before jax)
 
 from absl import app, flags, logging
 
+from fsjax import compile_cache
+
 
 def _collect(config, params, s, out_data):
   from tqdm import tqdm  # pylint: disable=g-import-not-at-top
@@ -164,6 +166,7 @@ def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   f = flags.FLAGS
+  compile_cache.enable()
   s = {k: f[k].value for k in ("data_dir", "episodes", "every", "label_steps", "repeat", "trials",
                                "num_envs", "max_seconds", "seed", "steps", "collect_regrasps",
                                "quick")}
@@ -183,6 +186,7 @@ def main(argv):
 
 
 if __name__ == "__main__":
+  compile_cache.define_flag()
   flags.DEFINE_string("policy", None, "The trained policy's run folder.", required=True)
   flags.DEFINE_string("out", None, "Output folder.", required=True)
   flags.DEFINE_string("data_dir", "", "The policy's dataset; '' = the checkpoint's.")

@@ -334,8 +334,9 @@ def main(argv):
   from absl import flags  # pylint: disable=g-import-not-at-top
   from envs import env as env_lib  # pylint: disable=g-import-not-at-top
   from envs import rollout as rollout_lib  # pylint: disable=g-import-not-at-top
-  from fsjax import checkpoints  # pylint: disable=g-import-not-at-top
+  from fsjax import checkpoints, compile_cache  # pylint: disable=g-import-not-at-top
   f = flags.FLAGS
+  compile_cache.enable()
   try:
     requested = f.config if f["config"].present else None
     config, params, _ = checkpoints.load_trained(f.workdir, requested, f.data_dir, f.which)
@@ -364,6 +365,8 @@ def main(argv):
 def _define_flags_and_run():
   from absl import app, flags  # pylint: disable=g-import-not-at-top
   from ml_collections import config_flags  # pylint: disable=g-import-not-at-top
+  from fsjax import compile_cache  # pylint: disable=g-import-not-at-top
+  compile_cache.define_flag()
   flags.DEFINE_string("workdir", None, "Training workdir holding checkpoints/.", required=True)
   config_flags.DEFINE_config_file("config", None, "Optional config the checkpoint must match.",
                                   lock_config=False)

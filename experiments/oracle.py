@@ -22,8 +22,10 @@ from absl import app
 from absl import flags
 
 from fsjax import _platform  # noqa: F401  (XLA flags before jax)
+from fsjax import compile_cache
 
 FLAGS = flags.FLAGS
+compile_cache.define_flag()
 flags.DEFINE_integer("episodes", 10, "Episodes per task.")
 flags.DEFINE_string("tasks", "all", "Comma-separated task names or 'all'.")
 flags.DEFINE_enum("split", "test", ["train", "test"], "Seen (train) or unseen (test) instances.")
@@ -111,6 +113,7 @@ def run_oracle(task_names, episodes: int, split: str, seed: int, batch: int = 0,
 
 def main(argv):
   del argv
+  compile_cache.enable()
   from envs import tasks as tasks_lib  # pylint: disable=g-import-not-at-top
   episodes = 2 if FLAGS.quick else FLAGS.episodes
   names = [t.name for t in tasks_lib.TASKS] if FLAGS.tasks == "all" else [

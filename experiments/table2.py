@@ -32,6 +32,8 @@ from fsjax import _platform  # noqa: F401  (XLA flags before jax)
 
 from absl import app, flags
 
+from fsjax import compile_cache
+
 # (row, workdir name, config overrides); "w/o forces" reuses ForceSight's model.
 VARIANTS = (
     ("ForceSight", "forcesight", {}),
@@ -312,6 +314,7 @@ def _generate_once(generate, root, gen_config):
 
 def _define_flags():
   """Flags live here, not at import: train.py (imported by run) defines its own."""
+  compile_cache.define_flag()  # train.py's, where it is imported first
   flags.DEFINE_string("out", "runs/table2", "Output folder.")
   flags.DEFINE_bool("quick", False, "Tiny everything: a CPU smoke run of the whole table.")
   flags.DEFINE_string("model_config", "", "Base config file ('' = fsjax/configs/tiny.py).")
@@ -340,6 +343,7 @@ def _define_flags():
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  compile_cache.enable()
   from envs import prompts as prompts_lib  # pylint: disable=g-import-not-at-top
   from experiments import evaluate_policy  # pylint: disable=g-import-not-at-top
   FLAGS = flags.FLAGS

@@ -107,8 +107,9 @@ def evaluate_checkpoint(workdir: str, split: str = "test", data_dir: str = "",
 
 def main(argv):
   from absl import flags
-  from fsjax import train_lib
+  from fsjax import compile_cache, train_lib
   del argv
+  compile_cache.enable()
   f = flags.FLAGS
   try:
     report = evaluate_checkpoint(f.workdir, f.split, f.data_dir,
@@ -124,6 +125,8 @@ def main(argv):
 def _define_flags_and_run():
   from absl import app, flags
   from ml_collections import config_flags
+  from fsjax import compile_cache
+  compile_cache.define_flag()
   flags.DEFINE_string("workdir", None, "Training workdir holding checkpoints/best.", required=True)
   flags.DEFINE_string("data_dir", "", "Dataset folder; '' = the one saved in the checkpoint.")
   flags.DEFINE_string("split", "test", "Split to evaluate.")
