@@ -393,3 +393,15 @@ def test_augment_batch_range_and_scale(image):
   assert len({float(np.abs(o - b).mean()) for o, b in zip(out, batch)}) == len(batch)
   config.augment = False
   np.testing.assert_array_equal(augment.augment_batch(jax.random.PRNGKey(0), batch, config), batch)
+
+
+def test_input_benchmark_prints_a_row_per_setting(ds32):
+  out = subprocess.run(
+      [sys.executable, "-m", "experiments.bench_input", f"--data_dir={ds32}", "--batch_size=4",
+       "--threads=1,2", "--device_prefetch=0,2", "--batches=3", "--warmup=1", "--repeats=1"],
+      cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))), capture_output=True,
+      text=True, timeout=300)
+  assert out.returncode == 0, out.stderr[-2000:]
+  rows = [line.split("|")[1:-1] for line in out.stdout.splitlines() if line.startswith("| ")][1:]
+  assert [(int(r[0]), int(r[1])) for r in rows] == [(1, 0), (1, 2), (2, 0), (2, 2)]
+  assert all(float(r[2].replace(",", "")) > 0 for r in rows), out.stdout
