@@ -16,15 +16,22 @@ import jax  # noqa: E402
 # one run share it (their run id names it), so a program one worker compiled is a hit for the
 # other; a size cap turns on jax's LRU cache, whose reads and writes take a file lock, so the two
 # processes never read a half-written entry. Subprocesses (train.py runs) inherit both settings.
+# The run removes its cache as it ends (FSJAX_TEST_XLA_CACHE's folder is kept).
 _KEPT_CACHE = os.environ.get("FSJAX_TEST_XLA_CACHE")  # a folder to reuse across runs
 _RUN_ID = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+_MADE_HERE = None  # a cache folder of this process alone, removed as its session ends
+
+
+def _shared_cache(run_id: str) -> str:
+  return os.path.join(tempfile.gettempdir(), f"fsjax-xla-{run_id}")
+
+
 if _KEPT_CACHE:
   os.environ["JAX_COMPILATION_CACHE_DIR"] = _KEPT_CACHE
 elif _RUN_ID:
-  os.environ["JAX_COMPILATION_CACHE_DIR"] = os.path.join(tempfile.gettempdir(),
-                                                         f"fsjax-xla-{_RUN_ID}")
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = _shared_cache(_RUN_ID)
 else:
-  os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="fsjax-xla-")
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = _MADE_HERE = tempfile.mkdtemp(prefix="fsjax-xla-")
 os.makedirs(os.environ["JAX_COMPILATION_CACHE_DIR"], exist_ok=True)
 os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(16 << 30)
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
@@ -33,7 +40,28 @@ jax.config.update("jax_compilation_cache_max_size",
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
+import shutil  # noqa: E402
+import uuid  # noqa: E402
+
 import pytest  # noqa: E402
+
+
+def pytest_configure(config):
+  """The xdist controller names the run itself, so that it knows the folder its workers share."""
+  if hasattr(config, "workerinput") or not getattr(config.option, "numprocesses", None):
+    return
+  if getattr(config.option, "testrunuid", None) is None:
+    config.option.testrunuid = uuid.uuid4().hex
+  config.fsjax_shared_cache = _shared_cache(config.option.testrunuid)
+
+
+def pytest_sessionfinish(session):
+  """The run's caches go when it ends (the controller's session ends after its workers')."""
+  if hasattr(session.config, "workerinput") or _KEPT_CACHE:
+    return
+  for folder in (_MADE_HERE, getattr(session.config, "fsjax_shared_cache", None)):
+    if folder:
+      shutil.rmtree(folder, ignore_errors=True)
 
 
 @pytest.fixture(scope="module", autouse=True)
