@@ -13,8 +13,6 @@ batches, after `--warmup` batches. Compare its img/s with the step's (PERF.md): 
 for input only where the pipeline is slower.
 """
 import os
-import statistics
-import time
 
 from fsjax import _platform  # noqa: F401
 
@@ -40,16 +38,9 @@ def batch_seconds(config, split: str, device_prefetch: int, batches: int, warmup
   from fsjax.data import pipeline  # pylint: disable=g-import-not-at-top
   host, _ = pipeline.batches(config, split)
   stream = train_lib.prefetch_to_device(host, None, device_prefetch)
-  take = lambda: jax.block_until_ready(next(stream))
-  for _ in range(warmup):
-    take()
-  windows = []
-  for _ in range(repeats):
-    start = time.perf_counter()
-    for _ in range(batches):
-      take()
-    windows.append((time.perf_counter() - start) / batches)
-  return statistics.median(windows)
+  # Each batch is waited for as the step would wait for it, so a window needs no sync at its end.
+  return bc.time_calls(lambda: jax.block_until_ready(next(stream)), lambda: None, batches, warmup,
+                       repeats)
 
 
 def main(argv):
