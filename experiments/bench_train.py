@@ -30,6 +30,8 @@ _ATTENTION = flags.DEFINE_list("attention", ["xla"], "fsjax attention implementa
 _CONVS = flags.DEFINE_list("conv_impls", ["lax"], "fsjax model.conv_impl values (lax, matmul: "
                            "patch embedding and decoders as matmuls, the same function).")
 _REMAT = flags.DEFINE_bool("remat", False, "Also time nn.scan+remat over blocks.")
+_REMAT_POLICIES = flags.DEFINE_list("remat_policies", ["nothing"], "model.remat_policy values of "
+                                    "the remat rows (what each block keeps for the backward pass).")
 _SCAN = flags.DEFINE_bool("scan_blocks", False, "Plain variants scan over the blocks (no remat): "
                           "one ViT-L block compiled instead of 24, about a minute less per batch.")
 _DEVICES = flags.DEFINE_list("devices", ["1"], "Device counts (data parallel, fixed per-device batch).")
@@ -175,19 +177,22 @@ def main(argv):
       print(rows[-1], flush=True)
   if "cudnn" in _ATTENTION.value:
     check_cudnn_attention()
-  variants = [(d, a, conv, False) for d in _DTYPES.value for a in _ATTENTION.value
+  variants = [(d, a, conv, None) for d in _DTYPES.value for a in _ATTENTION.value
               for conv in _CONVS.value]
   if _REMAT.value:
-    variants += [(d, a, conv, True) for d, a, conv, _ in variants]
+    variants += [(d, a, conv, policy) for d, a, conv, _ in variants
+                 for policy in _REMAT_POLICIES.value]
   for num_devices in map(int, _DEVICES.value):
-    for dtype, attention, conv, remat in variants:
+    for dtype, attention, conv, policy in variants:
       for b in map(int, _BATCHES.value):
         config = copy.deepcopy(base)
         config.model.dtype, config.model.attention_impl = dtype, attention
         config.model.conv_impl = conv
+        remat = policy is not None
         config.model.scan_blocks = remat or _SCAN.value
         config.model.remat = remat
-        layout = " remat" if remat else " scan" if _SCAN.value else ""
+        config.model.remat_policy = policy or "nothing"
+        layout = f" remat({policy})" if remat else " scan" if _SCAN.value else ""
         label = f"c: fsjax {dtype} {attention} {conv}{layout}"
         try:
           sec, flops = fsjax_step(config, b, num_devices, _STEPS.value, _WARMUP.value,

@@ -26,7 +26,7 @@ runs=(
   "300 train_profile python3 -m experiments.bench_train --batches=64 --dtypes=bfloat16 --attention=xla,cudnn --conv_impls=lax,matmul --scan_blocks --notorch --profile_batches=64"
   "200 rollout_bf16 python3 experiments/bench_rollout.py --image_sizes=112 --batches=4096 --profile_batches=4096 --trace_batches=4096 --dtype=bfloat16 --conv_impl=matmul"
   "240 physics_solvers python3 experiments/bench_physics.py --batches=4096,8192 --solvers=6:6,6:2,6:4 --trace_batches=4096"
-  "240 train_remat python3 -m experiments.bench_train --batches=128,192 --dtypes=bfloat16 --scan_blocks --remat --notorch"
+  "360 train_remat python3 -m experiments.bench_train --batches=96,192 --dtypes=bfloat16 --scan_blocks --remat --remat_policies=dots,nothing --notorch"
   "200 sim_caps python3 experiments/bench_sim.py --batches=1024,4096 --steps=100"
   "200 sim_nocaps python3 experiments/bench_sim.py --batches=1024,4096 --steps=100 --max_geom_pairs=-1 --max_contact_points=-1"
   "300 rollout_224 python3 experiments/bench_rollout.py --image_sizes=224 --batches=64,256 --profile_batches=256"

@@ -10,6 +10,12 @@ the roofline time at `--predict_batch` is bytes / bandwidth + hand FLOPs / matmu
 
 About 1.5 min per batch for ViT-L on 2 CPU cores. Keep `--scan_blocks` off: XLA's cost analysis
 counts a loop body once, so a scanned step undercounts by the depth.
+
+`--remat_policies=none,dots,...` adds what the backward pass keeps per image under each
+`model.remat_policy` ('none': no remat), from the traced vjp alone (seconds, no compile, the same
+on any backend): the activation memory that bounds the batch.
+
+  python -m experiments.train_cost --config=forcesight --batches= --remat_policies=none,dots,dots_with_no_batch_dims,nothing
 """
 import copy
 
@@ -51,6 +57,30 @@ def step_cost(config, batch_size: int, compile_step: bool = True) -> dict:
           "bytes": float(cost.get("bytes accessed", np.nan)), "temp": temp, "hand": hand}
 
 
+def saved_bytes_per_image(config, remat_policy: str = "none") -> float:
+  """Bytes the model's vjp keeps for the backward pass per image ('none': no remat), from the
+  traced vjp of batches 1 and 2 (their difference, so parameters and their casts drop out)."""
+  import jax
+  import jax.numpy as jnp
+
+  from fsjax.models import forcesight
+  config = copy.deepcopy(config)
+  config.model.scan_blocks = True  # the trainer's layout; a loop's kept values are stacked
+  config.model.remat = remat_policy != "none"
+  if config.model.remat:
+    config.model.remat_policy = remat_policy
+  model = forcesight.build_model(config)
+  params = jax.eval_shape(lambda: forcesight.init_params(config, jax.random.PRNGKey(0)))
+
+  def kept(batch_size):
+    inputs = forcesight.dummy_inputs(config, batch_size)
+    loss = lambda p: sum(jnp.sum(y) for y in jax.tree.leaves(model.apply({"params": p}, *inputs)))
+    residuals = jax.eval_shape(lambda: jax.vjp(loss, params)[1])
+    return sum(leaf.size * leaf.dtype.itemsize for leaf in jax.tree.leaves(residuals))
+
+  return float(kept(2) - kept(1))
+
+
 def split_bytes(batches, byte_counts):
   """(fixed bytes per step, bytes per image): a least-squares line through (batch, bytes)."""
   if len(set(batches)) < 2:
@@ -62,12 +92,14 @@ def split_bytes(batches, byte_counts):
 def _define_flags():
   """Flags live here, not at import: tests import this module beside train.py's flags."""
   flags.DEFINE_string("config", "forcesight", "Config name or file.")
-  flags.DEFINE_list("batches", ["8", "16"], "Batch sizes to compile.")
+  flags.DEFINE_list("batches", ["8", "16"], "Batch sizes to compile (none: skip the compiles).")
   flags.DEFINE_string("dtype", "bfloat16", "Model compute dtype.")
   flags.DEFINE_bool("scan_blocks", False, "nn.scan over the blocks (undercounts, see above).")
   flags.DEFINE_integer("predict_batch", 96, "Batch of the roofline estimate.")
   flags.DEFINE_float("bandwidth_tbs", 4.8, "Memory bandwidth, TB/s (H200 datasheet).")
   flags.DEFINE_float("matmul_tflops", 732.0, "Matmul rate, TFLOP/s (PERF.md, measured).")
+  flags.DEFINE_list("remat_policies", [], "Also print the bytes kept per image for the backward "
+                    "pass under these model.remat_policy values ('none': no remat).")
 
 
 def main(argv):
@@ -86,10 +118,19 @@ def main(argv):
                  f"{c['flops'] / c['hand']:.3f}", f"{c['bytes'] / 1e9:.4g}",
                  f"{c['temp'] / 1e9:.4g}"])
     print(rows[-1], flush=True)
-  print(f"\nTraining step cost model, config={opts.config} ({config.model.variant}, "
-        f"{config.model.image_size}px, {opts.dtype}), backend={jax.default_backend()}")
-  print(bc.markdown_table(["batch", "hand GFLOP", "XLA GFLOP", "XLA / hand", "XLA GB accessed",
-                           "temp GB"], rows))
+  described = (f"config={opts.config} ({config.model.variant}, {config.model.image_size}px, "
+               f"{opts.dtype}), backend={jax.default_backend()}")
+  if rows:
+    print(f"\nTraining step cost model, {described}")
+    print(bc.markdown_table(["batch", "hand GFLOP", "XLA GFLOP", "XLA / hand", "XLA GB accessed",
+                             "temp GB"], rows))
+  if opts.remat_policies:
+    kept = {p: saved_bytes_per_image(config, p) for p in opts.remat_policies}
+    base = kept.get("none")
+    print(f"\nKept for the backward pass per image (scanned blocks), {described}")
+    print(bc.markdown_table(
+        ["remat_policy", "GB per image", "x no remat"],
+        [[p, f"{v / 1e9:.4g}", f"{v / base:.3f}" if base else ""] for p, v in kept.items()]))
   if len(set(batches)) >= 2:
     fixed, per_image = split_bytes(batches, [c["bytes"] for c in costs])
     b = opts.predict_batch

@@ -162,7 +162,7 @@ def load_trained(workdir: str, requested_config=None, data_dir: str = "", which:
 
 # Model keys that pick how the same function of the same params is computed: a checkpoint serves
 # any of their values (and one saved before a key existed).
-IMPLEMENTATION_KEYS = ("attention_impl", "conv_impl", "remat")
+IMPLEMENTATION_KEYS = ("attention_impl", "conv_impl", "remat", "remat_policy")
 
 
 def model_config_mismatch(saved: ml_collections.ConfigDict,

@@ -132,6 +132,35 @@ def test_scan_and_remat_give_the_plain_outputs(tiny_model, scan, remat):
     assert shapes(back) == shapes(tiny_model[1]["vit"])
 
 
+def test_remat_policies_give_the_plain_gradients_and_keep_less():
+  """Each policy is the same function; what it keeps for the backward pass (the residuals the
+  vjp closes over) shrinks from the plain scan to 'dots', to 'dots_with_no_batch_dims', to
+  'nothing'."""
+  rng = np.random.default_rng(0)
+  x = jnp.asarray(rng.normal(size=(2, 5, 16)), jnp.float32)
+  context = jnp.asarray(rng.normal(size=(2, 3, 12)), jnp.float32)
+  mask = jnp.asarray([[1, 1, 0], [1, 0, 0]], bool)
+  encoder = lambda **kw: vit.Encoder(depth=2, mlp_dim=32, num_heads=2, cross_attn_heads=2,
+                                     cross_attn_head_dim=8, scan=True, **kw)
+  params = jax.jit(encoder().init)(jax.random.PRNGKey(0), x, context, mask)
+  variants = [{}] + [dict(remat=True, remat_policy=p)
+                     for p in ("dots", "dots_with_no_batch_dims", "nothing")]
+  losses = [lambda p, x, m=encoder(**kw): (m.apply(p, x, context, mask) ** 2).sum()
+            for kw in variants]
+  kept = []
+  for loss in losses:
+    residuals = jax.eval_shape(lambda loss=loss: jax.vjp(loss, params, x)[1])
+    kept.append(sum(leaf.size * leaf.dtype.itemsize for leaf in jax.tree.leaves(residuals)))
+  # One program for all four gradients: one compile instead of four.
+  grads = jax.jit(lambda p, x: [jax.grad(loss, argnums=(0, 1))(p, x) for loss in losses])(params, x)
+  for variant, got in zip(variants[1:], grads[1:]):
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(grads[0])):
+      np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=str(variant))
+  assert kept == sorted(kept, reverse=True) and len(set(kept)) == 4, kept
+  with pytest.raises(ValueError, match="remat_policy"):
+    vit.vit_from_config(tiny_config(remat_policy="everything").model)
+
+
 def test_matmul_convolutions_give_the_plain_outputs(tiny_model):
   c, params, inputs, out = tiny_model
   variant = tiny_config(conv_impl="matmul")

@@ -22,3 +22,14 @@ def test_hand_flops_match_xla_on_the_cpu():
   # XLA also counts the elementwise ops, norms and Adam that the hand count leaves out.
   assert 1.0 <= cost["flops"] / cost["hand"] < 1.1, cost
   assert cost["bytes"] > 0 and np.isnan(cost["temp"])
+
+
+def test_remat_policies_keep_less_per_image_in_their_order():
+  config = copy.deepcopy(bench_common.load_config("tiny"))
+  config.model.dtype = "bfloat16"
+  kept = [train_cost.saved_bytes_per_image(config, p)
+          for p in ("none", "dots", "dots_with_no_batch_dims", "nothing")]
+  # The decoders and heads sit outside the rematerialised blocks, so even 'nothing' keeps some.
+  assert kept == sorted(kept, reverse=True) and len(set(kept)) == 4 and kept[-1] > 0, kept
+  with pytest.raises(ValueError, match="remat_policy"):
+    train_cost.saved_bytes_per_image(config, "everything")

@@ -39,7 +39,8 @@ def base_config() -> ml_collections.ConfigDict:
   m.attention_impl = "xla"         # 'xla' or 'cudnn' (jax.nn.dot_product_attention)
   m.conv_impl = "lax"              # or 'matmul': patch embedding and decoders as matmuls, same params
   m.scan_blocks = False
-  m.remat = False
+  m.remat = False                  # recompute each block in the backward pass instead of keeping it
+  m.remat_policy = "nothing"       # what remat keeps: 'nothing', 'dots' or 'dots_with_no_batch_dims'
   m.pretrained_npz = ""            # AugReg .npz path; '' = random init ("w/o pre-training")
 
   c.text = t = ml_collections.ConfigDict()

@@ -20,6 +20,12 @@ from fsjax.models import cross_attention
 
 LN_EPS = 1e-6
 ATTENTION_IMPLS = ("xla", "cudnn")
+# model.remat_policy: what a rematerialised block keeps for its backward pass, by the name of its
+# `jax.checkpoint_policies.<name>_saveable`. "nothing" recomputes the whole block, matmuls
+# included (a third more FLOPs); "dots" keeps the matmul outputs and recomputes only the
+# elementwise work (LayerNorm, GELU, softmax), whose saved fp32 copies are most of a plain block's
+# residuals; "dots_with_no_batch_dims" also recomputes attention's two batched matmuls.
+REMAT_POLICIES = ("nothing", "dots", "dots_with_no_batch_dims")
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 
 
@@ -78,6 +84,13 @@ def padded_dot_product_attention(q, k, v, multiple: int = CUDNN_TOKEN_MULTIPLE,
   out = jax.nn.dot_product_attention(q, k, v, query_seq_lengths=lengths,
                                      key_value_seq_lengths=lengths, implementation=implementation)
   return out[:, :t]
+
+
+def remat_policy(name: str):
+  """The `jax.checkpoint` policy named by `model.remat_policy` (see REMAT_POLICIES)."""
+  if name not in REMAT_POLICIES:
+    raise ValueError(f"model.remat_policy must be one of {REMAT_POLICIES}, got {name!r}")
+  return getattr(jax.checkpoint_policies, f"{name}_saveable")
 
 
 def dot_product_attention(q, k, v, impl: str = "xla"):
@@ -186,6 +199,7 @@ class Encoder(nn.Module):
   cross_attn_head_dim: int = 64
   scan: bool = False
   remat: bool = False
+  remat_policy: str = "nothing"
 
   @nn.compact
   def __call__(self, x, context=None, context_mask=None):
@@ -196,7 +210,7 @@ class Encoder(nn.Module):
     block = Encoder1DBlock
     if self.remat:
       # Inside scan the loop already stops CSE from undoing the rematerialisation.
-      block = nn.remat(block, prevent_cse=not self.scan)
+      block = nn.remat(block, prevent_cse=not self.scan, policy=remat_policy(self.remat_policy))
     if self.scan:
       scanned = nn.scan(block, variable_axes={"params": 0}, split_rngs={"params": True},
                         in_axes=(nn.broadcast, nn.broadcast), length=self.depth)
@@ -220,6 +234,7 @@ class ViT(nn.Module):
   cross_attn_head_dim: int = 64
   scan: bool = False
   remat: bool = False
+  remat_policy: str = "nothing"
   conv_impl: str = "lax"  # or "matmul": the patch embedding as `PatchEmbedding`
 
   @nn.compact
@@ -241,7 +256,7 @@ class ViT(nn.Module):
     x = jnp.concatenate([jnp.broadcast_to(cls.astype(x.dtype), (b, 1, c)), x], axis=1)
     return Encoder(self.depth, self.mlp_dim, self.num_heads, self.dtype, self.attention_impl,
                    self.cross_attn_heads, self.cross_attn_head_dim, self.scan, self.remat,
-                   name="Transformer")(x, context, context_mask)
+                   self.remat_policy, name="Transformer")(x, context, context_mask)
 
 
 def stack_block_params(params: dict, depth: int) -> dict:
@@ -268,8 +283,9 @@ def vit_from_config(model_config, cross_attention_enabled: Optional[bool] = None
   kwargs = dict(parse_variant(m.variant), dtype=compute_dtype(m.dtype),
                 attention_impl=m.attention_impl, cross_attn_heads=m.cross_attn_heads if enabled else 0,
                 cross_attn_head_dim=m.cross_attn_head_dim, scan=m.scan_blocks, remat=m.remat,
-                conv_impl=m.get("conv_impl", "lax"))
+                remat_policy=m.get("remat_policy", "nothing"), conv_impl=m.get("conv_impl", "lax"))
   if m.attention_impl not in ATTENTION_IMPLS:
     raise ValueError(f"model.attention_impl must be one of {ATTENTION_IMPLS}, got {m.attention_impl!r}")
   kwargs.update(overrides)
+  remat_policy(kwargs["remat_policy"])  # a bad name fails here, even with remat off
   return ViT(**kwargs)
