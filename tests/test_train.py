@@ -315,8 +315,9 @@ def test_checkpoints_serve_any_implementation_of_their_model():
   saved = tiny.get_config().model
   requested = copy.deepcopy(saved)
   requested.attention_impl, requested.conv_impl, requested.remat = "cudnn", "matmul", True
+  requested.remat_policy = "dots"
   assert checkpoints.model_config_mismatch(saved, requested) == ""
-  del saved.conv_impl  # a checkpoint saved before the key existed
+  del saved.conv_impl, saved.remat_policy  # a checkpoint saved before the keys existed
   assert checkpoints.model_config_mismatch(saved, requested) == ""
   requested.decoder_channels = (8, 4, 2)
   assert "decoder_channels" in checkpoints.model_config_mismatch(saved, requested)
