@@ -63,7 +63,7 @@ def saved_bytes_per_image(config, remat_policy: str = "none") -> float:
   import jax
   import jax.numpy as jnp
 
-  from fsjax.models import forcesight
+  from fsjax.models import forcesight, summary
   config = copy.deepcopy(config)
   config.model.scan_blocks = True  # the trainer's layout; a loop's kept values are stacked
   config.model.remat = remat_policy != "none"
@@ -75,8 +75,7 @@ def saved_bytes_per_image(config, remat_policy: str = "none") -> float:
   def kept(batch_size):
     inputs = forcesight.dummy_inputs(config, batch_size)
     loss = lambda p: sum(jnp.sum(y) for y in jax.tree.leaves(model.apply({"params": p}, *inputs)))
-    residuals = jax.eval_shape(lambda: jax.vjp(loss, params)[1])
-    return sum(leaf.size * leaf.dtype.itemsize for leaf in jax.tree.leaves(residuals))
+    return summary.backward_residual_bytes(loss, params)
 
   return float(kept(2) - kept(1))
 

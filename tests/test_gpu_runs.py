@@ -61,7 +61,7 @@ def test_the_runs_name_known_variants():
   """List flags whose values the scripts check only when they reach that row, minutes in."""
   from experiments import bench_common
   from fsjax.models import heads, vit
-  dtypes, convs = {"float32", "bfloat16"}, set(heads.CONV_IMPLS)
+  dtypes, convs = set(vit.DTYPES), set(heads.CONV_IMPLS)
   known = {"--dtypes": dtypes, "--dtype": dtypes, "--attention": set(vit.ATTENTION_IMPLS),
            "--conv_impls": convs, "--conv_impl": convs, "--remat_policies": set(vit.REMAT_POLICIES)}
   asked = collections.defaultdict(set)

@@ -147,10 +147,7 @@ def test_remat_policies_give_the_plain_gradients_and_keep_less():
                      for p in ("dots", "dots_with_no_batch_dims", "nothing")]
   losses = [lambda p, x, m=encoder(**kw): (m.apply(p, x, context, mask) ** 2).sum()
             for kw in variants]
-  kept = []
-  for loss in losses:
-    residuals = jax.eval_shape(lambda loss=loss: jax.vjp(loss, params, x)[1])
-    kept.append(sum(leaf.size * leaf.dtype.itemsize for leaf in jax.tree.leaves(residuals)))
+  kept = [summary.backward_residual_bytes(loss, params, x) for loss in losses]
   # One program for all four gradients: one compile instead of four.
   grads = jax.jit(lambda p, x: [jax.grad(loss, argnums=(0, 1))(p, x) for loss in losses])(params, x)
   for variant, got in zip(variants[1:], grads[1:]):

@@ -1,4 +1,4 @@
-"""Per-part parameter table of a ForceSight config, from shapes only (jax.eval_shape).
+"""Per-part parameter table of a ForceSight config (and what a vjp keeps), from shapes only.
 
 Command: python -m fsjax.models.summary --config=forcesight      (or --config=fsjax/configs/tiny.py)
 Expected for forcesight: `params: 345177612` (the original's 345,736,466 less its unused fingertip
@@ -66,6 +66,13 @@ def parameter_table(params) -> List[Tuple[str, int]]:
     counts[part] = counts.get(part, 0) + math.prod(leaf.shape)
   rows = [(p, counts.pop(p)) for p in order if p in counts]
   return rows + sorted(counts.items())
+
+
+def backward_residual_bytes(fn, *args) -> int:
+  """Bytes `jax.vjp(fn, *args)` keeps for the backward pass (what a remat policy trades), from
+  shapes alone: nothing is computed."""
+  residuals = jax.eval_shape(lambda: jax.vjp(fn, *args)[1])
+  return sum(leaf.size * leaf.dtype.itemsize for leaf in jax.tree.leaves(residuals))
 
 
 def param_shapes(config):

@@ -26,7 +26,7 @@ ATTENTION_IMPLS = ("xla", "cudnn")
 # elementwise work (LayerNorm, GELU, softmax), whose saved fp32 copies are most of a plain block's
 # residuals; "dots_with_no_batch_dims" also recomputes attention's two batched matmuls.
 REMAT_POLICIES = ("nothing", "dots", "dots_with_no_batch_dims")
-_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 
 
 def parse_variant(variant: str) -> dict:
@@ -42,9 +42,9 @@ def parse_variant(variant: str) -> dict:
 
 
 def compute_dtype(name: str):
-  if name not in _DTYPES:
-    raise ValueError(f"model.dtype must be one of {sorted(_DTYPES)}, got {name!r}")
-  return _DTYPES[name]
+  if name not in DTYPES:
+    raise ValueError(f"model.dtype must be one of {sorted(DTYPES)}, got {name!r}")
+  return DTYPES[name]
 
 
 def rgbd_kernel_init(base_init=nn.initializers.lecun_normal()):
