@@ -152,8 +152,10 @@ def train_and_evaluate(config, workdir: str) -> dict:
   # ----------------------------------------------------------------------------- loop
   writer = train_lib.MetricWriter(workdir)
   throughput = train_lib.Throughput(config.data.batch_size)
-  batches = train_lib.prefetch_to_device(pipeline.iterate(train_data, config, start_step),
-                                         data_sharding, int(config.data.device_prefetch))
+  host_batches = pipeline.iterate(train_data, config, start_step,
+                                  worker_processes=int(config.data.worker_processes))
+  batches = train_lib.prefetch_to_device(host_batches, data_sharding,
+                                         int(config.data.device_prefetch))
   history = []  # (step, device metrics) since the last host check
   progress = tqdm(total=tc.num_steps, initial=start_step, desc="train", dynamic_ncols=True)
   try:
@@ -191,6 +193,7 @@ def train_and_evaluate(config, workdir: str) -> dict:
         run_checkpoints.save_latest(step, state, {"batches_consumed": step})
   finally:
     progress.close()
+    host_batches.close()  # stops the loader's worker processes, if any
     run_checkpoints.wait()
     writer.close()
 

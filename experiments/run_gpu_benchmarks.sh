@@ -14,7 +14,9 @@
 # make none (PERF.md, device record).
 # The device image lacks MuJoCo, MJX, tfds and grain: install the wheels of ../shared/device/
 # wheels.sh first (its printed prelude). Run 9 (MuJoCo Warp against MJX-JAX) also needs warp-lang,
-# which travels in two parts: experiments/warp_kit.sh.
+# which travels in two parts: experiments/warp_kit.sh. Run 14 (the loader's worker processes on
+# the device host's cores) reads the 224 px dataset of bench_input's docstring from runs/data224
+# (ignored; carry it, 12 MB).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -36,6 +38,7 @@ runs=(
   "200 physics_profile_short python3 experiments/bench_physics.py --batches=4096 --solvers=6:6,6:2 --trace_batches=4096"
   "150 train_profile_min python3 -m experiments.bench_train --batches=64 --dtypes=bfloat16 --attention=xla --conv_impls=lax --scan_blocks --notorch --profile_batches=64 --steps=4 --warmup=1"
   "130 physics_profile_min python3 experiments/bench_physics.py --batches=4096 --solvers=6:6 --trace_batches=4096 --repeats=2"
+  "200 input_workers python3 -m experiments.bench_input --data_dir=runs/data224/forcesight_sim/1.0.0 --batch_size=96 --worker_processes=0,4,8 --threads=1,4,8 --device_prefetch=2 --batches=10"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"

@@ -74,6 +74,7 @@ def base_config() -> ml_collections.ConfigDict:
   d.batch_size = 8
   d.shuffle = True
   d.num_threads = 4
+  d.worker_processes = 0           # >0: the training stream is read in this many processes
   d.prefetch = 2                   # host batches the loader's threads keep ready
   d.device_prefetch = 2            # batches already copied to the device ahead of the step
   d.augment = True                 # colour jitter on RGB ("w/o augmentation" = False)

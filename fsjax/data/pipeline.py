@@ -7,7 +7,9 @@ Pipeline: array_record source -> decode / validate / resize / ids (per example) 
 (config.seed, reshuffled every epoch) -> repeat forever] -> batch (train drops nothing because it
 never ends; eval keeps the final partial batch, padded to batch_size by repeating its last example
 with `valid` False) -> worker threads (config.data.num_threads) with a prefetch buffer of
-config.data.prefetch batches.
+config.data.prefetch batches -> [optionally: `worker_processes` spawned processes, each reading
+every N-th batch with its own threads, taken in turn, so the stream is the same batches in the
+same order].
 
 Resuming is by step: the batched dataset is a grain MapDataset, so batch k is a pure function of
 (dataset files, config.seed, batch_size, k). `iterate(dataset, config, start_step=k)` yields exactly
@@ -209,13 +211,26 @@ def load_split(config, split: str, train: bool | None = None):
   return dataset, info
 
 
-def iterate(dataset, config, start_step: int = 0) -> Iterator[dict[str, np.ndarray]]:
-  """A checkpointable grain iterator over `dataset`'s batches from batch `start_step` on."""
+def iterate(dataset, config, start_step: int = 0,
+            worker_processes: int = 0) -> Iterator[dict[str, np.ndarray]]:
+  """A checkpointable grain iterator over `dataset`'s batches from batch `start_step` on.
+
+  `worker_processes` > 0 reads in that many spawned processes (grain's `mp_prefetch`): tfds's
+  per-feature decoding is Python that holds the GIL, so threads alone stop scaling on a host with
+  many cores (experiments/PERF.md, input pipeline). Workers take seconds to start, so train.py
+  uses them for the training stream only; close the iterator (`.close()`) to stop them.
+  """
+  if worker_processes < 0:
+    raise ValueError(f"worker_processes must be >= 0, got {worker_processes}")
   if start_step:
     dataset = dataset[int(start_step):]
   read_options = grain.ReadOptions(num_threads=int(config.data.num_threads),
                                    prefetch_buffer_size=int(config.data.prefetch))
-  return iter(dataset.to_iter_dataset(read_options))
+  stream = dataset.to_iter_dataset(read_options)
+  if worker_processes:
+    stream = stream.mp_prefetch(grain.MultiprocessingOptions(
+        num_workers=int(worker_processes), per_worker_buffer_size=int(config.data.prefetch)))
+  return iter(stream)
 
 
 def batches(config, split: str, start_step: int = 0, train: bool | None = None):
