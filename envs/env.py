@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jp
 import numpy as np
 from flax import struct
+import mujoco
 from mujoco import mjx
 
 from envs import camera as camera_lib
@@ -26,6 +27,9 @@ from envs import tasks
 
 
 PHYSICS_IMPLS = ("jax", "warp")
+# The integrators `mjx.step` runs after `mjx.forward`, by `mjModel.opt.integrator`.
+_INTEGRATORS = {int(mujoco.mjtIntegrator.mjINT_EULER): mjx.euler,
+                int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST): mjx.implicit}
 # MuJoCo Warp's contact pool per env of a batch: expert episodes touch at most 33 contacts at once
 # (experiments/PERF.md), and the ten tasks' reset states have about 22 per env.
 WARP_CONTACTS_PER_ENV = 48
@@ -226,9 +230,29 @@ class StretchEnv:
 
   # ------------------------------------------------------------------------------- physics --
   def _physics(self, model: mjx.Model, data: mjx.Data, steps: int) -> mjx.Data:
-    def body(d, _):
-      return mjx.step(model, d), None
-    data, _ = jax.lax.scan(body, data, None, length=steps)
+    """`steps` calls of `mjx.step`, returning the same data.
+
+    MJX-JAX computes the sensors in every physics step (the force sensors need a pass of
+    `rne_postconstraint` over the tree: 9% of a physics step on the CPU), but everything reads
+    them only after the last step (observe, tasks, the expert). So the other steps run with
+    sensors disabled, and a `lax.cond` on the scan's step index, which is not batched, computes
+    them in the last one where `mjx.step` would have (after the constraint solve, before the
+    integrator). Warp's step is one graph of its own kernels, so it keeps `mjx.step`.
+    """
+    integrate = _INTEGRATORS.get(int(model.opt.integrator))
+    if self.config.physics_impl == "warp" or integrate is None or not self.mj_model.nsensor:
+      data, _ = jax.lax.scan(lambda d, _: (mjx.step(model, d), None), data, None, length=steps)
+      return data
+    quiet = model.replace(opt=model.opt.replace(
+        disableflags=model.opt.disableflags | mjx.DisableBit.SENSOR))
+
+    def sense(d):
+      return mjx.sensor_acc(model, mjx.sensor_vel(model, mjx.sensor_pos(model, d)))
+
+    def body(d, last):
+      d = jax.lax.cond(last, sense, lambda d: d, mjx.forward(quiet, d))
+      return integrate(quiet, d), None
+    data, _ = jax.lax.scan(body, data, jp.arange(steps) == steps - 1)
     return data
 
   def _select(self, pred: jax.Array, on_true: mjx.Data, on_false: mjx.Data) -> mjx.Data:

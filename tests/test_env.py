@@ -301,3 +301,26 @@ def test_commands_are_strong_float32_however_written():
   assert type(rebuilt.lift) is object
   np.testing.assert_array_equal(jax.vmap(lambda c: c.lift)(written.replace(
       base_translate=jp.zeros(3), arm=jp.zeros(3))), np.full(3, 0.02, np.float32))
+
+
+class _SensorsEveryPhysicsStep(env_lib.StretchEnv):
+  """The env as `mjx.step` alone would run it: the sensors computed in every physics step."""
+
+  def _physics(self, model, data, steps):
+    return jax.lax.scan(lambda d, _: (mjx.step(model, d), None), data, None, length=steps)[0]
+
+
+def test_sensors_only_in_the_last_physics_step_change_nothing(env, start, fns):
+  """StretchEnv._physics skips the sensors in all but the last physics step of a control step:
+  every leaf of the state it returns equals mjx.step's, the wrist's and the pads' readings too."""
+  step, _ = fns
+  command = jax.vmap(lambda s: env_lib.Command.hold(s).replace(lift=0.01, gripper=-0.01))(start)
+  got = jax.device_get(step(start, command))
+  want = jax.device_get(jax.jit(jax.vmap(_SensorsEveryPhysicsStep(env.config).step))(start,
+                                                                                     command))
+  leaves = jax.tree_util.tree_leaves_with_path(got)
+  assert len(leaves) == len(jax.tree_util.tree_leaves(want))
+  for (path, a), b in zip(leaves, jax.tree_util.tree_leaves(want)):
+    np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
+  # The readings are this control step's, not the start's: the lift pulls on the wrist.
+  assert not np.array_equal(got.data.sensordata, np.asarray(start.data.sensordata))
