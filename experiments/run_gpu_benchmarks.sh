@@ -10,8 +10,8 @@
 # step's traced kernels, what Done-when asks for) for a call with about 5 minutes: `12,13`.
 # Device time: a failed start costs about 90 s on nvidia-h100-x1 and 180 s on nvidia-h200, and
 # with under about 450 s left an nvidia-h200 call is refused and still costs 180 s, so make the
-# last try an nvidia-h100-x1 one; under about 270 s that one too is refused and costs 90 s, so
-# make none (PERF.md, device record).
+# last try an nvidia-h100-x1 one; under about 300 s (refused at 284 s) that one too is refused
+# and costs 90 s, so make none (PERF.md, device record).
 # The device image lacks MuJoCo, MJX, tfds and grain: install the wheels of ../shared/device/
 # wheels.sh first (its printed prelude). Run 9 (MuJoCo Warp against MJX-JAX) also needs warp-lang,
 # which travels in two parts: experiments/warp_kit.sh. Run 14 (the loader's worker processes on
