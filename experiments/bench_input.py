@@ -6,11 +6,12 @@ Command (any dataset written by envs.generate or fsjax.data.original; here one a
   python -m experiments.bench_input --data_dir=/tmp/data224/forcesight_sim/1.0.0 --batch_size=96
 
 What it times is what `train.py` takes from the loader each step: grain's worker threads (in
-`--worker_processes` spawned processes, or this one) reading array_record, decoding the PNG, checking and stacking the fields (`fsjax.data.pipeline`), then
-`train_lib.prefetch_to_device` copying the batch to the device. Colour jitter runs inside the
-jitted step, so it is not here. A row is the median of `--repeats` windows of `--batches`
-batches, after `--warmup` batches. Compare its img/s with the step's (PERF.md): the step waits
-for input only where the pipeline is slower.
+`--worker_processes` spawned processes, or this one) reading array_record, decoding the PNG,
+checking and stacking the fields (`fsjax.data.pipeline`), then `train_lib.prefetch_to_device`
+copying the batch to the device. Colour jitter runs inside the jitted step, so it is not here. A
+row is the median of `--repeats` windows of `--batches` batches, after `--warmup` batches.
+Compare its img/s with the step's (PERF.md): the step waits for input only where the pipeline is
+slower.
 """
 import os
 
@@ -39,8 +40,7 @@ def batch_seconds(config, split: str, device_prefetch: int, batches: int, warmup
   import jax  # pylint: disable=g-import-not-at-top
   from fsjax import train_lib  # pylint: disable=g-import-not-at-top
   from fsjax.data import pipeline  # pylint: disable=g-import-not-at-top
-  dataset, _ = pipeline.load_split(config, split)
-  host = pipeline.iterate(dataset, config, worker_processes=worker_processes)
+  host, _ = pipeline.batches(config, split, worker_processes=worker_processes)
   stream = train_lib.prefetch_to_device(host, None, device_prefetch)
   try:
     # Each batch is waited for as the step would wait for it, so a window needs no sync at its end.

@@ -233,7 +233,8 @@ def iterate(dataset, config, start_step: int = 0,
   return iter(stream)
 
 
-def batches(config, split: str, start_step: int = 0, train: bool | None = None):
+def batches(config, split: str, start_step: int = 0, train: bool | None = None,
+            worker_processes: int = 0):
   """(iterator of numpy batch dicts, DatasetInfo): `load_split` then `iterate`."""
   dataset, info = load_split(config, split, train=train)
-  return iterate(dataset, config, start_step), info
+  return iterate(dataset, config, start_step, worker_processes), info
