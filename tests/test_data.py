@@ -1,4 +1,4 @@
-"""Dataset schema, atomic writer and grain reader (fsjax/data/); colour jitter is test_augment.py."""
+"""Dataset schema, atomic writer and grain reader (fsjax/data/); colour jitter: test_augment.py."""
 import os
 import subprocess
 import sys
