@@ -14,6 +14,7 @@ import gzip
 import json
 import os
 import re
+import shutil
 import sys
 import tempfile
 from typing import Callable, NamedTuple
@@ -45,6 +46,12 @@ class Profile(NamedTuple):
   ops: list         # [op (HLO op), category, ms/step, share], the `top` largest
   source: str       # which trace events were summed
   scopes: list      # [model scope, ms/step, share]; empty without the program's text
+  kept: str = ""    # where the trace was kept (`KEEP_TRACES_ENV`), or ""
+
+
+# Set to a folder, this keeps each profile's trace there (trace-NN.json.gz, numbered in order), so
+# that a device run brings its traces back for a closer look than the tables give.
+KEEP_TRACES_ENV = "FSJAX_KEEP_TRACES"
 
 
 def scope(op_name: str, depth: int = 4) -> str:
@@ -146,12 +153,26 @@ def profile(call: Callable[[], None], sync: Callable[[], None], steps: int = 3,
                  key=os.path.getmtime)
   if not paths:
     raise RuntimeError(f"jax.profiler wrote no perfetto_trace.json.gz under {log_dir}")
-  return op_table(paths[-1], steps, top, hlo_scopes(hlo_text) if hlo_text else None)
+  tables = op_table(paths[-1], steps, top, hlo_scopes(hlo_text) if hlo_text else None)
+  return tables._replace(kept=keep_trace(paths[-1]))
+
+
+def keep_trace(path: str) -> str:
+  """Copies a trace into the `KEEP_TRACES_ENV` folder as its next trace-NN.json.gz; "" if unset."""
+  folder = os.environ.get(KEEP_TRACES_ENV, "")
+  if not folder:
+    return ""
+  os.makedirs(folder, exist_ok=True)
+  number = len(glob.glob(os.path.join(folder, "trace-*.json.gz")))
+  kept = os.path.join(folder, f"trace-{number:02d}.json.gz")
+  shutil.copyfile(path, kept)
+  return kept
 
 
 def print_profile(title: str, tables: Profile) -> None:
   from experiments import bench_common as bc
-  print(f"\nDevice time of {title}, from {tables.source}, ms per step")
+  print(f"\nDevice time of {title}, from {tables.source}, ms per step"
+        + (f" (trace kept as {tables.kept})" if tables.kept else ""))
   print(bc.markdown_table(["category", "ms/step", "share"], tables.categories))
   print(bc.markdown_table(["op (HLO op)", "category", "ms/step", "share"], tables.ops))
   if tables.scopes:

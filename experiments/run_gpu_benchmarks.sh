@@ -22,6 +22,8 @@ cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
 mkdir -p "$out"
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/fsjax-jax-cache}
+# Every profile's trace comes back in one archive (the device tool returns at most 8 files).
+export FSJAX_KEEP_TRACES=${FSJAX_KEEP_TRACES:-/tmp/fsjax-traces}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$out/card.txt" 2>&1
 date -u >> "$out/card.txt"
 runs=(
@@ -67,3 +69,9 @@ for n in "${order[@]}"; do
   echo "   exit $rc after $(( $(date +%s) - start )) s; table:"
   grep -E '^\||FAILED|failed|Error' "$out/$n-$name.log" | tail -30
 done
+if compgen -G "$FSJAX_KEEP_TRACES/trace-*.json.gz" > /dev/null; then
+  tar -cf "$out/traces.tar" -C "$FSJAX_KEEP_TRACES" . && ls -l "$out/traces.tar"
+  if [ "$(stat -c %s "$out/traces.tar")" -gt 16000000 ]; then  # over what the device tool returns
+    echo "traces.tar is over 16 MB: left out" && rm "$out/traces.tar"
+  fi
+fi

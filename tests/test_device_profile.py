@@ -34,7 +34,8 @@ def test_device_events_are_summed_per_step(tmp_path):
                        "dur": 1000.0}
   host = {"ph": "X", "pid": 2, "tid": 3, "name": "PjitFunction(step)", "ts": 0.0, "dur": 99999.0}
   _write_trace(path, [gemm(0.0), gemm(5000.0), fusion(3000.0), fusion(9000.0), host])
-  categories, ops, source, scopes = device_profile.op_table(str(path), steps=2)
+  categories, ops, source, scopes, kept = device_profile.op_table(str(path), steps=2)
+  assert kept == ""  # op_table only reads
   assert scopes == []  # no program text given
   assert source == "device streams"  # the host's dispatch event is not device time
   assert categories == [["matmul", "3.00", "75.0%"], ["elementwise fusion", "1.00", "25.0%"]]
@@ -52,7 +53,7 @@ def test_nested_events_count_only_their_own_time(tmp_path):
              "dur": 2000.0}
   with gzip.open(path, "wt") as f:
     json.dump({"traceEvents": meta + [executor, conv, convert]}, f)
-  categories, _, source, _ = device_profile.op_table(str(path), steps=1)
+  categories, _, source, _, _ = device_profile.op_table(str(path), steps=1)
   assert source.startswith("XLA runtime threads")
   assert dict((c, ms) for c, ms, _ in categories) == {"convolution": "6.00",
                                                       "elementwise fusion": "2.00",
@@ -98,3 +99,14 @@ def test_a_real_cpu_trace_is_summarised(tmp_path):
     assert abs(sum(float(r[-1].rstrip("%")) for r in rows) - 100) < 0.5
     assert all(float(r[1]) >= 0 for r in rows)
   assert "head" in [r[0] for r in tables.scopes]  # the Dense's own kernels, traced to its scope
+
+
+def test_traces_are_kept_numbered_only_when_asked(tmp_path, monkeypatch):
+  trace = tmp_path / "perfetto_trace.json.gz"
+  _write_trace(trace, [])
+  monkeypatch.delenv(device_profile.KEEP_TRACES_ENV, raising=False)
+  assert device_profile.keep_trace(str(trace)) == ""
+  monkeypatch.setenv(device_profile.KEEP_TRACES_ENV, str(tmp_path / "kept"))
+  first, second = (device_profile.keep_trace(str(trace)) for _ in range(2))
+  assert [first, second] == [str(tmp_path / "kept" / f"trace-{n:02d}.json.gz") for n in (0, 1)]
+  assert open(second, "rb").read() == trace.read_bytes()
