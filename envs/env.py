@@ -247,7 +247,10 @@ class StretchEnv:
         disableflags=model.opt.disableflags | mjx.DisableBit.SENSOR))
 
     def sense(d):
-      return mjx.sensor_acc(model, mjx.sensor_vel(model, mjx.sensor_pos(model, d)))
+      d = mjx.sensor_vel(model, mjx.sensor_pos(model, d))
+      if d._impl.efc_J.size == 0:  # pylint: disable=protected-access
+        return d  # as mjx.forward, which returns before sensor_acc when no constraint row exists
+      return mjx.sensor_acc(model, d)
 
     def body(d, last):
       d = jax.lax.cond(last, sense, lambda d: d, mjx.forward(quiet, d))
