@@ -32,6 +32,8 @@ _CONVS = flags.DEFINE_list("conv_impls", ["lax"], "fsjax model.conv_impl values 
 _REMAT = flags.DEFINE_bool("remat", False, "Also time nn.scan+remat over blocks.")
 _REMAT_POLICIES = flags.DEFINE_list("remat_policies", ["nothing"], "model.remat_policy values of "
                                     "the remat rows (what each block keeps for the backward pass).")
+_LEAN = flags.DEFINE_list("lean_backward", ["true"], "model.lean_backward values (true: "
+                          "fsjax.models.lean's LayerNorm and softmax; false: Flax's).")
 _SCAN = flags.DEFINE_bool("scan_blocks", False, "Plain variants scan over the blocks (no remat): "
                           "one ViT-L block compiled instead of 24, about a minute less per batch.")
 _DEVICES = flags.DEFINE_list("devices", ["1"], "Device counts (data parallel, fixed per-device batch).")
@@ -121,6 +123,12 @@ def check_cudnn_attention(batch: int = 8, tokens: int = 197, heads: int = 16, he
     raise AssertionError(f"cuDNN attention disagrees with XLA's: {errors}")
 
 
+def _parse_bool(value: str) -> bool:
+  if value.lower() not in ("true", "false", "1", "0"):
+    raise ValueError(f"--lean_backward takes true or false values, got {value!r}")
+  return value.lower() in ("true", "1")
+
+
 def torch_step(config, batch_size: int, best: bool, steps: int, warmup: int) -> float:
   """Seconds per training step of the original architecture in PyTorch on CUDA."""
   import torch
@@ -177,23 +185,24 @@ def main(argv):
       print(rows[-1], flush=True)
   if "cudnn" in _ATTENTION.value:
     check_cudnn_attention()
-  variants = [(d, a, conv, None) for d in _DTYPES.value for a in _ATTENTION.value
-              for conv in _CONVS.value]
+  leans = [_parse_bool(v) for v in _LEAN.value]
+  variants = [(d, a, conv, None, lean_) for d in _DTYPES.value for a in _ATTENTION.value
+              for conv in _CONVS.value for lean_ in leans]
   if _REMAT.value:
-    variants += [(d, a, conv, policy) for d, a, conv, _ in variants
+    variants += [(d, a, conv, policy, lean_) for d, a, conv, _, lean_ in variants
                  for policy in _REMAT_POLICIES.value]
   for num_devices in map(int, _DEVICES.value):
-    for dtype, attention, conv, policy in variants:
+    for dtype, attention, conv, policy, lean_backward in variants:
       for b in map(int, _BATCHES.value):
         config = copy.deepcopy(base)
         config.model.dtype, config.model.attention_impl = dtype, attention
-        config.model.conv_impl = conv
+        config.model.conv_impl, config.model.lean_backward = conv, lean_backward
         remat = policy is not None
         config.model.scan_blocks = remat or _SCAN.value
         config.model.remat = remat
         config.model.remat_policy = policy or "nothing"
         layout = f" remat({policy})" if remat else " scan" if _SCAN.value else ""
-        label = f"c: fsjax {dtype} {attention} {conv}{layout}"
+        label = f"c: fsjax {dtype} {attention} {conv}{layout}{'' if lean_backward else ' flax-norms'}"
         try:
           sec, flops = fsjax_step(config, b, num_devices, _STEPS.value, _WARMUP.value,
                                   profile=str(b) in _PROFILE.value)

@@ -16,7 +16,9 @@
 # wheels.sh first (its printed prelude). Run 9 (MuJoCo Warp against MJX-JAX) also needs warp-lang,
 # which travels in two parts: experiments/warp_kit.sh. Run 14 (the loader's worker processes on
 # the device host's cores) reads the 224 px dataset of bench_input's docstring from runs/data224
-# (ignored; carry it, 12 MB).
+# (ignored; carry it, 12 MB). Runs 15 and 16 time what the deviceless compile of experiments/
+# gpu_cost.py predicts (lean backward, cuDNN attention, blocks not scanned); with run 13 they fit
+# one call: `13,15,16`.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -41,6 +43,8 @@ runs=(
   "150 train_profile_min python3 -m experiments.bench_train --batches=64 --dtypes=bfloat16 --attention=xla --conv_impls=lax --scan_blocks --notorch --profile_batches=64 --steps=4 --warmup=1"
   "130 physics_profile_min python3 experiments/bench_physics.py --batches=4096 --solvers=6:6 --trace_batches=4096 --repeats=2"
   "200 input_workers python3 -m experiments.bench_input --data_dir=runs/data224/forcesight_sim/1.0.0 --batch_size=96 --worker_processes=0,4,8 --threads=1,4,8 --device_prefetch=2 --batches=10"
+  "220 train_lean python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=xla,cudnn --lean_backward=true,false --scan_blocks --notorch --steps=5 --warmup=1"
+  "200 train_unscanned python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --notorch --steps=5 --warmup=1 --profile_batches=96"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"

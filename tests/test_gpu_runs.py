@@ -63,7 +63,8 @@ def test_the_runs_name_known_variants():
   from fsjax.models import heads, vit
   dtypes, convs = set(vit.DTYPES), set(heads.CONV_IMPLS)
   known = {"--dtypes": dtypes, "--dtype": dtypes, "--attention": set(vit.ATTENTION_IMPLS),
-           "--conv_impls": convs, "--conv_impl": convs, "--remat_policies": set(vit.REMAT_POLICIES)}
+           "--conv_impls": convs, "--conv_impl": convs, "--remat_policies": set(vit.REMAT_POLICIES),
+           "--lean_backward": {"true", "false"}}
   asked = collections.defaultdict(set)
   for *_, args in gpu_runs():
     for arg in args:

@@ -14,6 +14,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from fsjax.models import lean
+
 LN_EPS = 1e-5
 
 
@@ -22,6 +24,7 @@ class CrossAttention(nn.Module):
   num_heads: int
   head_dim: int
   dtype: Any = jnp.float32
+  lean_backward: bool = True  # fsjax.models.lean's LayerNorm and softmax
 
   @nn.compact
   def __call__(self, x, context, context_mask: Optional[jax.Array] = None):
@@ -33,8 +36,9 @@ class CrossAttention(nn.Module):
     if context_mask.shape != context.shape[:2]:
       raise ValueError(f"context_mask {context_mask.shape} does not match context {context.shape}")
 
-    h = nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype, name="norm")(x)
-    ctx = nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype, name="context_norm")(context)
+    norm = lean.norm_layer(self.lean_backward)
+    h = norm(epsilon=LN_EPS, dtype=self.dtype, name="norm")(x)
+    ctx = norm(epsilon=LN_EPS, dtype=self.dtype, name="context_norm")(context)
     q = nn.DenseGeneral((self.num_heads, self.head_dim), use_bias=False, dtype=self.dtype,
                         name="to_q")(h)                                   # (B, T, H, d)
     kv = nn.Dense(2 * self.head_dim, use_bias=False, dtype=self.dtype, name="to_kv")(ctx)
@@ -48,7 +52,7 @@ class CrossAttention(nn.Module):
 
     logits = jnp.einsum("bqhd,bkd->bhqk", q * self.head_dim ** -0.5, k).astype(jnp.float32)
     logits = jnp.where(mask[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
-    weights = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    weights = lean.softmax_fn(self.lean_backward)(logits, v.dtype)
     out = jnp.einsum("bhqk,bkd->bqhd", weights, v)
     out = nn.DenseGeneral(width, axis=(-2, -1), use_bias=False, dtype=self.dtype, name="to_out")(out)
     return x + out.astype(x.dtype)

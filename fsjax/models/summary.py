@@ -71,7 +71,7 @@ def parameter_table(params) -> List[Tuple[str, int]]:
 def backward_residual_bytes(fn, *args) -> int:
   """Bytes `jax.vjp(fn, *args)` keeps for the backward pass (what a remat policy trades), from
   shapes alone: nothing is computed."""
-  residuals = jax.eval_shape(lambda: jax.vjp(fn, *args)[1])
+  residuals = jax.eval_shape(lambda *traced: jax.vjp(fn, *traced)[1], *args)
   return sum(leaf.size * leaf.dtype.itemsize for leaf in jax.tree.leaves(residuals))
 
 

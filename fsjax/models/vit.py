@@ -17,6 +17,7 @@ import jax.numpy as jnp
 
 from fsjax.configs import common
 from fsjax.models import cross_attention
+from fsjax.models import lean
 
 LN_EPS = 1e-6
 ATTENTION_IMPLS = ("xla", "cudnn")
@@ -93,13 +94,13 @@ def remat_policy(name: str):
   return getattr(jax.checkpoint_policies, f"{name}_saveable")
 
 
-def dot_product_attention(q, k, v, impl: str = "xla"):
-  """Softmax attention over (B, T, H, D) tensors; 'xla' is a plain einsum with an fp32 softmax,
-  'cudnn' the fused kernel (bf16/fp16 only, on a GPU)."""
+def dot_product_attention(q, k, v, impl: str = "xla", lean_backward: bool = True):
+  """Softmax attention over (B, T, H, D) tensors; 'xla' is a plain einsum with an fp32 softmax
+  (`lean_backward`: fsjax.models.lean's), 'cudnn' the fused kernel (bf16/fp16 only, on a GPU)."""
   if impl == "xla":
     scale = q.shape[-1] ** -0.5
     logits = jnp.einsum("bqhd,bkhd->bhqk", q * scale, k)
-    weights = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
+    weights = lean.softmax_fn(lean_backward)(logits, v.dtype)
     return jnp.einsum("bhqk,bkhd->bqhd", weights, v)
   if impl == "cudnn":
     return padded_dot_product_attention(q, k, v)
@@ -111,6 +112,7 @@ class MultiHeadDotProductAttention(nn.Module):
   num_heads: int
   dtype: Any = jnp.float32
   attention_impl: str = "xla"
+  lean_backward: bool = True  # fsjax.models.lean's softmax
 
   @nn.compact
   def __call__(self, x):
@@ -120,7 +122,7 @@ class MultiHeadDotProductAttention(nn.Module):
     dense = lambda name: nn.DenseGeneral((self.num_heads, width // self.num_heads), dtype=self.dtype,
                                          name=name)
     q, k, v = dense("query")(x), dense("key")(x), dense("value")(x)
-    out = dot_product_attention(q, k, v, self.attention_impl)
+    out = dot_product_attention(q, k, v, self.attention_impl, self.lean_backward)
     return nn.DenseGeneral(width, axis=(-2, -1), dtype=self.dtype, name="out")(out)
 
 
@@ -147,18 +149,21 @@ class Encoder1DBlock(nn.Module):
   attention_impl: str = "xla"
   cross_attn_heads: int = 0  # 0: no cross-attention
   cross_attn_head_dim: int = 64
+  lean_backward: bool = True  # fsjax.models.lean's LayerNorm and softmax
 
   @nn.compact
   def __call__(self, x, context=None, context_mask=None):
-    y = nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype, name="LayerNorm_0")(x)
+    norm = lean.norm_layer(self.lean_backward)
+    y = norm(epsilon=LN_EPS, dtype=self.dtype, name="LayerNorm_0")(x)
     y = MultiHeadDotProductAttention(self.num_heads, self.dtype, self.attention_impl,
-                                     name="MultiHeadDotProductAttention_0")(y)
+                                     self.lean_backward, name="MultiHeadDotProductAttention_0")(y)
     x = x + y
-    y = nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype, name="LayerNorm_2")(x)
+    y = norm(epsilon=LN_EPS, dtype=self.dtype, name="LayerNorm_2")(x)
     x = x + MlpBlock(self.mlp_dim, self.dtype, name="MlpBlock_0")(y)
     if self.cross_attn_heads and context is not None:
       x = cross_attention.CrossAttention(self.cross_attn_heads, self.cross_attn_head_dim,
-                                         dtype=self.dtype, name="CrossAttention_0")(
+                                         dtype=self.dtype, lean_backward=self.lean_backward,
+                                         name="CrossAttention_0")(
                                              x, context, context_mask)
     return x, None
 
@@ -200,13 +205,15 @@ class Encoder(nn.Module):
   scan: bool = False
   remat: bool = False
   remat_policy: str = "nothing"
+  lean_backward: bool = True
 
   @nn.compact
   def __call__(self, x, context=None, context_mask=None):
     x = AddPositionEmbs(name="posembed_input")(x)
     block_kwargs = dict(mlp_dim=self.mlp_dim, num_heads=self.num_heads, dtype=self.dtype,
                         attention_impl=self.attention_impl, cross_attn_heads=self.cross_attn_heads,
-                        cross_attn_head_dim=self.cross_attn_head_dim)
+                        cross_attn_head_dim=self.cross_attn_head_dim,
+                        lean_backward=self.lean_backward)
     block = Encoder1DBlock
     if self.remat:
       # Inside scan the loop already stops CSE from undoing the rematerialisation.
@@ -218,7 +225,8 @@ class Encoder(nn.Module):
     else:
       for i in range(self.depth):
         x, _ = block(name=f"encoderblock_{i}", **block_kwargs)(x, context, context_mask)
-    return nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype, name="encoder_norm")(x)
+    return lean.norm_layer(self.lean_backward)(epsilon=LN_EPS, dtype=self.dtype,
+                                               name="encoder_norm")(x)
 
 
 class ViT(nn.Module):
@@ -236,6 +244,7 @@ class ViT(nn.Module):
   remat: bool = False
   remat_policy: str = "nothing"
   conv_impl: str = "lax"  # or "matmul": the patch embedding as `PatchEmbedding`
+  lean_backward: bool = True  # fsjax.models.lean's LayerNorm and softmax (model.lean_backward)
 
   @nn.compact
   def __call__(self, image, context=None, context_mask=None):
@@ -256,7 +265,8 @@ class ViT(nn.Module):
     x = jnp.concatenate([jnp.broadcast_to(cls.astype(x.dtype), (b, 1, c)), x], axis=1)
     return Encoder(self.depth, self.mlp_dim, self.num_heads, self.dtype, self.attention_impl,
                    self.cross_attn_heads, self.cross_attn_head_dim, self.scan, self.remat,
-                   self.remat_policy, name="Transformer")(x, context, context_mask)
+                   self.remat_policy, self.lean_backward, name="Transformer")(
+                       x, context, context_mask)
 
 
 def stack_block_params(params: dict, depth: int) -> dict:
@@ -283,7 +293,8 @@ def vit_from_config(model_config, cross_attention_enabled: Optional[bool] = None
   kwargs = dict(parse_variant(m.variant), dtype=compute_dtype(m.dtype),
                 attention_impl=m.attention_impl, cross_attn_heads=m.cross_attn_heads if enabled else 0,
                 cross_attn_head_dim=m.cross_attn_head_dim, scan=m.scan_blocks, remat=m.remat,
-                remat_policy=m.get("remat_policy", "nothing"), conv_impl=m.get("conv_impl", "lax"))
+                remat_policy=m.get("remat_policy", "nothing"), conv_impl=m.get("conv_impl", "lax"),
+                lean_backward=m.get("lean_backward", True))
   if m.attention_impl not in ATTENTION_IMPLS:
     raise ValueError(f"model.attention_impl must be one of {ATTENTION_IMPLS}, got {m.attention_impl!r}")
   kwargs.update(overrides)

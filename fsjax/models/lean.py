@@ -1,0 +1,104 @@
+"""LayerNorm and softmax with hand-written VJPs that keep less for the backward pass.
+
+Autodiff of Flax's LayerNorm in bf16 keeps three fp32 tensors of the input's size per norm
+(x - mean, the normalised x, the scaled output), and of an fp32 softmax cast to bf16 it keeps the
+fp32 probabilities beside the bf16 ones. In a scanned ViT-L these fp32 copies are over a third
+of what each block keeps, and on a GPU every kept tensor is also zero-filled, written into the
+scan's stacked buffer and read back: memory traffic, not arithmetic (experiments/PERF.md,
+training). These versions compute the same forward values bit for bit and keep only
+- LayerNorm: its input (in its own dtype) and the per-token mean and reciprocal deviation;
+- softmax: its output in the output dtype (bf16 under the bf16 policy), from which the backward
+  recomputes what it needs in fp32. That rounds the probabilities the backward uses to bf16,
+  within the bf16 policy's tolerance.
+"""
+from functools import partial
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def layer_norm(x, scale, bias, epsilon: float, dtype: Any):
+  """Flax `nn.LayerNorm(epsilon, dtype)` over the last axis, same values (fp32 statistics)."""
+  return _layer_norm_fwd(x, scale, bias, epsilon, dtype)[0]
+
+
+def _statistics(x, epsilon):
+  x32 = x.astype(jnp.float32)
+  mean = x32.mean(-1, keepdims=True)
+  var = jnp.maximum(0.0, (x32 * x32).mean(-1, keepdims=True) - mean * mean)  # Flax's fast variance
+  return x32, mean, jax.lax.rsqrt(var + epsilon)
+
+
+def _layer_norm_fwd(x, scale, bias, epsilon, dtype):
+  x32, mean, rstd = _statistics(x, epsilon)
+  y = (x32 - mean) * (rstd * scale) + bias  # Flax's order of operations, so the same bits
+  return y.astype(dtype), (x, mean, rstd, scale)
+
+
+def _layer_norm_bwd(epsilon, dtype, saved, grad):
+  del epsilon, dtype
+  x, mean, rstd, scale = saved
+  normed = (x.astype(jnp.float32) - mean) * rstd
+  grad = grad.astype(jnp.float32)
+  outer = tuple(range(grad.ndim - 1))
+  d_scale, d_bias = (grad * normed).sum(outer), grad.sum(outer)
+  g = grad * scale
+  d_x = rstd * (g - g.mean(-1, keepdims=True) - normed * (g * normed).mean(-1, keepdims=True))
+  return d_x.astype(x.dtype), d_scale.astype(scale.dtype), d_bias.astype(scale.dtype)
+
+
+layer_norm.defvjp(_layer_norm_fwd, _layer_norm_bwd)
+
+
+class LayerNorm(nn.Module):
+  """`nn.LayerNorm(epsilon, dtype)` with its params (`scale`, `bias`, fp32) and values; the
+  backward keeps the input and per-token statistics only (module docstring)."""
+  epsilon: float = 1e-6
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    features = x.shape[-1]
+    scale = self.param("scale", nn.initializers.ones_init(), (features,), jnp.float32)
+    bias = self.param("bias", nn.initializers.zeros_init(), (features,), jnp.float32)
+    return layer_norm(x, scale, bias, self.epsilon, self.dtype)
+
+
+def softmax(logits, dtype: Any):
+  """`jax.nn.softmax(logits.astype(float32), axis=-1).astype(dtype)`, keeping only the result."""
+  return _softmax(logits, jnp.dtype(dtype), jnp.dtype(logits.dtype))
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(1, 2))
+def _softmax(logits, dtype, logits_dtype):
+  return _softmax_fwd(logits, dtype, logits_dtype)[0]
+
+
+def _softmax_fwd(logits, dtype, logits_dtype):
+  del logits_dtype
+  probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(dtype)
+  return probs, probs
+
+
+def _softmax_bwd(dtype, logits_dtype, probs, grad):
+  del dtype
+  p, g = probs.astype(jnp.float32), grad.astype(jnp.float32)
+  return ((p * (g - (g * p).sum(-1, keepdims=True))).astype(logits_dtype),)
+
+
+_softmax.defvjp(_softmax_fwd, _softmax_bwd)
+
+
+def norm_layer(lean: bool):
+  """The LayerNorm class a model builds: this module's (`model.lean_backward`) or Flax's."""
+  return LayerNorm if lean else nn.LayerNorm
+
+
+def softmax_fn(lean: bool):
+  """(logits, dtype) -> probabilities in dtype: this module's softmax or the plain composition."""
+  if lean:
+    return softmax
+  return lambda logits, dtype: jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(dtype)
