@@ -7,12 +7,13 @@ multiply-add as 2 FLOPs.
 """
 import statistics
 import time
-from typing import Callable
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
 # Dense peak rates by the datasheets (SXM parts), for MFU. Measured matmul rates are in PERF.md.
 PEAK_BF16_TFLOPS = {"H100": 989.0, "H200": 989.0}
+NUM_PROMPTS = 16  # rows of the benchmarks' random text table
 
 
 def load_config(name_or_path: str):
@@ -44,6 +45,13 @@ def reference_config(config):
                             cross_attn_head_dim=m.cross_attn_head_dim,
                             decoder_channels=tuple(m.decoder_channels), head_hidden=m.head_hidden,
                             num_timesteps=m.num_primitives, text_conditioning=m.text_conditioning)
+
+
+def parse_bool(value: str, flag: str) -> bool:
+  """One value of a list flag of booleans: true/false or 1/0."""
+  if value.lower() not in ("true", "false", "1", "0"):
+    raise ValueError(f"--{flag} takes true or false values, got {value!r}")
+  return value.lower() in ("true", "1")
 
 
 def contact_caps(*cap_flags) -> dict:
@@ -216,6 +224,41 @@ def random_text_table(num_prompts: int, length: int, dim: int, seed: int = 0):
   for i, n in enumerate(rng.integers(4, length + 1, num_prompts)):
     mask[i, :n] = True
   return tokens * mask[..., None], mask
+
+
+class TrainStep(NamedTuple):
+  """The trainer's step jitted over a mesh: the state replicated and donated, the batch split
+  over the data axis."""
+  step: Callable           # (state, batch) -> (state, metrics)
+  create_state: Callable   # () -> a fresh state (unplaced: jit it with `state_sharding`)
+  abstract_state: Any      # its shapes and dtypes
+  state_sharding: Any
+  data_sharding: Any
+
+
+def jitted_train_step(config, mesh) -> TrainStep:
+  """`train_lib.make_train_step` of the config's model and optimizer over `mesh`, with the text
+  table of `random_text_table(NUM_PROMPTS, ...)`; the mesh may be an abstract one (a topology's
+  devices), since nothing is placed."""
+  import jax
+  from jax.sharding import NamedSharding, PartitionSpec
+
+  from fsjax import train_lib
+  from fsjax.models import forcesight
+
+  repl = NamedSharding(mesh, PartitionSpec())
+  data_sharding = NamedSharding(mesh, PartitionSpec(train_lib.DATA_AXIS))
+  tokens, mask = random_text_table(NUM_PROMPTS, config.text.max_length,
+                                   forcesight.text_encoder_dim(config))
+  model = forcesight.build_model(config)
+  optimizer = train_lib.make_optimizer(config)
+  create_state = lambda: train_lib.create_state(config, optimizer)
+  abstract = jax.eval_shape(create_state)
+  state_sharding = jax.tree.map(lambda _: repl, abstract)
+  step = jax.jit(train_lib.make_train_step(model, optimizer, config, tokens, mask),
+                 in_shardings=(state_sharding, data_sharding), out_shardings=(state_sharding, repl),
+                 donate_argnums=0)
+  return TrainStep(step, create_state, abstract, state_sharding, data_sharding)
 
 
 def time_calls(call: Callable[[], None], sync: Callable[[], None], steps: int, warmup: int,

@@ -42,7 +42,6 @@ _STEPS = flags.DEFINE_integer("steps", 10, "Timed steps per window.")
 _PROFILE = flags.DEFINE_list("profile_batches", [], "fsjax batches whose step is also traced "
                              "(jax.profiler): device time per op and category.")
 _WARMUP = flags.DEFINE_integer("warmup", 3, "Untimed steps first.")
-_NUM_PROMPTS = 16
 
 
 def fsjax_step(config, per_device_batch: int, num_devices: int, steps: int, warmup: int,
@@ -51,31 +50,19 @@ def fsjax_step(config, per_device_batch: int, num_devices: int, steps: int, warm
   also prints where the step's device time goes."""
   import jax
   import numpy as np
-  from jax.sharding import Mesh, NamedSharding, PartitionSpec
+  from jax.sharding import Mesh
 
   from fsjax import train_lib
-  from fsjax.models import forcesight
 
   devices = jax.devices()[:num_devices]
   if len(devices) < num_devices:
     raise ValueError(f"asked for {num_devices} devices, have {len(jax.devices())}")
-  mesh = Mesh(np.array(devices), (train_lib.DATA_AXIS,))
-  repl = NamedSharding(mesh, PartitionSpec())
-  data_sharding = NamedSharding(mesh, PartitionSpec(train_lib.DATA_AXIS))
-  tokens, mask = bc.random_text_table(_NUM_PROMPTS, config.text.max_length,
-                                      forcesight.text_encoder_dim(config))
-  model = forcesight.build_model(config)
-  optimizer = train_lib.make_optimizer(config)
-  abstract = jax.eval_shape(lambda: train_lib.create_state(config, optimizer))
-  state_sharding = jax.tree.map(lambda _: repl, abstract)
-  state = jax.jit(lambda: train_lib.create_state(config, optimizer),
-                  out_shardings=state_sharding)()
-  step = jax.jit(train_lib.make_train_step(model, optimizer, config, tokens, mask),
-                 in_shardings=(state_sharding, data_sharding), out_shardings=(state_sharding, repl),
-                 donate_argnums=0)
+  program = bc.jitted_train_step(config, Mesh(np.array(devices), (train_lib.DATA_AXIS,)))
+  state = jax.jit(program.create_state, out_shardings=program.state_sharding)()
   batch = train_lib.device_batch(
-      bc.random_batch(config, per_device_batch * num_devices, _NUM_PROMPTS), data_sharding)
-  compiled = step.lower(state, batch).compile()
+      bc.random_batch(config, per_device_batch * num_devices, bc.NUM_PROMPTS),
+      program.data_sharding)
+  compiled = program.step.lower(state, batch).compile()
   flops = float(bc.xla_cost(compiled).get("flops", float("nan")))
   holder = {"state": state, "metrics": None}
 
@@ -121,12 +108,6 @@ def check_cudnn_attention(batch: int = 8, tokens: int = 197, heads: int = 16, he
         {n: f"{e:.2e}" for n, e in errors.items()}, flush=True)
   if max(errors.values()) > 0.02:
     raise AssertionError(f"cuDNN attention disagrees with XLA's: {errors}")
-
-
-def _parse_bool(value: str) -> bool:
-  if value.lower() not in ("true", "false", "1", "0"):
-    raise ValueError(f"--lean_backward takes true or false values, got {value!r}")
-  return value.lower() in ("true", "1")
 
 
 def torch_step(config, batch_size: int, best: bool, steps: int, warmup: int) -> float:
@@ -185,7 +166,7 @@ def main(argv):
       print(rows[-1], flush=True)
   if "cudnn" in _ATTENTION.value:
     check_cudnn_attention()
-  leans = [_parse_bool(v) for v in _LEAN.value]
+  leans = [bc.parse_bool(v, "lean_backward") for v in _LEAN.value]
   variants = [(d, a, conv, None, lean_) for d in _DTYPES.value for a in _ATTENTION.value
               for conv in _CONVS.value for lean_ in leans]
   if _REMAT.value:

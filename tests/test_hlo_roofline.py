@@ -1,0 +1,198 @@
+"""The per-kernel roofline of XLA:GPU program text, on hand-written HLO (no GPU plugin needed)."""
+import importlib.metadata
+import os
+import sys
+
+import pytest
+
+from experiments import gpu_cost, hlo_roofline
+
+# A scan of three steps: each reads a slice of a stacked buffer, writes one into it in place, and
+# runs a cuBLAS matmul; the entry zero-initialises the stack first.
+_SCAN_MODULE = """HloModule jit_step, is_scheduled=true
+
+%fused_broadcast () -> f32[4,8,16] {
+  %constant.0 = f32[] constant(0)
+  ROOT %broadcast.0 = f32[4,8,16]{2,1,0} broadcast(%constant.0), dimensions={}
+}
+
+%fused_compare (param_0.1: s32[]) -> pred[] {
+  %param_0.1 = s32[] parameter(0)
+  %constant.1 = s32[] constant(3)
+  ROOT %compare.0 = pred[] compare(%param_0.1, %constant.1), direction=LT
+}
+
+%fused_increment (param_0.2: s32[]) -> s32[] {
+  %param_0.2 = s32[] parameter(0)
+  %constant.2 = s32[] constant(1)
+  ROOT %add.0 = s32[] add(%param_0.2, %constant.2)
+}
+
+%fused_read (param_0.3: f32[4,8,16], param_1.3: s32[]) -> f32[8,16] {
+  %param_0.3 = f32[4,8,16]{2,1,0} parameter(0)
+  %param_1.3 = s32[] parameter(1)
+  %constant.3 = s32[] constant(0)
+  %dynamic-slice.0 = f32[1,8,16]{2,1,0} dynamic-slice(%param_0.3, %param_1.3, %constant.3, \
+      %constant.3), dynamic_slice_sizes={1,8,16}
+  ROOT %bitcast.3 = f32[8,16]{1,0} bitcast(%dynamic-slice.0)
+}
+
+%fused_update (param_0.4: f32[4,8,16], param_1.4: f32[8,16], param_2.4: s32[]) -> f32[4,8,16] {
+  %param_0.4 = f32[4,8,16]{2,1,0} parameter(0)
+  %param_1.4 = f32[8,16]{1,0} parameter(1)
+  %bitcast.4 = f32[1,8,16]{2,1,0} bitcast(%param_1.4)
+  %param_2.4 = s32[] parameter(2)
+  %constant.4 = s32[] constant(0)
+  ROOT %dynamic-update-slice.0 = f32[4,8,16]{2,1,0} dynamic-update-slice(%param_0.4, %bitcast.4, \
+      %param_2.4, %constant.4, %constant.4)
+}
+
+%condition (state.1: (s32[], f32[4,8,16], f32[8,16], f32[16,16])) -> pred[] {
+  %state.1 = (s32[], f32[4,8,16]{2,1,0}, f32[8,16]{1,0}, f32[16,16]{1,0}) parameter(0)
+  %i.1 = s32[] get-tuple-element(%state.1), index=0
+  ROOT %compare_fusion = pred[] fusion(%i.1), kind=kLoop, calls=%fused_compare
+}
+
+%body (state.2: (s32[], f32[4,8,16], f32[8,16], f32[16,16])) -> (s32[], f32[4,8,16], f32[8,16], \
+      f32[16,16]) {
+  %state.2 = (s32[], f32[4,8,16]{2,1,0}, f32[8,16]{1,0}, f32[16,16]{1,0}) parameter(0)
+  %i.2 = s32[] get-tuple-element(%state.2), index=0
+  %stack.2 = f32[4,8,16]{2,1,0} get-tuple-element(%state.2), index=1
+  %x.2 = f32[8,16]{1,0} get-tuple-element(%state.2), index=2
+  %w.2 = f32[16,16]{1,0} get-tuple-element(%state.2), index=3
+  %read_fusion = f32[8,16]{1,0} fusion(%stack.2, %i.2), kind=kLoop, calls=%fused_read, \
+      metadata={op_name="jit(step)/jvp(Net)/while/body/dynamic_slice"}
+  %matmul = (f32[8,16]{1,0}, s8[4194304]{0}) custom-call(%read_fusion, %w.2), \
+      custom_call_target="__cublas$lt$matmul", \
+      metadata={op_name="jit(step)/jvp(Net)/while/body/Dense_0/dot_general"}, \
+      backend_config={"gemm_backend_config": {"dot_dimension_numbers": \
+      {"lhs_contracting_dimensions": ["1"], "rhs_contracting_dimensions": ["0"], \
+      "lhs_batch_dimensions": [], "rhs_batch_dimensions": []}}}
+  %y.2 = f32[8,16]{1,0} get-tuple-element(%matmul), index=0
+  %update_fusion = f32[4,8,16]{2,1,0} fusion(%stack.2, %y.2, %i.2), kind=kLoop, \
+      calls=%fused_update, metadata={op_name="jit(step)/jvp(Net)/while/body/dynamic_update_slice"}
+  %increment_fusion = s32[] fusion(%i.2), kind=kLoop, calls=%fused_increment
+  ROOT %tuple.2 = (s32[], f32[4,8,16]{2,1,0}, f32[8,16]{1,0}, \
+      f32[16,16]{1,0}) tuple(%increment_fusion, %update_fusion, %y.2, %w.2)
+}
+
+ENTRY %main (w: f32[16,16], x: f32[8,16]) -> f32[4,8,16] {
+  %w = f32[16,16]{1,0} parameter(0)
+  %x = f32[8,16]{1,0} parameter(1)
+  %zeros_fusion = f32[4,8,16]{2,1,0} fusion(), kind=kLoop, calls=%fused_broadcast
+  %zero = s32[] constant(0)
+  %init = (s32[], f32[4,8,16]{2,1,0}, f32[8,16]{1,0}, f32[16,16]{1,0}) tuple(%zero, \
+      %zeros_fusion, %x, %w)
+  %loop = (s32[], f32[4,8,16]{2,1,0}, f32[8,16]{1,0}, f32[16,16]{1,0}) while(%init), \
+      condition=%condition, body=%body, backend_config={"known_trip_count":{"n":"3"}}
+  ROOT %out = f32[4,8,16]{2,1,0} get-tuple-element(%loop), index=1
+}
+"""
+
+# cuDNN flash attention over (B, T, H, D) = (2, 8, 4, 16), forward and backward.
+_ATTENTION_MODULE = """HloModule jit_attention, is_scheduled=true
+
+ENTRY %main (q: bf16[2,8,4,16], k: bf16[2,8,4,16], v: bf16[2,8,4,16], \
+      do: bf16[2,8,4,16]) -> bf16[2,4,8,16] {
+  %q = bf16[2,8,4,16]{3,2,1,0} parameter(0)
+  %k = bf16[2,8,4,16]{3,2,1,0} parameter(1)
+  %v = bf16[2,8,4,16]{3,2,1,0} parameter(2)
+  %do = bf16[2,8,4,16]{3,2,1,0} parameter(3)
+  %fwd = (bf16[2,4,8,16]{3,1,2,0}, f32[2,4,8]{2,1,0}, u8[0]{0}) custom-call(%q, %k, %v), \
+      custom_call_target="__cudnn$fmhaSoftmax", \
+      metadata={op_name="jit(f)/jvp(Net)/MultiHeadDotProductAttention_0/attention_fwd"}
+  %stats = f32[2,4,8]{2,1,0} get-tuple-element(%fwd), index=1
+  %bwd = (bf16[2,4,8,16]{3,1,2,0}, bf16[2,4,8,16]{3,1,2,0}, bf16[2,4,8,16]{3,1,2,0}, \
+      u8[0]{0}) custom-call(%q, %k, %v, %stats, %do), \
+      custom_call_target="__cudnn$fmhaSoftmaxBackward", \
+      metadata={op_name="jit(f)/transpose(jvp(Net))/MultiHeadDotProductAttention_0/attention_bwd"}
+  ROOT %dq = bf16[2,4,8,16]{3,1,2,0} get-tuple-element(%bwd), index=0
+}
+"""
+
+
+def _by_name(kernels):
+  return {k.name: k for k in kernels}
+
+
+def test_scan_kernels_launches_bytes_and_flops():
+  kernels = hlo_roofline.kernels(_SCAN_MODULE)
+  # Program order: the entry's broadcast, then the condition and the body of the loop.
+  assert [k.name for k in kernels] == ["zeros_fusion", "compare_fusion", "read_fusion", "matmul",
+                                       "update_fusion", "increment_fusion"]
+  k = _by_name(kernels)
+  assert [k[n].launches for n in k] == [1, 4, 3, 3, 3, 3]  # body x trips, condition x trips + 1
+  assert k["zeros_fusion"].bytes == 4 * 8 * 16 * 4  # written only
+  assert k["compare_fusion"].bytes == 4 + 1
+  assert k["increment_fusion"].bytes == 4 + 4
+  # The slice read from the stack, not the stack; the index; the slice written.
+  assert k["read_fusion"].bytes == 8 * 16 * 4 + 4 + 8 * 16 * 4
+  # In place: the update read and written, the index read, nothing of the stack.
+  assert k["update_fusion"].bytes == 8 * 16 * 4 + 4 + 8 * 16 * 4
+  # Both operands and the result; the s8 workspace counts nothing.
+  assert k["matmul"].bytes == (8 * 16 + 16 * 16 + 8 * 16) * 4
+  assert k["matmul"].flops == 2 * 8 * 16 * 16
+  assert sum(x.flops for x in kernels if x.name != "matmul") == 0
+  assert k["matmul"].kind == "gemm (__cublas$lt$matmul)"
+  assert k["update_fusion"].kind == "kLoop fusion"
+  assert {n: x.category for n, x in k.items()} == {
+      "zeros_fusion": "zero-init of scan stacks and accumulators",
+      "compare_fusion": "outside the model (augment, targets, loss, optimizer)",
+      "read_fusion": "scan: slice read from a stack",
+      "matmul": "gemm/conv",
+      "update_fusion": "scan: slice written into a stack",
+      "increment_fusion": "outside the model (augment, targets, loss, optimizer)"}
+
+
+def test_summary_is_the_sum_of_per_kernel_rooflines():
+  kernels = hlo_roofline.kernels(_SCAN_MODULE)
+  # At 1 B/s and 1 FLOP/s a kernel takes max(bytes, flops) seconds: the matmul is compute-bound.
+  s = hlo_roofline.summary(kernels, bandwidth=1.0, matmul_rate=1.0, launch_overhead=10.0)
+  assert s["launches"] == 17 and s["matmul_launches"] == 3
+  assert s["bytes"] == 2048 + 4 * 5 + 3 * (1028 + 2048 + 1028 + 8)
+  assert s["flops"] == 3 * 4096
+  assert s["matmul_seconds"] == 3 * 4096
+  assert s["other_seconds"] == 2048 + 4 * 5 + 3 * (1028 + 1028 + 8)
+  assert s["seconds"] == s["matmul_seconds"] + s["other_seconds"]
+  assert s["with_overhead"] == s["seconds"] + 17 * 10.0
+  rows = hlo_roofline.category_rows(kernels, 1.0, 1.0)
+  assert rows[0][:2] == ["gemm/conv", 3] and sum(r[1] for r in rows) == 17
+  top = hlo_roofline.top_rows(kernels, 1.0, 1.0, 2)
+  assert len(top) == 2 and top[0][0] == "matmul" and top[0][7] == "compute"
+
+
+def test_flash_attention_flops_from_the_operand_shapes():
+  k = _by_name(hlo_roofline.kernels(_ATTENTION_MODULE))
+  forward = 4 * 2 * 4 * 8 * 8 * 16  # 4 * B * H * Tq * Tk * D
+  assert k["fwd"].flops == forward and k["bwd"].flops == 2.5 * forward
+  assert k["fwd"].category == "attention: cuDNN flash attention"
+  assert hlo_roofline.is_matmul(k["bwd"].kind)
+  one = 2 * 8 * 4 * 16 * 2  # a bf16 (B, T, H, D) tensor
+  assert k["fwd"].bytes == 3 * one + one + 2 * 4 * 8 * 4  # q, k, v; out and f32 stats
+  assert k["bwd"].bytes == 4 * one + 2 * 4 * 8 * 4 + 3 * one  # q, k, v, dO, stats; dq, dk, dv
+
+
+def test_a_loop_without_a_trip_count_is_refused():
+  text = _SCAN_MODULE.replace(', backend_config={"known_trip_count":{"n":"3"}}', "")
+  with pytest.raises(ValueError, match="known_trip_count"):
+    hlo_roofline.kernels(text)
+
+
+def test_missing_cuda_plugin_says_what_to_install(monkeypatch):
+  monkeypatch.setitem(sys.modules, "jax_cuda12_plugin", None)  # import and find_spec then fail
+  version = importlib.metadata.version("jax")
+  with pytest.raises(SystemExit, match=f"pip install jax-cuda12-plugin=={version} "
+                                       f"jax-cuda12-pjrt=={version}") as raised:
+    gpu_cost.check_cuda_plugin()
+  assert "jax_cuda12_plugin" in str(raised.value) and "no NVIDIA libraries" in str(raised.value)
+
+
+def test_environment_adds_the_gpu_flags_once(monkeypatch):
+  monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_autotune_level=0")
+  monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+  monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
+  gpu_cost.configure_environment()
+  gpu_cost.configure_environment()
+  assert os.environ["XLA_FLAGS"].split() == ["--xla_gpu_autotune_level=0",
+                                             "--xla_gpu_enable_triton_gemm=false"]
+  assert os.environ["CUDA_VISIBLE_DEVICES"] == "-1"
