@@ -18,7 +18,7 @@
 # the device host's cores) reads the 224 px dataset of bench_input's docstring from runs/data224
 # (ignored; carry it, 12 MB). Runs 15 and 16 time what the deviceless compile of experiments/
 # gpu_cost.py predicts (lean backward, cuDNN attention, blocks not scanned); with run 13 they fit
-# one call: `13,15,16`.
+# one call: `13,15,16`, and with under about 450 s of device time left, `16,13`.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
