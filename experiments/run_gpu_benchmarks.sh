@@ -45,6 +45,7 @@ runs=(
   "200 input_workers python3 -m experiments.bench_input --data_dir=runs/data224/forcesight_sim/1.0.0 --batch_size=96 --worker_processes=0,4,8 --threads=1,4,8 --device_prefetch=2 --batches=10"
   "220 train_lean python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=xla,cudnn --lean_backward=true,false --scan_blocks --notorch --steps=5 --warmup=1"
   "200 train_unscanned python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --notorch --steps=5 --warmup=1 --profile_batches=96"
+  "240 train_unscanned_192 python3 -m experiments.bench_train --batches=192 --dtypes=bfloat16 --attention=cudnn --notorch --steps=5 --warmup=1"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"
