@@ -183,7 +183,8 @@ def main(argv):
         config.model.remat = remat
         config.model.remat_policy = policy or "nothing"
         layout = f" remat({policy})" if remat else " scan" if _SCAN.value else ""
-        label = f"c: fsjax {dtype} {attention} {conv}{layout}{'' if lean_backward else ' flax-norms'}"
+        norms = "" if lean_backward else " flax-norms"
+        label = f"c: fsjax {dtype} {attention} {conv}{layout}{norms}"
         try:
           sec, flops = fsjax_step(config, b, num_devices, _STEPS.value, _WARMUP.value,
                                   profile=str(b) in _PROFILE.value)
