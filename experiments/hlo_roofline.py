@@ -88,8 +88,12 @@ def _arrays(shape):
   return [(dtype, [int(d) for d in dims.split(",") if d]) for dtype, dims in _ARRAY.findall(shape)]
 
 
+def _array_bytes(arrays):
+  return sum(math.prod(dims) * _ITEM_BYTES[dtype] for dtype, dims in arrays)
+
+
 def _nbytes(shape):
-  return sum(math.prod(dims) * _ITEM_BYTES[dtype] for dtype, dims in _arrays(shape))
+  return _array_bytes(_arrays(shape))
 
 
 def _dims(shape):
@@ -276,8 +280,7 @@ def _custom_call_bytes(instr, shapes):
   outputs = _arrays(instr.shape)
   if instr.shape.startswith("(") and outputs[-1][0] in ("s8", "u8"):
     outputs = outputs[:-1]  # the workspace, scratch the library may not even touch
-  return (sum(_nbytes(shapes[o]) for o in instr.operands)
-          + sum(math.prod(dims) * _ITEM_BYTES[dtype] for dtype, dims in outputs))
+  return sum(_nbytes(shapes[o]) for o in instr.operands) + _array_bytes(outputs)
 
 
 def _kind(instr, computations):

@@ -67,8 +67,13 @@ class LayerNorm(nn.Module):
     return layer_norm(x, scale, bias, self.epsilon, self.dtype)
 
 
+def plain_softmax(logits, dtype: Any):
+  """The fp32 softmax cast to `dtype`, as autodiff sees it (it keeps the fp32 result too)."""
+  return jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(dtype)
+
+
 def softmax(logits, dtype: Any):
-  """`jax.nn.softmax(logits.astype(float32), axis=-1).astype(dtype)`, keeping only the result."""
+  """`plain_softmax`'s values, keeping only the result for the backward pass."""
   return _softmax(logits, jnp.dtype(dtype), jnp.dtype(logits.dtype))
 
 
@@ -79,7 +84,7 @@ def _softmax(logits, dtype, logits_dtype):
 
 def _softmax_fwd(logits, dtype, logits_dtype):
   del logits_dtype
-  probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(dtype)
+  probs = plain_softmax(logits, dtype)
   return probs, probs
 
 
@@ -98,7 +103,5 @@ def norm_layer(lean: bool):
 
 
 def softmax_fn(lean: bool):
-  """(logits, dtype) -> probabilities in dtype: this module's softmax or the plain composition."""
-  if lean:
-    return softmax
-  return lambda logits, dtype: jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(dtype)
+  """(logits, dtype) -> probabilities in dtype: this module's softmax or `plain_softmax`."""
+  return softmax if lean else plain_softmax
