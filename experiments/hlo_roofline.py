@@ -1,15 +1,20 @@
 """Per-kernel roofline of an optimised XLA:GPU program, read from its text (`compiled.as_text()`).
 
 Every instruction that launches work is a kernel: a fusion, a cuBLAS or cuDNN custom call (gemm,
-convolution, flash attention), a copy. A while loop's body runs `known_trip_count` times per step
-and its condition once more, so their kernels count that many launches. Per launch:
+convolution, flash attention, batched triangular solve), a cuSOLVER Cholesky, a copy. A while
+loop's body runs `known_trip_count` times per step and its condition once more, so their kernels
+count that many launches; a loop XLA could not count (a `lax.while_loop` that exits on a value,
+as MuJoCo's constraint solver) runs the `unknown_trips` given, an upper bound where that is the
+loop's cap. Per launch:
 
   bytes  read + written: operands and outputs, except that a fusion operand read only through
          (dynamic) slices or gathers counts the sliced bytes, a dynamic-update-slice into a fusion
          operand (in place) writes its update and reads nothing of the buffer, and cuBLAS/cuDNN
          workspaces count nothing;
   FLOPs  2*M*N*K of a dot or gemm, 2 * output * (filter / output features) of a convolution,
-         4*B*H*Tq*Tk*D of a cuDNN flash attention and 2.5 times that for its backward kernel;
+         4*B*H*Tq*Tk*D of a cuDNN flash attention and 2.5 times that for its backward kernel,
+         B*n*n*m of a batched triangular solve (n x n, m right-hand sides), B*n^3/3 of a
+         batched Cholesky;
          elementwise work counts none;
   time   max(bytes / bandwidth, FLOPs / matmul rate), plus a per-launch overhead if asked.
 
@@ -147,15 +152,16 @@ def _parse_module(text):
   return computations, entry
 
 
-def _launched(computations, entry):
+def _launched(computations, entry, unknown_trips):
   """(instruction, launches per step, inside a loop) of every kernel, in program order."""
   def walk(name, launches, in_loop):
     for instr in computations[name].values():
       if instr.opcode == "while":
-        trips = instr.backend_config.get("known_trip_count", {}).get("n")
+        trips = instr.backend_config.get("known_trip_count", {}).get("n", unknown_trips)
         if trips is None:
           raise ValueError(f"while loop {instr.name} has no known_trip_count, so its kernels' "
-                           "launches per step are unknown")
+                           "launches per step are unknown; pass unknown_trips (the loop's cap, "
+                           "for an upper bound)")
         yield from walk(instr.attr("condition"), launches * (int(trips) + 1), True)
         yield from walk(instr.attr("body"), launches * int(trips), True)
       elif instr.opcode == "conditional":  # every branch: an upper bound
@@ -201,6 +207,15 @@ def _attention_flops(instr, shapes):
   return flops * _ATTENTION_BACKWARD_FACTOR if "Backward" in instr.target else flops
 
 
+def _solve_flops(instr, shapes):
+  """A triangular solve's operands are (B, n, n) and (B, n, m), a Cholesky's one (B, n, n)."""
+  a = _dims(shapes[instr.operands[0]])
+  batch, n = math.prod(a[:-2]), a[-1]
+  if "triangularSolve" in instr.target:
+    return batch * n * n * _dims(shapes[instr.operands[1]])[-1]
+  return batch * n ** 3 / 3
+
+
 def _flops(instr, kind, shapes, computations):
   """FLOPs of one launch; a fusion's are those of the dots and convolutions fused into it."""
   if instr.opcode == "dot":
@@ -211,6 +226,8 @@ def _flops(instr, kind, shapes, computations):
     return _dot_flops(instr, shapes, numbers["lhs_contracting_dimensions"])
   if kind.startswith("attention"):
     return _attention_flops(instr, shapes)
+  if kind.startswith("solve"):
+    return _solve_flops(instr, shapes)
   if instr.opcode == "convolution" or kind.startswith("conv"):
     return _conv_flops(instr, shapes)
   if instr.opcode == "fusion" and instr.attr("calls") in computations:
@@ -288,6 +305,8 @@ def _kind(instr, computations):
     target = instr.target
     if "fmha" in target:
       return f"attention ({target})"
+    if "triangularSolve" in target or "cusolver" in target:
+      return f"solve ({target})"
     if "cublas" in target:
       return f"gemm ({target})"
     if "cudnn" in target:
@@ -351,16 +370,19 @@ def _category(kind, name, op_name, zero_init):
   return "outside the model (augment, targets, loss, optimizer)"
 
 
-def kernels(hlo_text: str) -> list:
+def kernels(hlo_text: str, unknown_trips: int | None = None, categorize=None) -> list:
   """Every kernel an optimised XLA:GPU program (`compiled.as_text()`) launches per step, in
-  program order, as `Kernel`s."""
+  program order, as `Kernel`s. `unknown_trips`: the trips of a loop without a known trip count
+  (else such a loop is an error); `categorize(kind, name, op_name, zero_init)`: a kernel's
+  category (default: the training step's, by model scope; `physics_category` for MJX)."""
+  categorize = categorize or _category
   computations, entry = _parse_module(hlo_text)
   shapes = {i.name: i.shape for c in computations.values() for i in c.values()}
   out = []
-  for instr, launches, in_loop in _launched(computations, entry):
+  for instr, launches, in_loop in _launched(computations, entry, unknown_trips):
     kind = _kind(instr, computations)
     zero_init = _is_zero_init(instr, computations, in_loop)
-    out.append(Kernel(instr.name, kind, _category(kind, instr.name, instr.op_name, zero_init),
+    out.append(Kernel(instr.name, kind, categorize(kind, instr.name, instr.op_name, zero_init),
                       launches, float(_bytes(instr, shapes, computations)),
                       float(_flops(instr, kind, shapes, computations)), instr.op_name))
   return out
@@ -390,11 +412,13 @@ def summary(kernel_list, bandwidth: float, matmul_rate: float,
   return out
 
 
-def category_rows(kernel_list, bandwidth: float, matmul_rate: float) -> list:
-  """[category, launches, ms, GB, share of the roofline time] per category, largest first."""
+def category_rows(kernel_list, bandwidth: float, matmul_rate: float,
+                  launch_overhead: float = 0.0) -> list:
+  """[category, launches, ms, GB, share of the time] per category, largest first; the time is
+  the roofline's plus `launch_overhead` per launch."""
   by = collections.defaultdict(lambda: [0, 0.0, 0.0])
   for k in kernel_list:
-    for i, value in enumerate((1, seconds(k, bandwidth, matmul_rate), k.bytes)):
+    for i, value in enumerate((1, seconds(k, bandwidth, matmul_rate, launch_overhead), k.bytes)):
       by[k.category][i] += value * k.launches
   total = sum(t for _, t, _ in by.values()) or 1.0
   return [[c, n, f"{t * 1e3:.2f}", f"{b / 1e9:.2f}", f"{100 * t / total:.1f}%"]

@@ -196,3 +196,74 @@ def test_environment_adds_the_gpu_flags_once(monkeypatch):
   assert os.environ["XLA_FLAGS"].split() == ["--xla_gpu_autotune_level=0",
                                              "--xla_gpu_enable_triton_gemm=false"]
   assert os.environ["CUDA_VISIBLE_DEVICES"] == "-1"
+
+
+# MJX's constraint solve on a batch of 2 envs with 3 dofs: a Cholesky of the Hessian and the two
+# triangular solves of cho_solve (cuSOLVER and cuBLAS custom calls; the s8 is cuBLAS's workspace).
+_SOLVE_MODULE = """HloModule jit_physics, is_scheduled=true
+
+ENTRY %main (h: f32[2,3,3], g: f32[2,3,1]) -> f32[2,3,1] {
+  %h = f32[2,3,3]{1,2,0} parameter(0)
+  %g = f32[2,3,1]{1,2,0} parameter(1)
+  %cholesky = (f32[2,3,3]{1,2,0}, s32[2]{0}) custom-call(%h), \
+      custom_call_target="cusolver_potrf_ffi", \
+      metadata={op_name="jit(physics)/vmap()/forward/solve/while/body/jit(_cholesky)/cholesky"}
+  %l = f32[2,3,3]{1,2,0} get-tuple-element(%cholesky), index=0
+  %solve = (f32[2,3,1]{1,2,0}, s8[65536]{0}) custom-call(%l, %g), \
+      custom_call_target="__cublas$triangularSolve", \
+      metadata={op_name="jit(physics)/vmap()/forward/solve/while/body/triangular_solve"}
+  ROOT %x = f32[2,3,1]{1,2,0} get-tuple-element(%solve), index=0
+}
+"""
+
+
+def test_a_loop_without_a_trip_count_runs_the_trips_given():
+  text = _SCAN_MODULE.replace(', backend_config={"known_trip_count":{"n":"3"}}', "")
+  k = _by_name(hlo_roofline.kernels(text, unknown_trips=5))
+  launches = [k[name].launches for name in ("compare_fusion", "matmul", "zeros_fusion")]
+  assert launches == [6, 5, 1]
+  # A counted loop keeps its own count.
+  assert _by_name(hlo_roofline.kernels(_SCAN_MODULE, unknown_trips=5))["matmul"].launches == 3
+
+
+def test_batched_solves_flops_bytes_and_physics_stages():
+  from experiments import gpu_cost_physics
+  k = _by_name(hlo_roofline.kernels(_SOLVE_MODULE, categorize=gpu_cost_physics.physics_category))
+  assert k["cholesky"].kind == "solve (cusolver_potrf_ffi)"
+  assert k["solve"].kind == "solve (__cublas$triangularSolve)"
+  assert not hlo_roofline.is_matmul(k["solve"].kind)
+  assert k["cholesky"].flops == 2 * 3 ** 3 / 3  # B * n^3 / 3
+  assert k["solve"].flops == 2 * 3 * 3 * 1      # B * n * n * m
+  assert k["cholesky"].bytes == 2 * 9 * 4 + (2 * 9 * 4 + 2 * 4)  # in; factor and info out
+  assert k["solve"].bytes == (2 * 9 + 2 * 3) * 4 + 2 * 3 * 4      # no workspace
+  stage = "constraint solver: Newton iterations (Hessian, Cholesky, solve)"
+  assert k["cholesky"].category == k["solve"].category == stage
+  # The launch overhead is part of each category's time when asked for.
+  rows = hlo_roofline.category_rows(list(k.values()), 1e30, 1e30, launch_overhead=1e-3)
+  assert rows == [[stage, 2, "2.00", "0.00", "100.0%"]]
+
+
+@pytest.mark.parametrize("op_name,stage", [
+    ("jit(physics)/while/body/closed_call/vmap()/while/body/closed_call/forward/solve/while/body/"
+     "while/body/reduce_sum", "constraint solver: line search"),
+    ("jit(physics)/vmap()/forward/solve/dot_general", "constraint solver: setup"),
+    ("jit(physics)/vmap()/forward/fwd_position/vmap(vmap())/mul",
+     "fwd_position: kinematics, inertia, collision, constraint rows"),
+    ("jit(physics)/vmap()/implicit/jit(_cholesky)/transpose", "integrator"),
+    ("jit(physics)/vmap()/cond/branch_1_fun/vmap(jit(cross))/mul",
+     "sensors (the last physics step's forward pass)"),
+    ("jit(physics)/vmap()/select_n", "outside MuJoCo (the env's controls, health checks)"),
+    ("", "copies and loop counters (XLA's, no op_name)"),
+])
+def test_physics_stages_from_mjx_op_names(op_name, stage):
+  from experiments import gpu_cost_physics
+  assert gpu_cost_physics.physics_category("kLoop fusion", "f", op_name, False) == stage
+
+
+def test_the_h200_target_is_the_h100_chip_at_its_bandwidth():
+  h100, h200 = gpu_cost.TARGETS["H100"], gpu_cost.TARGETS["H200"]
+  assert (h100.bandwidth, h200.bandwidth) == (3.35e12, 4.8e12)
+  assert h200.matmul_rate == h100.matmul_rate
+  changed = [(a, b) for a, b in zip(h100.config.splitlines(), h200.config.splitlines()) if a != b]
+  assert [a.split(":")[0].strip() for a, _ in changed] == [
+      "memory_bandwidth", "device_memory_size", "device_description_str"]

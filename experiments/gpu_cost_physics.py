@@ -1,0 +1,148 @@
+r"""The physics step's GPU cost, predicted on a CPU-only host: bench_physics's program (one env-step
+of `Command.hold`, `EnvConfig.substeps` MJX physics steps) compiled for an H100 or H200 without
+one, and a roofline of every kernel it launches, by MJX stage.
+
+The compile is gpu_cost's (XLA's GPU compiler from jax's CUDA plugin; the same two wheels):
+
+  python experiments/gpu_cost_physics.py --batches=4096,8192 --solvers=6:6,6:4 --target=H200
+
+About 2.5 minutes per (batch, solver) program on 2 CPU cores.
+
+MuJoCo's constraint solver is a `while_loop` that stops when every env of the batch has converged,
+so XLA knows no trip count for it; it is priced at its cap (`EnvConfig.solver_iterations`, or
+`--solver_trips`), as bench_physics finds a large batch runs it. Its line search has a known
+count (`ls_iterations`: batched, every iteration runs).
+
+Physics is fp32 throughout, so FLOPs are priced at the card's fp32 rate (67 TFLOP/s); they are
+small beside the bytes. The launches are not: per launch the model adds `--launch_us`, 3.0 us by
+default, calibrated on the one physics measurement there is: batch 4096 at commit 9d47ae1 ran
+88.4 ms per env-step on an H200 (PERF.md, closed-loop section, 2026-12-17). The same program
+compiled here is 42.1 ms of roofline at 4.8 TB/s and 15,113 kernel launches per env-step, so
+(88.4 - 42.1) / 15,113 = 3.06 us per launch. XLA captures runs of kernels in CUDA graphs (command
+buffers) on the card, which this per-launch cost averages over; under jax.profiler it does not,
+so a trace's gaps are larger than an untraced run's.
+"""
+import pathlib
+import sys
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+from experiments import gpu_cost  # noqa: E402  (no jax import: the environment comes first)
+
+from absl import app  # noqa: E402
+from absl import flags  # noqa: E402
+
+from experiments import bench_common as bc  # noqa: E402
+from experiments import hlo_roofline  # noqa: E402
+
+# Where in an MJX op_name a kernel's stage shows (mjx.step -> forward -> fwd_position, ...,
+# solve, then the integrator), first match first: the line search is inside the solver's loop.
+PHYSICS_STAGES = (
+    ("/solve/while/body/while/", "constraint solver: line search"),
+    ("/solve/while/", "constraint solver: Newton iterations (Hessian, Cholesky, solve)"),
+    ("/solve/", "constraint solver: setup"),
+    ("/fwd_position/", "fwd_position: kinematics, inertia, collision, constraint rows"),
+    ("/fwd_velocity/", "fwd_velocity: velocities, bias forces, damping"),
+    ("/fwd_actuation/", "fwd_actuation and fwd_acceleration"),
+    ("/fwd_acceleration/", "fwd_actuation and fwd_acceleration"),
+    ("/implicit/", "integrator"),
+    ("/euler/", "integrator"),
+    ("/cond/branch", "sensors (the last physics step's forward pass)"),
+)
+
+
+def physics_category(kind: str, name: str, op_name: str, zero_init: bool) -> str:
+  """The MJX stage of a physics program's kernel (`hlo_roofline.kernels(categorize=...)`)."""
+  del name
+  for where, category in PHYSICS_STAGES:
+    if where in op_name:
+      return category
+  if zero_init:
+    return "zero-init of scan stacks and accumulators"
+  if not op_name:
+    return "copies and loop counters (XLA's, no op_name)"
+  return "outside MuJoCo (the env's controls, health checks)"
+
+
+def compile_physics(env, batch: int, target):
+  """(the optimised HLO text, temp bytes) of one env-step of `batch` envs, for `target`."""
+  import jax
+  import jax.numpy as jp
+  import numpy as np
+  from jax.sharding import NamedSharding, PartitionSpec
+
+  from envs import env as env_lib
+  sharding = NamedSharding(gpu_cost.target_mesh(target, "envs"), PartitionSpec())
+  states = jax.eval_shape(lambda: jax.vmap(env.reset)(
+      env_lib.episode_rngs(0, np.arange(batch)), jp.zeros(batch, jp.int32),
+      jp.zeros(batch, jp.int32)))
+  program = jax.jit(bc.hold_physics_program(env, 1), in_shardings=sharding,
+                    out_shardings=sharding)
+  compiled = program.lower(gpu_cost.placed(states, sharding)).compile()
+  return compiled.as_text(), float(compiled.memory_analysis().temp_size_in_bytes)
+
+
+def _define_flags():
+  """Flags live here, not at import: tests import this module beside other scripts' flags."""
+  flags.DEFINE_list("batches", ["4096", "8192"], "env batch sizes")
+  flags.DEFINE_list("solvers", ["6:6", "6:4"], "iterations:ls_iterations pairs")
+  flags.DEFINE_integer("solver_trips", None, "trips priced for the constraint solver's loop "
+                       "(default: its iteration cap)")
+  flags.DEFINE_enum("target", "H100", list(gpu_cost.TARGETS), "the GPU compiled for")
+  flags.DEFINE_float("bandwidth", None, "memory bandwidth, B/s (default: the target's)")
+  flags.DEFINE_float("fp32_rate", 6.7e13, "fp32 FLOP/s (H100/H200 SXM datasheet)")
+  flags.DEFINE_float("launch_us", 3.0, "cost per kernel launch, us (calibrated above)")
+  flags.DEFINE_integer("top", 0, "also print the N kernels with the most time")
+
+
+def main(argv):
+  del argv
+  opts = flags.FLAGS
+  gpu_cost.check_cuda_plugin()
+  gpu_cost.configure_environment()
+  from envs import mujoco_c  # pylint: disable=g-import-not-at-top  (imports jax)
+  try:
+    solvers = bc.parse_solvers(opts.solvers)
+  except ValueError as e:
+    raise app.UsageError(f"--solvers: {e}") from e
+  target = gpu_cost.TARGETS[opts.target]
+  bandwidth, rate = opts.bandwidth or target.bandwidth, opts.fp32_rate
+  launch = opts.launch_us * 1e-6
+  print(f"{opts.target} deviceless, physics only; roofline per kernel at {bandwidth:.3g} B/s "
+        f"and {rate:.3g} FLOP/s, {opts.launch_us:g} us per launch", flush=True)
+  rows = []
+  for iterations, ls_iterations in solvers:
+    for batch in map(int, opts.batches):
+      env = mujoco_c.engine_env("jax", batch, image_height=16, image_width=16,
+                                solver_iterations=iterations, ls_iterations=ls_iterations)
+      trips = opts.solver_trips or iterations
+      start = time.perf_counter()
+      hlo, temp = compile_physics(env, batch, target)
+      kernels = hlo_roofline.kernels(hlo, unknown_trips=trips, categorize=physics_category)
+      s = hlo_roofline.summary(kernels, bandwidth, rate, launch)
+      substeps = env.config.substeps
+      ms = s["with_overhead"] * 1e3
+      print(f"\nbatch {batch}, solver {iterations}:{ls_iterations} priced at {trips} trips "
+            f"(compiled in {time.perf_counter() - start:.0f} s): {s['launches']} launches, "
+            f"{s['bytes'] / 1e9:.1f} GB, {s['seconds'] * 1e3:.1f} ms roofline, {ms:.1f} ms with "
+            "launches, per env-step", flush=True)
+      print(bc.markdown_table(["stage", "launches", "ms with launches", "GB", "share"],
+                              hlo_roofline.category_rows(kernels, bandwidth, rate, launch)))
+      if opts.top:
+        print(bc.markdown_table(["kernel", "kind", "launches", "MB", "GFLOP", "us each",
+                                 "ms/step", "bound", "stage", "scope"],
+                                hlo_roofline.top_rows(kernels, bandwidth, rate, opts.top)))
+      rows.append([batch, f"{iterations}:{ls_iterations}", s["launches"],
+                   f"{s['bytes'] / 1e9:.1f}", f"{s['seconds'] * 1e3:.1f}", f"{ms:.1f}",
+                   f"{100 * (1 - s['seconds'] * 1e3 / ms):.0f}%",
+                   f"{batch * substeps / (ms * 1e-3):,.0f}", f"{temp / 1e9:.2f}"])
+  print(f"\nOne env-step ({substeps} physics steps) compiled for the {opts.target}, per-kernel "
+        f"roofline at {bandwidth:.3g} B/s, {opts.launch_us:g} us per launch")
+  print(bc.markdown_table(["batch", "solver", "launches", "GB moved", "roofline ms",
+                           "ms with launches", "launch share", "predicted physics steps/s",
+                           "temp GB"], rows))
+
+
+if __name__ == "__main__":
+  _define_flags()
+  app.run(main)
