@@ -6,7 +6,9 @@ The compile is gpu_cost's (XLA's GPU compiler from jax's CUDA plugin; the same t
 
   python experiments/gpu_cost_physics.py --batches=4096,8192 --solvers=6:6,6:4 --target=H200
 
-About 2.5 minutes per (batch, solver) program on 2 CPU cores.
+About 2.5 minutes per (batch, solver) program on 2 CPU cores. At main of 2026-12-21 it prints,
+per env-step: batch 4096 at 6:6, 14,748 launches, 79.0 GB, 41.8 ms, 1.18M physics steps/s
+predicted; 8192, 72.3 ms, 1.36M; 6:4 1.14x faster at each batch (PERF.md, simulator section).
 
 MuJoCo's constraint solver is a `while_loop` that stops when every env of the batch has converged,
 so XLA knows no trip count for it; it is priced at its cap (`EnvConfig.solver_iterations`, or
@@ -14,13 +16,19 @@ so XLA knows no trip count for it; it is priced at its cap (`EnvConfig.solver_it
 count (`ls_iterations`: batched, every iteration runs).
 
 Physics is fp32 throughout, so FLOPs are priced at the card's fp32 rate (67 TFLOP/s); they are
-small beside the bytes. The launches are not: per launch the model adds `--launch_us`, 3.0 us by
-default, calibrated on the one physics measurement there is: batch 4096 at commit 9d47ae1 ran
-88.4 ms per env-step on an H200 (PERF.md, closed-loop section, 2026-12-17). The same program
-compiled here is 42.1 ms of roofline at 4.8 TB/s and 15,113 kernel launches per env-step, so
-(88.4 - 42.1) / 15,113 = 3.06 us per launch. XLA captures runs of kernels in CUDA graphs (command
-buffers) on the card, which this per-launch cost averages over; under jax.profiler it does not,
-so a trace's gaps are larger than an untraced run's.
+small beside the bytes. The launches are not: one env-step launches about 15,000 kernels. Two
+measured physics-only rates, each against the program of its commit compiled here, fix the two
+costs of the model, ms = roofline ms at (efficiency x datasheet bandwidth) + launches x launch_us:
+
+  commit   batch  H200 measured        roofline ms at 4.8 TB/s  launches  (PERF.md)
+  c6fa961  1024   54.8 ms (224k/s)     23.9                     14,370    closed loop, 2026-12-15
+  9d47ae1  4096   88.4 ms (556k/s)     42.1                     15,113    closed loop, 2026-12-17
+
+so kernels reach 55% of the datasheet bandwidth (1.81x their roofline time) and a launch costs
+0.80 us on top: XLA captures runs of kernels in CUDA graphs (command buffers) on the card, so a
+launch costs less than a stream launch's 2-4 us. (Kernels at their roofline would need 3.06 us
+per launch for the second row and then overshoot the first by 1.24x.) Under jax.profiler XLA
+turns the graphs off, so a trace's gaps are larger than an untraced run's.
 """
 import pathlib
 import sys
@@ -91,7 +99,9 @@ def _define_flags():
   flags.DEFINE_enum("target", "H100", list(gpu_cost.TARGETS), "the GPU compiled for")
   flags.DEFINE_float("bandwidth", None, "memory bandwidth, B/s (default: the target's)")
   flags.DEFINE_float("fp32_rate", 6.7e13, "fp32 FLOP/s (H100/H200 SXM datasheet)")
-  flags.DEFINE_float("launch_us", 3.0, "cost per kernel launch, us (calibrated above)")
+  flags.DEFINE_float("bandwidth_efficiency", 0.55, "fraction of the bandwidth kernels reach "
+                     "(calibrated above)")
+  flags.DEFINE_float("launch_us", 0.80, "cost per kernel launch, us (calibrated above)")
   flags.DEFINE_integer("top", 0, "also print the N kernels with the most time")
 
 
@@ -106,10 +116,11 @@ def main(argv):
   except ValueError as e:
     raise app.UsageError(f"--solvers: {e}") from e
   target = gpu_cost.TARGETS[opts.target]
-  bandwidth, rate = opts.bandwidth or target.bandwidth, opts.fp32_rate
-  launch = opts.launch_us * 1e-6
-  print(f"{opts.target} deviceless, physics only; roofline per kernel at {bandwidth:.3g} B/s "
-        f"and {rate:.3g} FLOP/s, {opts.launch_us:g} us per launch", flush=True)
+  datasheet, rate = opts.bandwidth or target.bandwidth, opts.fp32_rate
+  bandwidth, launch = datasheet * opts.bandwidth_efficiency, opts.launch_us * 1e-6
+  cost = (f"per kernel, the roofline at {opts.bandwidth_efficiency:.0%} of {datasheet:.3g} B/s "
+          f"and {rate:.3g} FLOP/s, plus {opts.launch_us:g} us per launch")
+  print(f"{opts.target} deviceless, physics only; {cost}", flush=True)
   rows = []
   for iterations, ls_iterations in solvers:
     for batch in map(int, opts.batches):
@@ -124,8 +135,8 @@ def main(argv):
       ms = s["with_overhead"] * 1e3
       print(f"\nbatch {batch}, solver {iterations}:{ls_iterations} priced at {trips} trips "
             f"(compiled in {time.perf_counter() - start:.0f} s): {s['launches']} launches, "
-            f"{s['bytes'] / 1e9:.1f} GB, {s['seconds'] * 1e3:.1f} ms roofline, {ms:.1f} ms with "
-            "launches, per env-step", flush=True)
+            f"{s['bytes'] / 1e9:.1f} GB, {s['seconds'] * 1e3:.1f} ms at that bandwidth, {ms:.1f} "
+            "ms with launches, per env-step", flush=True)
       print(bc.markdown_table(["stage", "launches", "ms with launches", "GB", "share"],
                               hlo_roofline.category_rows(kernels, bandwidth, rate, launch)))
       if opts.top:
@@ -136,9 +147,8 @@ def main(argv):
                    f"{s['bytes'] / 1e9:.1f}", f"{s['seconds'] * 1e3:.1f}", f"{ms:.1f}",
                    f"{100 * (1 - s['seconds'] * 1e3 / ms):.0f}%",
                    f"{batch * substeps / (ms * 1e-3):,.0f}", f"{temp / 1e9:.2f}"])
-  print(f"\nOne env-step ({substeps} physics steps) compiled for the {opts.target}, per-kernel "
-        f"roofline at {bandwidth:.3g} B/s, {opts.launch_us:g} us per launch")
-  print(bc.markdown_table(["batch", "solver", "launches", "GB moved", "roofline ms",
+  print(f"\nOne env-step ({substeps} physics steps) compiled for the {opts.target}; {cost}")
+  print(bc.markdown_table(["batch", "solver", "launches", "GB moved", "kernels ms",
                            "ms with launches", "launch share", "predicted physics steps/s",
                            "temp GB"], rows))
 

@@ -18,7 +18,8 @@
 # the device host's cores) reads the 224 px dataset of bench_input's docstring from runs/data224
 # (ignored; carry it, 12 MB). Runs 15 and 16 time what the deviceless compile of experiments/
 # gpu_cost.py predicts (lean backward, cuDNN attention, blocks not scanned); with run 13 they fit
-# one call: `13,15,16`, and with under about 450 s of device time left, `16,13`.
+# one call: `13,15,16`, and with under about 450 s of device time left, `16,13`. Run 3 now
+# times batches 4096-16384, where gpu_cost_physics.py predicts the 1M target is crossed: `16,3`.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -31,7 +32,7 @@ date -u >> "$out/card.txt"
 runs=(
   "300 train_profile python3 -m experiments.bench_train --batches=64 --dtypes=bfloat16 --attention=xla,cudnn --conv_impls=lax,matmul --scan_blocks --notorch --profile_batches=64"
   "200 rollout_bf16 python3 experiments/bench_rollout.py --image_sizes=112 --batches=4096 --profile_batches=4096 --trace_batches=4096 --dtype=bfloat16 --conv_impl=matmul"
-  "240 physics_solvers python3 experiments/bench_physics.py --batches=4096,8192 --solvers=6:6,6:2,6:4 --trace_batches=4096"
+  "300 physics_solvers python3 experiments/bench_physics.py --batches=4096,8192,16384 --solvers=6:6,6:4 --trace_batches=4096"
   "360 train_remat python3 -m experiments.bench_train --batches=96,192 --dtypes=bfloat16 --scan_blocks --remat --remat_policies=dots,nothing --notorch"
   "200 sim_caps python3 experiments/bench_sim.py --batches=1024,4096 --steps=100"
   "200 sim_nocaps python3 experiments/bench_sim.py --batches=1024,4096 --steps=100 --max_geom_pairs=-1 --max_contact_points=-1"
