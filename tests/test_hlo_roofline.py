@@ -267,3 +267,32 @@ def test_the_h200_target_is_the_h100_chip_at_its_bandwidth():
   changed = [(a, b) for a, b in zip(h100.config.splitlines(), h200.config.splitlines()) if a != b]
   assert [a.split(":")[0].strip() for a, _ in changed] == [
       "memory_bandwidth", "device_memory_size", "device_description_str"]
+
+
+_DEVICELESS_SCRIPT = """
+from experiments import gpu_cost, hlo_roofline
+gpu_cost.configure_environment()
+import jax, jax.numpy as jp
+from jax.sharding import NamedSharding, PartitionSpec
+sharding = NamedSharding(gpu_cost.target_mesh(gpu_cost.TARGETS["H100"], "x"), PartitionSpec())
+def f(x, w):
+  return jax.lax.fori_loop(0, 3, lambda i, y: jp.tanh(y @ w), x)
+args = gpu_cost.placed((jax.ShapeDtypeStruct((64, 32), jp.float32),
+                        jax.ShapeDtypeStruct((32, 32), jp.float32)), sharding)
+text = jax.jit(f, in_shardings=sharding, out_shardings=sharding).lower(*args).compile().as_text()
+kernels = hlo_roofline.kernels(text)
+gemms = [k for k in kernels if k.kind.startswith("gemm")]
+print(len(kernels), len(gemms), gemms[0].launches, gemms[0].flops)
+"""
+
+
+@pytest.mark.skipif(not gpu_cost._importable("jax_cuda12_plugin"),  # pylint: disable=protected-access
+                    reason="jax's CUDA plugin (gpu_cost's compiler) is not installed")
+def test_a_deviceless_compile_reads_back_as_kernels():
+  import subprocess
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
+  out = subprocess.run([sys.executable, "-c", _DEVICELESS_SCRIPT], env=env, cwd=root,
+                       capture_output=True, text=True, timeout=300, check=True).stdout.split()
+  # The loop's matmul: one cuBLAS gemm launched 3 times, 2 * 64 * 32 * 32 FLOPs each.
+  assert int(out[-3]) == 1 and int(out[-2]) == 3 and float(out[-1]) == 2 * 64 * 32 * 32
