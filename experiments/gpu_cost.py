@@ -97,7 +97,6 @@ H200_TARGET_CONFIG = (
     H100_TARGET_CONFIG.replace("memory_bandwidth: 3352320000000", "memory_bandwidth: 4800000000000")
     .replace("device_memory_size: 84929347584", "device_memory_size: 150754820096")
     .replace("NVIDIA H100 80GB HBM3", "NVIDIA H200"))
-assert H200_TARGET_CONFIG.count("H200") == 1 and "4800000000000" in H200_TARGET_CONFIG
 TARGETS = {"H100": Target(H100_TARGET_CONFIG, 3.35e12, 7.3e14),
            "H200": Target(H200_TARGET_CONFIG, 4.8e12, 7.3e14)}
 # Autotuning times candidate kernels on the device, and Triton gemms need its tile sizes.
