@@ -4,12 +4,17 @@ Every pixel casts one ray through the D405 pinhole model (intrinsics scaled to t
 the OpenCV convention: pixel column u sits at x = (u - cx) / fx). Rays are built with optical z = 1,
 so the hit parameter of a ray is its z-depth directly, as in a RealSense depth image.
 
-`mjx.ray` covers plane, sphere, capsule, ellipsoid, box and mesh but skips cylinders silently, so a
-cylinder intersector runs beside it and the nearer hit wins. The whole image is one `vmap` over
-rays; the cost is rays x geoms (each ray is transformed into every geom's frame and tested), plus
-rays x triangles for meshes, so keep meshes coarse and hide geoms the camera never needs with
-`geomgroup`. Everything is traced from the `mjx.Model` passed to `render`, so per-env overrides of
-`geom_size` / `geom_rgba` show up in the image, and the whole call vmaps over envs.
+Each ray is moved into the frame of every geom the camera sees and tested there, with MJX's
+`ray_geom` for planes, spheres, capsules and ellipsoids, and tests of its own for boxes (MJX's,
+face by face) and cylinders (which `mjx.ray` skips silently); the nearest hit wins. The move into
+the geoms' frames is written as products and sums: as a matrix product, which `mjx.ray` uses,
+XLA:GPU makes it a cuBLAS gemm with 3 as its inner size, whose (rays, geoms, 3) result is written,
+transposed and read back, and the box test's gathers keep it from fusing: together 2/3 of the
+render's memory traffic at batch 4096 (PERF.md). A scene with visible meshes
+goes through `mjx.ray` (rays x triangles), so keep meshes coarse. The cost is rays x geoms, so hide
+geoms the camera never needs with `geomgroup`. Everything is traced from the `mjx.Model` passed to
+`render`, so per-env overrides of `geom_size` / `geom_rgba` show up in the image, and the whole
+call vmaps over envs.
 
 Frames: MuJoCo cameras look down their -z with +y up; the optical frame is x right, y down,
 z forward, so R_world_from_optical = cam_xmat @ diag(1, -1, -1).
@@ -25,6 +30,7 @@ import jax
 import jax.numpy as jp
 import mujoco
 from mujoco import mjx
+from mujoco.mjx._src import ray as mjx_ray  # ray_geom: one primitive's test, not exported by mjx
 import numpy as np
 
 from envs.stretch_constants import D405_INTRINSICS_640x480  # (fx, fy, cx, cy), the original's
@@ -33,6 +39,12 @@ D405_SIZE = (480, 640)  # (height, width)
 _OPTICAL_FROM_MUJOCO_CAM = np.diag([1.0, -1.0, -1.0]).astype(np.float32)
 _MESH_TYPE = int(mujoco.mjtGeom.mjGEOM_MESH)
 _CYLINDER_TYPE = int(mujoco.mjtGeom.mjGEOM_CYLINDER)
+_BOX_TYPE = int(mujoco.mjtGeom.mjGEOM_BOX)
+# The types `mjx.ray_geom` intersects, in `mjx.ray`'s order, so that equal distances pick the same
+# geom as there.
+_PRIMITIVE_TYPES = tuple(int(t) for t in (
+    mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE,
+    mujoco.mjtGeom.mjGEOM_ELLIPSOID, mujoco.mjtGeom.mjGEOM_BOX))
 DEFAULT_AMBIENT = 0.35  # the shade of a surface seen edge-on, which the headlight does not reach
 
 
@@ -93,6 +105,33 @@ def pixel_rays(intrinsics: np.ndarray, height: int, width: int) -> np.ndarray:
   v, u = np.mgrid[0:height, 0:width].astype(np.float64)
   rays = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1)
   return rays.reshape(-1, 3).astype(np.float32)
+
+
+def _to_local(xmat, xpos, origin, dirs):
+  """A ray origin (3,) and directions (R, 3) in the frames of geoms at (G, 3, 3) xmat and (G, 3)
+  xpos, per component: the origin's three (G,) and the directions' three (R, G), R^T (p - x) and
+  R^T v as products and sums (no dot, no reduction), so that XLA fuses them into the
+  intersection tests (module docstring)."""
+  rotate = lambda v, i: v[0] * xmat[:, 0, i] + v[1] * xmat[:, 1, i] + v[2] * xmat[:, 2, i]
+  rel = [(origin - xpos)[:, j] for j in range(3)]
+  directions = [dirs[:, j:j + 1] for j in range(3)]
+  return (tuple(rotate(rel, i) for i in range(3)),
+          tuple(rotate(directions, i) for i in range(3)))
+
+
+def _ray_boxes(size, pnt, vec):
+  """Ray parameters of the first hit on a batch of boxes in their local frames (inf = miss), as
+  MJX's box test computes them, written out face by face with no gathers or reductions so that
+  XLA fuses it with `_to_local`. size: (G, 3) half-sizes; pnt: three (G,), vec: three (R, G)."""
+  safe = lambda den: den + mujoco.mjMINVAL * (den == 0)  # mjx.math.safe_div's denominator
+  nearest = jp.inf
+  for axis, (j, k) in ((0, (1, 2)), (1, (0, 2)), (2, (0, 1))):
+    for x in ((size[:, axis] - pnt[axis]) / safe(vec[axis]),
+              -((size[:, axis] + pnt[axis]) / safe(vec[axis]))):
+      valid = ((jp.abs(pnt[j] + x * vec[j]) <= size[:, j])
+               & (jp.abs(pnt[k] + x * vec[k]) <= size[:, k]) & (x >= 0))
+      nearest = jp.minimum(nearest, jp.where(valid, x, jp.inf))
+  return nearest
 
 
 def _ray_cylinders(size, pnt, vec):
@@ -200,6 +239,12 @@ class RayCamera:
     if self._geomgroup:
       visible &= np.asarray(self._geomgroup, bool)[np.clip(mj_model.geom_group, 0, 5)]
     self._cylinders = np.nonzero(visible & (mj_model.geom_type == _CYLINDER_TYPE))[0]
+    self._primitives = [(t, np.nonzero(visible & (mj_model.geom_type == t))[0])
+                        for t in _PRIMITIVE_TYPES]
+    self._primitives = [(t, ids) for t, ids in self._primitives if ids.size]
+    # mujoco-mjx releases before ray_geom cast every ray through mjx.ray.
+    self._through_mjx_ray = (bool(np.any(visible & (mj_model.geom_type == _MESH_TYPE)))
+                             or not hasattr(mjx_ray, "ray_geom"))
     self._geom_type = np.asarray(mj_model.geom_type, np.int32)
     self._geom_matid = np.asarray(mj_model.geom_matid, np.int32)
 
@@ -233,19 +278,12 @@ class RayCamera:
   # --------------------------------------------------------------------------------- render --
   def _cast(self, m: mjx.Model, d: mjx.Data, origin, dirs):
     """Nearest hit (t, geom id) per world ray; t = inf and id = -1 on a miss."""
-    # mjx.ray handles every type but cylinders; its -1 miss becomes inf. It indexes mat_rgba by
-    # geom_matid even where the id is -1, which fails on a model without materials: give it one
-    # row (never used by a real geom).
-    if m.mat_rgba.shape[0] == 0:
-      m = m.replace(mat_rgba=jp.ones((1, 4), jp.float32))
-    dist, geom = jax.vmap(lambda v: mjx.ray(m, d, origin, v, self._geomgroup, True,
-                                            self._exclude))(dirs)
-    dist = jp.where(geom >= 0, dist, jp.inf)
+    cast = self._cast_mjx if self._through_mjx_ray else self._cast_primitives
+    dist, geom = cast(m, d, origin, dirs)
     if self._cylinders.size:
       ids = self._cylinders
-      rot = d.geom_xmat[ids]                      # (C, 3, 3)
-      local_origin = jp.einsum("cji,cj->ci", rot, origin - d.geom_xpos[ids])
-      local_dirs = jp.einsum("cji,rj->rci", rot, dirs)  # (R, C, 3)
+      local_origin, local_dirs = map(lambda c: jp.stack(c, -1), _to_local(
+          d.geom_xmat[ids], d.geom_xpos[ids], origin, dirs))
       alpha_ok = self._alpha(m)[ids] > 0
       t = jax.vmap(lambda v: _ray_cylinders(m.geom_size[ids], local_origin, v))(local_dirs)
       t = jp.where(alpha_ok[None], t, jp.inf)
@@ -255,6 +293,39 @@ class RayCamera:
       dist = jp.where(closer, t_cyl, dist)
       geom = jp.where(closer, jp.asarray(ids)[best], geom)
     return dist, geom
+
+  def _cast_primitives(self, m: mjx.Model, d: mjx.Data, origin, dirs):
+    """What `_cast_mjx` returns on a scene without meshes, from `ray_geom` per type."""
+    alpha_ok = self._alpha(m) != 0  # mjx.ray's test, of the material's alpha where there is one
+    dist = jp.full(dirs.shape[:1], jp.inf)
+    geom = jp.full(dirs.shape[:1], -1, jp.int32)
+    # The nearest of each type, then of the types in order (a running minimum, not one argmin
+    # over a concatenation: XLA would write the (rays, geoms) distances out for it).
+    for geom_type, ids in self._primitives:
+      local_origin, local_dirs = _to_local(d.geom_xmat[ids], d.geom_xpos[ids], origin, dirs)
+      if geom_type == _BOX_TYPE:
+        t = _ray_boxes(m.geom_size[ids], local_origin, local_dirs)
+      else:
+        test = jax.vmap(lambda s, p, v, t=geom_type: mjx_ray.ray_geom(s, p, v, t))  # over geoms
+        t = jax.vmap(test, in_axes=(None, None, 0))(m.geom_size[ids], jp.stack(local_origin, -1),
+                                                    jp.stack(local_dirs, -1))
+      t = jp.where(alpha_ok[ids][None], t, jp.inf)
+      nearest = jp.argmin(t, axis=1)
+      t_type = jp.min(t, axis=1)
+      closer = t_type < dist  # ties keep the earlier type's geom, as argmin over them all
+      dist = jp.where(closer, t_type, dist)
+      geom = jp.where(closer, jp.asarray(ids, jp.int32)[nearest], geom)
+    return dist, geom
+
+  def _cast_mjx(self, m: mjx.Model, d: mjx.Data, origin, dirs):
+    """Nearest hit (t, geom id) per world ray from `mjx.ray` (every type but cylinders)."""
+    # mjx.ray indexes mat_rgba by geom_matid even where the id is -1, which fails on a model
+    # without materials: give it one row (never used by a real geom). Its -1 miss becomes inf.
+    if m.mat_rgba.shape[0] == 0:
+      m = m.replace(mat_rgba=jp.ones((1, 4), jp.float32))
+    dist, geom = jax.vmap(lambda v: mjx.ray(m, d, origin, v, self._geomgroup, True,
+                                            self._exclude))(dirs)
+    return jp.where(geom >= 0, dist, jp.inf), geom
 
   def _rgba(self, m: mjx.Model) -> jax.Array:
     """(ngeom, 4) colours: the material's where a geom has one (as MuJoCo draws it)."""

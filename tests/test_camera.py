@@ -206,3 +206,25 @@ def test_video_frames_and_mp4(scene, tmp_path):
   assert len(back) == 3 and back[0].shape == (48, 64, 3)
   with pytest.raises(ValueError, match="uint8"):
     video.write_mp4(str(tmp_path / "bad.mp4"), [np.zeros((4, 4, 3), np.float32)])
+
+
+def test_primitive_caster_matches_mjx_ray():
+  """Without meshes the camera casts with MJX's ray_geom in the geoms' frames; mjx.ray, which it
+  replaces there, must find the same geom and distance for every ray."""
+  xml = SCENE.read_text().replace('type="mesh" mesh="wedge"', 'type="box" size="0.025 0.025 0.02"')
+  mj_model = mujoco.MjModel.from_xml_string(xml)
+  mj_data = mujoco.MjData(mj_model)
+  mujoco.mj_forward(mj_model, mj_data)
+  cam = camera_lib.RayCamera(mj_model, "d405", HEIGHT, WIDTH)
+  assert not cam._through_mjx_ray  # pylint: disable=protected-access
+  mx, dx = mjx.put_model(mj_model), mjx.put_data(mj_model, mj_data)
+  origin, rot = cam.camera_pose(dx)
+  dirs = jp.asarray(cam._rays) @ rot.T  # pylint: disable=protected-access
+  cast = lambda f: tuple(map(np.asarray, jax.jit(f)(mx, dx, origin, dirs)))
+  t_ours, id_ours = cast(cam._cast_primitives)  # pylint: disable=protected-access
+  t_mjx, id_mjx = cast(cam._cast_mjx)  # pylint: disable=protected-access
+  # mjx.ray skips cylinders (the camera's own intersector adds them in both paths): here every
+  # ray that mjx.ray misses, the primitive caster misses too.
+  assert (id_mjx >= 0).mean() > 0.9
+  np.testing.assert_array_equal(id_ours, id_mjx)
+  np.testing.assert_allclose(t_ours, t_mjx, rtol=1e-5)
