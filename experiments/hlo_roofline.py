@@ -425,9 +425,11 @@ def category_rows(kernel_list, bandwidth: float, matmul_rate: float,
           for c, (n, t, b) in sorted(by.items(), key=lambda kv: -kv[1][1])]
 
 
-def top_rows(kernel_list, bandwidth: float, matmul_rate: float, n: int) -> list:
-  """[kernel, kind, launches, MB, GFLOP, us each, ms per step, bound, category, model scope] of
-  the `n` kernels with the most roofline time per step."""
+def top_rows(kernel_list, bandwidth: float, matmul_rate: float, n: int, scope=None) -> list:
+  """[kernel, kind, launches, MB, GFLOP, us each, ms per step, bound, category, scope] of the `n`
+  kernels with the most roofline time per step; `scope(op_name)` names where a kernel comes from
+  (default: its model scope)."""
+  scope = scope or device_profile.scope
   ranked = sorted(kernel_list, key=lambda k: -seconds(k, bandwidth, matmul_rate) * k.launches)
   rows = []
   for k in ranked[:n]:
@@ -435,5 +437,5 @@ def top_rows(kernel_list, bandwidth: float, matmul_rate: float, n: int) -> list:
     bound = "compute" if k.flops / matmul_rate > k.bytes / bandwidth else "memory"
     rows.append([k.name, k.kind, k.launches, f"{k.bytes / 1e6:.1f}", f"{k.flops / 1e9:.1f}",
                  f"{t * 1e6:.1f}", f"{t * k.launches * 1e3:.2f}", bound, k.category,
-                 device_profile.scope(k.op_name) if k.op_name else "(no op_name)"])
+                 scope(k.op_name) if k.op_name else "(no op_name)"])
   return rows

@@ -19,7 +19,7 @@
 # (ignored; carry it, 12 MB). Runs 15 and 16 time what the deviceless compile of experiments/
 # gpu_cost.py predicts (lean backward, cuDNN attention, blocks not scanned); with run 13 they fit
 # one call: `13,15,16`, and with under about 450 s of device time left, `16,13`. Run 3 now
-# times batches 4096-16384, where gpu_cost_physics.py predicts the 1M target is crossed: `16,3`.
+# times batches 4096-16384, where gpu_cost_sim.py predicts the 1M target is crossed: `16,3`.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}

@@ -227,8 +227,8 @@ def test_a_loop_without_a_trip_count_runs_the_trips_given():
 
 
 def test_batched_solves_flops_bytes_and_physics_stages():
-  from experiments import gpu_cost_physics
-  k = _by_name(hlo_roofline.kernels(_SOLVE_MODULE, categorize=gpu_cost_physics.physics_category))
+  from experiments import gpu_cost_sim
+  k = _by_name(hlo_roofline.kernels(_SOLVE_MODULE, categorize=gpu_cost_sim.physics_category))
   assert k["cholesky"].kind == "solve (cusolver_potrf_ffi)"
   assert k["solve"].kind == "solve (__cublas$triangularSolve)"
   assert not hlo_roofline.is_matmul(k["solve"].kind)
@@ -256,8 +256,8 @@ def test_batched_solves_flops_bytes_and_physics_stages():
     ("", "copies and loop counters (XLA's, no op_name)"),
 ])
 def test_physics_stages_from_mjx_op_names(op_name, stage):
-  from experiments import gpu_cost_physics
-  assert gpu_cost_physics.physics_category("kLoop fusion", "f", op_name, False) == stage
+  from experiments import gpu_cost_sim
+  assert gpu_cost_sim.physics_category("kLoop fusion", "f", op_name, False) == stage
 
 
 def test_the_h200_target_is_the_h100_chip_at_its_bandwidth():

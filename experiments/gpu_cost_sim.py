@@ -1,0 +1,216 @@
+r"""The simulator's GPU cost, predicted on a CPU-only host: bench_physics's program (one env-step
+of `Command.hold`, `EnvConfig.substeps` MJX physics steps) and bench_rollout's render stage
+(`jax.vmap(env.observe)`) compiled for an H100 or H200 without one, and a roofline of every
+kernel they launch, the physics by MJX stage.
+
+The compile is gpu_cost's (XLA's GPU compiler from jax's CUDA plugin; the same two wheels):
+
+  python experiments/gpu_cost_sim.py --batches=4096,8192 --solvers=6:6,6:4 --target=H200
+  python experiments/gpu_cost_sim.py --programs=render --batches=4096 --image_size=112 --top=6
+
+About 2.5 minutes per (batch, solver) physics program on 2 CPU cores, 15-90 s per render. At
+main of 2026-12-21 the first prints, per env-step: batch 4096 at 6:6, 14,748 launches, 79.0 GB,
+41.8 ms, 1.18M physics steps/s predicted; 8192, 72.3 ms, 1.36M; 6:4 1.14x faster at each batch.
+The second: 58 launches, 56.8 GB, 38.2 ms per frame of the batch (PERF.md, simulator section).
+
+MuJoCo's constraint solver is a `while_loop` that stops when every env of the batch has converged,
+so XLA knows no trip count for it; it is priced at its cap (`EnvConfig.solver_iterations`, or
+`--solver_trips`), as bench_physics finds a large batch runs it. Its line search has a known
+count (`ls_iterations`: batched, every iteration runs).
+
+Physics is fp32 throughout, so FLOPs are priced at the card's fp32 rate (67 TFLOP/s); they are
+small beside the bytes. The launches are not: one env-step launches about 15,000 kernels. Two
+measured physics-only rates, each against the program of its commit compiled here, fix the two
+costs of the model, ms = roofline ms at (efficiency x datasheet bandwidth) + launches x launch_us:
+
+  commit   batch  H200 measured        roofline ms at 4.8 TB/s  launches  (PERF.md)
+  c6fa961  1024   54.8 ms (224k/s)     23.9                     14,370    closed loop, 2026-12-15
+  9d47ae1  4096   88.4 ms (556k/s)     42.1                     15,113    closed loop, 2026-12-17
+
+so kernels reach 55% of the datasheet bandwidth (1.81x their roofline time) and a launch costs
+0.80 us on top: XLA captures runs of kernels in CUDA graphs (command buffers) on the card, so a
+launch costs less than a stream launch's 2-4 us. (Kernels at their roofline would need 3.06 us
+per launch for the second row and then overshoot the first by 1.24x.) Under jax.profiler XLA
+turns the graphs off, so a trace's gaps are larger than an untraced run's.
+
+The render's kernels are further from their roofline: at 9d47ae1 its batch-4096 112 px frame
+(162 GB, 70 launches) measured 110.2 ms on the H200 against 33.8 ms of roofline, so
+`--render_efficiency` is 0.31.
+"""
+import pathlib
+import sys
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+from experiments import gpu_cost  # noqa: E402  (no jax import: the environment comes first)
+
+from absl import app  # noqa: E402
+from absl import flags  # noqa: E402
+
+from experiments import bench_common as bc  # noqa: E402
+from experiments import hlo_roofline  # noqa: E402
+
+# Where in an MJX op_name a kernel's stage shows (mjx.step -> forward -> fwd_position, ...,
+# solve, then the integrator), first match first: the line search is inside the solver's loop.
+PHYSICS_STAGES = (
+    ("/solve/while/body/while/", "constraint solver: line search"),
+    ("/solve/while/", "constraint solver: Newton iterations (Hessian, Cholesky, solve)"),
+    ("/solve/", "constraint solver: setup"),
+    ("/fwd_position/", "fwd_position: kinematics, inertia, collision, constraint rows"),
+    ("/fwd_velocity/", "fwd_velocity: velocities, bias forces, damping"),
+    ("/fwd_actuation/", "fwd_actuation and fwd_acceleration"),
+    ("/fwd_acceleration/", "fwd_actuation and fwd_acceleration"),
+    ("/implicit/", "integrator"),
+    ("/euler/", "integrator"),
+    ("/cond/branch", "sensors (the last physics step's forward pass)"),
+)
+
+
+def physics_category(kind: str, name: str, op_name: str, zero_init: bool) -> str:
+  """The MJX stage of a physics program's kernel (`hlo_roofline.kernels(categorize=...)`)."""
+  del name
+  for where, category in PHYSICS_STAGES:
+    if where in op_name:
+      return category
+  if zero_init:
+    return "zero-init of scan stacks and accumulators"
+  if not op_name:
+    return "copies and loop counters (XLA's, no op_name)"
+  return "outside MuJoCo (the env's controls, health checks)"
+
+
+def compile_physics(env, batch: int, target):
+  """(the optimised HLO text, temp bytes) of one env-step of `batch` envs, for `target`."""
+  import jax
+  from jax.sharding import NamedSharding, PartitionSpec
+  sharding = NamedSharding(gpu_cost.target_mesh(target, "envs"), PartitionSpec())
+  program = jax.jit(bc.hold_physics_program(env, 1), in_shardings=sharding,
+                    out_shardings=sharding)
+  compiled = program.lower(gpu_cost.placed(_abstract_states(env, batch), sharding)).compile()
+  return compiled.as_text(), float(compiled.memory_analysis().temp_size_in_bytes)
+
+
+def compile_render(env, batch: int, target):
+  """(the optimised HLO text, temp bytes) of one RGB-D frame of `batch` envs, for `target`."""
+  import jax
+  from jax.sharding import NamedSharding, PartitionSpec
+  sharding = NamedSharding(gpu_cost.target_mesh(target, "envs"), PartitionSpec())
+  program = jax.jit(jax.vmap(env.observe), in_shardings=sharding, out_shardings=sharding)
+  compiled = program.lower(gpu_cost.placed(_abstract_states(env, batch), sharding)).compile()
+  return compiled.as_text(), float(compiled.memory_analysis().temp_size_in_bytes)
+
+
+def _abstract_states(env, batch: int):
+  import jax
+  import jax.numpy as jp
+  import numpy as np
+
+  from envs import env as env_lib
+  return jax.eval_shape(lambda: jax.vmap(env.reset)(
+      env_lib.episode_rngs(0, np.arange(batch)), jp.zeros(batch, jp.int32),
+      jp.zeros(batch, jp.int32)))
+
+
+def _define_flags():
+  """Flags live here, not at import: tests import this module beside other scripts' flags."""
+  flags.DEFINE_list("programs", ["physics"], "physics (one env-step), render (one frame)")
+  flags.DEFINE_list("batches", ["4096", "8192"], "env batch sizes")
+  flags.DEFINE_integer("image_size", 112, "render size (square), for --programs=render")
+  flags.DEFINE_float("render_efficiency", 0.31, "fraction of the bandwidth the render's kernels "
+                     "reach (calibrated above)")
+  flags.DEFINE_list("solvers", ["6:6", "6:4"], "iterations:ls_iterations pairs")
+  flags.DEFINE_integer("solver_trips", None, "trips priced for the constraint solver's loop "
+                       "(default: its iteration cap)")
+  flags.DEFINE_enum("target", "H100", list(gpu_cost.TARGETS), "the GPU compiled for")
+  flags.DEFINE_float("bandwidth", None, "memory bandwidth, B/s (default: the target's)")
+  flags.DEFINE_float("fp32_rate", 6.7e13, "fp32 FLOP/s (H100/H200 SXM datasheet)")
+  flags.DEFINE_float("bandwidth_efficiency", 0.55, "fraction of the bandwidth kernels reach "
+                     "(calibrated above)")
+  flags.DEFINE_float("launch_us", 0.80, "cost per kernel launch, us (calibrated above)")
+  flags.DEFINE_integer("top", 0, "also print the N kernels with the most time")
+
+
+def _jax_scope(op_name: str) -> str:
+  """An op_name without jit's, vmap's and loops' wrappers: 'forward/solve/reduce_sum'."""
+  wrappers = ("while", "body", "closed_call", "cond")
+  parts = [p for p in op_name.split("/")
+           if p not in wrappers and not p.startswith(("jit(", "vmap(", "branch_"))]
+  return "/".join(parts[-4:])
+
+
+def _print_program(title, kernels, bandwidth, rate, launch, top, categorized):
+  s = hlo_roofline.summary(kernels, bandwidth, rate, launch)
+  print(f"\n{title}: {s['launches']} launches, {s['bytes'] / 1e9:.1f} GB, "
+        f"{s['seconds'] * 1e3:.1f} ms at that bandwidth, {s['with_overhead'] * 1e3:.1f} ms with "
+        "launches", flush=True)
+  if categorized:
+    print(bc.markdown_table(["stage", "launches", "ms with launches", "GB", "share"],
+                            hlo_roofline.category_rows(kernels, bandwidth, rate, launch)))
+  if top:
+    print(bc.markdown_table(["kernel", "kind", "launches", "MB", "GFLOP", "us each", "ms/step",
+                             "bound", "stage", "scope"],
+                            hlo_roofline.top_rows(kernels, bandwidth, rate, top, _jax_scope)))
+  return s
+
+
+def main(argv):
+  del argv
+  opts = flags.FLAGS
+  gpu_cost.check_cuda_plugin()
+  gpu_cost.configure_environment()
+  from envs import mujoco_c  # pylint: disable=g-import-not-at-top  (imports jax)
+  try:
+    solvers = bc.parse_solvers(opts.solvers)
+  except ValueError as e:
+    raise app.UsageError(f"--solvers: {e}") from e
+  unknown = set(opts.programs) - {"physics", "render"}
+  if unknown:
+    raise app.UsageError(f"--programs: {sorted(unknown)} (known: physics, render)")
+  target = gpu_cost.TARGETS[opts.target]
+  datasheet, rate = opts.bandwidth or target.bandwidth, opts.fp32_rate
+  launch = opts.launch_us * 1e-6
+  efficiency = {"physics": opts.bandwidth_efficiency, "render": opts.render_efficiency}
+  print(f"{opts.target} deviceless; per kernel, the roofline at a share of {datasheet:.3g} B/s "
+        f"(physics {efficiency['physics']:.0%}, render {efficiency['render']:.0%}) and "
+        f"{rate:.3g} FLOP/s, plus {opts.launch_us:g} us per launch", flush=True)
+  rows = []
+  for program in opts.programs:
+    bandwidth = datasheet * efficiency[program]
+    pairs = solvers if program == "physics" else [None]
+    for pair in pairs:
+      for batch in map(int, opts.batches):
+        start = time.perf_counter()
+        if program == "physics":
+          iterations, ls_iterations = pair
+          env = mujoco_c.engine_env("jax", batch, image_height=16, image_width=16,
+                                    solver_iterations=iterations, ls_iterations=ls_iterations)
+          trips = opts.solver_trips or iterations
+          hlo, temp = compile_physics(env, batch, target)
+          kernels = hlo_roofline.kernels(hlo, unknown_trips=trips, categorize=physics_category)
+          label, steps = f"{iterations}:{ls_iterations}", batch * env.config.substeps
+          title = f"physics, batch {batch}, solver {label} priced at {trips} trips, per env-step"
+        else:
+          env = mujoco_c.engine_env("jax", batch, image_height=opts.image_size,
+                                    image_width=opts.image_size)
+          hlo, temp = compile_render(env, batch, target)
+          kernels = hlo_roofline.kernels(hlo, categorize=lambda *_: "render")
+          label, steps = f"{opts.image_size} px", batch
+          title = f"render, batch {batch}, {label}, per frame of the batch"
+        title += f" (compiled in {time.perf_counter() - start:.0f} s)"
+        s = _print_program(title, kernels, bandwidth, rate, launch, opts.top,
+                           program == "physics")
+        ms = s["with_overhead"] * 1e3
+        rows.append([program, batch, label, s["launches"], f"{s['bytes'] / 1e9:.1f}",
+                     f"{s['seconds'] * 1e3:.1f}", f"{ms:.1f}",
+                     f"{100 * (1 - s['seconds'] * 1e3 / ms):.0f}%",
+                     f"{steps / (ms * 1e-3):,.0f}", f"{temp / 1e9:.2f}"])
+  print(f"\nCompiled for the {opts.target}; physics per env-step (predicted rate: physics "
+        "steps/s), render per frame of the batch (predicted rate: frames/s)")
+  print(bc.markdown_table(["program", "batch", "solver / size", "launches", "GB moved",
+                           "kernels ms", "ms with launches", "launch share", "predicted rate",
+                           "temp GB"], rows))
+
+
+if __name__ == "__main__":
+  _define_flags()
+  app.run(main)
