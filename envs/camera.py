@@ -10,9 +10,9 @@ face by face) and cylinders (which `mjx.ray` skips silently); the nearest hit wi
 the geoms' frames is written as products and sums: as a matrix product, which `mjx.ray` uses,
 XLA:GPU makes it a cuBLAS gemm with 3 as its inner size, whose (rays, geoms, 3) result is written,
 transposed and read back, and the box test's gathers keep it from fusing: together 2/3 of the
-render's memory traffic at batch 4096 (PERF.md). A scene with visible meshes
-goes through `mjx.ray` (rays x triangles), so keep meshes coarse. The cost is rays x geoms, so hide
-geoms the camera never needs with `geomgroup`. Everything is traced from the `mjx.Model` passed to
+render's memory traffic at batch 4096 (PERF.md). A scene with visible meshes goes through
+`mjx.ray` (rays x triangles), so keep meshes coarse. The cost is rays x geoms, so hide geoms the
+camera never needs with `geomgroup`. Everything is traced from the `mjx.Model` passed to
 `render`, so per-env overrides of `geom_size` / `geom_rgba` show up in the image, and the whole
 call vmaps over envs.
 
@@ -40,7 +40,7 @@ _OPTICAL_FROM_MUJOCO_CAM = np.diag([1.0, -1.0, -1.0]).astype(np.float32)
 _MESH_TYPE = int(mujoco.mjtGeom.mjGEOM_MESH)
 _CYLINDER_TYPE = int(mujoco.mjtGeom.mjGEOM_CYLINDER)
 _BOX_TYPE = int(mujoco.mjtGeom.mjGEOM_BOX)
-# The types `mjx.ray_geom` intersects, in `mjx.ray`'s order, so that equal distances pick the same
+# The types MJX's `ray_geom` intersects, in `mjx.ray`'s order, so that equal distances pick the same
 # geom as there.
 _PRIMITIVE_TYPES = tuple(int(t) for t in (
     mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE,
