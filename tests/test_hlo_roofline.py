@@ -286,7 +286,10 @@ print(len(kernels), len(gemms), gemms[0].launches, gemms[0].flops)
 """
 
 
-@pytest.mark.skipif(not gpu_cost._importable("jax_cuda12_plugin"),  # pylint: disable=protected-access
+_HAS_CUDA_PLUGIN = gpu_cost._importable("jax_cuda12_plugin")  # pylint: disable=protected-access
+
+
+@pytest.mark.skipif(not _HAS_CUDA_PLUGIN,
                     reason="jax's CUDA plugin (gpu_cost's compiler) is not installed")
 def test_a_deviceless_compile_reads_back_as_kernels():
   import subprocess
@@ -296,3 +299,12 @@ def test_a_deviceless_compile_reads_back_as_kernels():
                        capture_output=True, text=True, timeout=300, check=True).stdout.split()
   # The loop's matmul: one cuBLAS gemm launched 3 times, 2 * 64 * 32 * 32 FLOPs each.
   assert int(out[-3]) == 1 and int(out[-2]) == 3 and float(out[-1]) == 2 * 64 * 32 * 32
+
+
+def test_sim_scope_drops_jit_vmap_and_loop_wrappers():
+  from experiments import gpu_cost_sim
+  name = ("jit(physics)/while/body/closed_call/vmap()/while/body/closed_call/forward/solve/while/"
+          "body/jit(_cho_solve)/triangular_solve")
+  scope = gpu_cost_sim._jax_scope  # pylint: disable=protected-access
+  assert scope(name) == "forward/solve/triangular_solve"
+  assert scope("jit(observe)/vmap(vmap())/cond/branch_1_fun/mul") == "mul"
