@@ -9,9 +9,9 @@ The compile is gpu_cost's (XLA's GPU compiler from jax's CUDA plugin; the same t
   python experiments/gpu_cost_sim.py --programs=render --batches=4096 --image_size=112 --top=6
 
 About 2.5 minutes per (batch, solver) physics program on 2 CPU cores, 15-90 s per render. At
-main of 2026-12-21 the first prints, per env-step: batch 4096 at 6:6, 14,748 launches, 79.0 GB,
-41.8 ms, 1.18M physics steps/s predicted; 8192, 72.3 ms, 1.36M; 6:4 1.14x faster at each batch.
-The second: 58 launches, 56.8 GB, 38.2 ms per frame of the batch (PERF.md, simulator section).
+main of 2026-12-21 the first prints, per env-step on the H200: batch 4096 at 6:6, 14,748
+launches, 79.0 GB, 27.2 ms, 1.81M physics steps/s predicted; 8192, 44.6 ms, 2.21M. The second:
+58 launches, 56.8 GB, 38.2 ms per frame of the batch (PERF.md, simulator section).
 
 MuJoCo's constraint solver is a `while_loop` that stops when every env of the batch has converged,
 so XLA knows no trip count for it; it is priced at its cap (`EnvConfig.solver_iterations`, or
@@ -19,19 +19,20 @@ so XLA knows no trip count for it; it is priced at its cap (`EnvConfig.solver_it
 count (`ls_iterations`: batched, every iteration runs).
 
 Physics is fp32 throughout, so FLOPs are priced at the card's fp32 rate (67 TFLOP/s); they are
-small beside the bytes. The launches are not: one env-step launches about 15,000 kernels. Two
-measured physics-only rates, each against the program of its commit compiled here, fix the two
-costs of the model, ms = roofline ms at (efficiency x datasheet bandwidth) + launches x launch_us:
+small beside the bytes. The launches are not: one env-step launches about 15,000 kernels. The
+model is ms = roofline ms at (efficiency x datasheet bandwidth) + launches x launch_us, and
+run 3 (PERF.md, simulator section) fixes its two costs on the current program: batch 4096 and
+8192 at 6:6 on an H100 (2026-12-21, jax 0.11.2 there) ran 34.6 and 59.5 ms per env-step, against
+23.6 and 47.4 ms of roofline here with 14,748 and 15,132 launches. So kernels reach 97% of the
+datasheet bandwidth and a launch costs 0.69 us: XLA runs each loop body's kernels as CUDA graphs
+(command buffers), cheaper per kernel than a stream launch's 2-4 us. The same run's 6:4 rows
+(1.52M and 1.73M physics steps/s) come out 7-9% under this model's 1.63M and 1.88M.
 
-  commit   batch  H200 measured        roofline ms at 4.8 TB/s  launches  (PERF.md)
-  c6fa961  1024   54.8 ms (224k/s)     23.9                     14,370    closed loop, 2026-12-15
-  9d47ae1  4096   88.4 ms (556k/s)     42.1                     15,113    closed loop, 2026-12-17
-
-so kernels reach 55% of the datasheet bandwidth (1.81x their roofline time) and a launch costs
-0.80 us on top: XLA captures runs of kernels in CUDA graphs (command buffers) on the card, so a
-launch costs less than a stream launch's 2-4 us. (Kernels at their roofline would need 3.06 us
-per launch for the second row and then overshoot the first by 1.24x.) Under jax.profiler XLA
-turns the graphs off, so a trace's gaps are larger than an untraced run's.
+Two older H200 measurements of older programs (c6fa961, batch 1024: 54.8 ms; 9d47ae1, batch
+4096: 88.4 ms, against 23.9 and 42.1 ms of roofline here) fit 55% and 0.80 us instead. That fit
+predicted 0.90M physics steps/s for the H100 at batch 4096, where 1.42M was measured; its launch
+cost agrees, its kernel efficiency does not, and which of the old programs' kernels ran slow is
+not known (they had a 49-dof tree and six free bodies).
 
 The render's kernels are further from their roofline: at 9d47ae1 its batch-4096 112 px frame
 (162 GB, 70 launches) measured 110.2 ms on the H200 against 33.8 ms of roofline, so
@@ -124,9 +125,9 @@ def _define_flags():
   flags.DEFINE_enum("target", "H100", list(gpu_cost.TARGETS), "the GPU compiled for")
   flags.DEFINE_float("bandwidth", None, "memory bandwidth, B/s (default: the target's)")
   flags.DEFINE_float("fp32_rate", 6.7e13, "fp32 FLOP/s (H100/H200 SXM datasheet)")
-  flags.DEFINE_float("bandwidth_efficiency", 0.55, "fraction of the bandwidth kernels reach "
-                     "(calibrated above)")
-  flags.DEFINE_float("launch_us", 0.80, "cost per kernel launch, us (calibrated above)")
+  flags.DEFINE_float("bandwidth_efficiency", 0.97, "fraction of the bandwidth the physics' "
+                     "kernels reach (calibrated above)")
+  flags.DEFINE_float("launch_us", 0.69, "cost per kernel launch, us (calibrated above)")
   flags.DEFINE_integer("top", 0, "also print the N kernels with the most time")
 
 

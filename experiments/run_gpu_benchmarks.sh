@@ -3,6 +3,8 @@
 # and with its whole log kept (stdout and stderr) in $OUT (default perf_logs/). From the root:
 #   OUT=perf_logs bash experiments/run_gpu_benchmarks.sh [first-run-number [last-run-number]]
 #   OUT=perf_logs bash experiments/run_gpu_benchmarks.sh 3,1     (a comma list: those runs, in that order)
+#   OUT=perf_logs bash experiments/run_gpu_benchmarks.sh 3 3     (one run alone: a lone number runs
+#                                                             from there to the last run)
 # Runs 1 and 3 (the two profiles the unmet targets need) fit one 10-minute device call, as do
 # runs 1-2; pass run numbers to go on from there in a later call. Run 10 is run 1 without the
 # cuDNN-attention rows, and run 11 is run 3 at batch 4096 only, each for a call with under 5
@@ -19,7 +21,7 @@
 # (ignored; carry it, 12 MB). Runs 15 and 16 time what the deviceless compile of experiments/
 # gpu_cost.py predicts (lean backward, cuDNN attention, blocks not scanned); with run 13 they fit
 # one call: `13,15,16`, and with under about 450 s of device time left, `16,13`. Run 3 now
-# times batches 4096-16384, where gpu_cost_sim.py predicts the 1M target is crossed: `16,3`.
+# times batches 4096-16384 (measured 2026-12-21 on an H100 up to 8192 in its 300 s: PERF.md).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
