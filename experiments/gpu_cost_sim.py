@@ -10,7 +10,7 @@ The compile is gpu_cost's (XLA's GPU compiler from jax's CUDA plugin; the same t
 
 About 2.5 minutes per (batch, solver) physics program on 2 CPU cores, 15-90 s per render. At
 main of 2026-12-21 the first prints, per env-step on the H200: batch 4096 at 6:6, 14,748
-launches, 79.0 GB, 27.2 ms, 1.81M physics steps/s predicted; 8192, 44.6 ms, 2.21M. The second:
+launches, 79.0 GB, 27.1 ms, 1.81M physics steps/s predicted; 8192, 44.6 ms, 2.21M. The second:
 58 launches, 56.8 GB, 38.2 ms per frame of the batch (PERF.md, simulator section).
 
 MuJoCo's constraint solver is a `while_loop` that stops when every env of the batch has converged,
@@ -80,24 +80,14 @@ def physics_category(kind: str, name: str, op_name: str, zero_init: bool) -> str
   return "outside MuJoCo (the env's controls, health checks)"
 
 
-def compile_physics(env, batch: int, target):
-  """(the optimised HLO text, temp bytes) of one env-step of `batch` envs, for `target`."""
+def compile_env_program(program, env, batch: int, target):
+  """(the optimised HLO text, temp bytes) of `program` (a function of a batch of `batch` env
+  states: `bc.hold_physics_program(env, 1)`, `jax.vmap(env.observe)`), compiled for `target`."""
   import jax
   from jax.sharding import NamedSharding, PartitionSpec
   sharding = NamedSharding(gpu_cost.target_mesh(target, "envs"), PartitionSpec())
-  program = jax.jit(bc.hold_physics_program(env, 1), in_shardings=sharding,
-                    out_shardings=sharding)
-  compiled = program.lower(gpu_cost.placed(_abstract_states(env, batch), sharding)).compile()
-  return compiled.as_text(), float(compiled.memory_analysis().temp_size_in_bytes)
-
-
-def compile_render(env, batch: int, target):
-  """(the optimised HLO text, temp bytes) of one RGB-D frame of `batch` envs, for `target`."""
-  import jax
-  from jax.sharding import NamedSharding, PartitionSpec
-  sharding = NamedSharding(gpu_cost.target_mesh(target, "envs"), PartitionSpec())
-  program = jax.jit(jax.vmap(env.observe), in_shardings=sharding, out_shardings=sharding)
-  compiled = program.lower(gpu_cost.placed(_abstract_states(env, batch), sharding)).compile()
+  compiled = jax.jit(program, in_shardings=sharding, out_shardings=sharding).lower(
+      gpu_cost.placed(_abstract_states(env, batch), sharding)).compile()
   return compiled.as_text(), float(compiled.memory_analysis().temp_size_in_bytes)
 
 
@@ -159,7 +149,9 @@ def main(argv):
   opts = flags.FLAGS
   gpu_cost.check_cuda_plugin()
   gpu_cost.configure_environment()
-  from envs import mujoco_c  # pylint: disable=g-import-not-at-top  (imports jax)
+  import jax  # pylint: disable=g-import-not-at-top  (after the environment is set)
+
+  from envs import mujoco_c  # pylint: disable=g-import-not-at-top
   try:
     solvers = bc.parse_solvers(opts.solvers)
   except ValueError as e:
@@ -186,14 +178,14 @@ def main(argv):
           env = mujoco_c.engine_env("jax", batch, image_height=16, image_width=16,
                                     solver_iterations=iterations, ls_iterations=ls_iterations)
           trips = opts.solver_trips or iterations
-          hlo, temp = compile_physics(env, batch, target)
+          hlo, temp = compile_env_program(bc.hold_physics_program(env, 1), env, batch, target)
           kernels = hlo_roofline.kernels(hlo, unknown_trips=trips, categorize=physics_category)
           label, steps = f"{iterations}:{ls_iterations}", batch * env.config.substeps
           title = f"physics, batch {batch}, solver {label} priced at {trips} trips, per env-step"
         else:
           env = mujoco_c.engine_env("jax", batch, image_height=opts.image_size,
                                     image_width=opts.image_size)
-          hlo, temp = compile_render(env, batch, target)
+          hlo, temp = compile_env_program(jax.vmap(env.observe), env, batch, target)
           kernels = hlo_roofline.kernels(hlo, categorize=lambda *_: "render")
           label, steps = f"{opts.image_size} px", batch
           title = f"render, batch {batch}, {label}, per frame of the batch"
