@@ -20,8 +20,11 @@
 # the device host's cores) reads the 224 px dataset of bench_input's docstring from runs/data224
 # (ignored; carry it, 12 MB). Runs 15 and 16 time what the deviceless compile of experiments/
 # gpu_cost.py predicts (lean backward, cuDNN attention, blocks not scanned); with run 13 they fit
-# one call: `13,15,16`, and with under about 450 s of device time left, `16,13`. Run 3 now
-# times batches 4096-16384 (measured 2026-12-21 on an H100 up to 8192 in its 300 s: PERF.md).
+# one call: `13,15,16`. Run 3 now times batches 4096-16384 (measured 2026-12-21 on an H100 up to
+# 8192 in its 300 s: PERF.md). Runs 2 and 16 ran out of time under 200 s on a fresh H100 (its
+# first unscanned ViT-L compile took about 4 minutes); their limits are now 330 and 420 s. Run 17
+# (batch 192) needs more than an H100's memory (PERF.md): run it on nvidia-h200. Run 18 times the
+# decoders' matmul convolutions against cuDNN's in the unscanned step.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -33,7 +36,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$out/card.txt"
 date -u >> "$out/card.txt"
 runs=(
   "300 train_profile python3 -m experiments.bench_train --batches=64 --dtypes=bfloat16 --attention=xla,cudnn --conv_impls=lax,matmul --scan_blocks --notorch --profile_batches=64"
-  "200 rollout_bf16 python3 experiments/bench_rollout.py --image_sizes=112 --batches=4096 --profile_batches=4096 --trace_batches=4096 --dtype=bfloat16 --conv_impl=matmul"
+  "330 rollout_bf16 python3 experiments/bench_rollout.py --image_sizes=112 --batches=4096 --profile_batches=4096 --trace_batches=4096 --dtype=bfloat16 --conv_impl=matmul"
   "300 physics_solvers python3 experiments/bench_physics.py --batches=4096,8192,16384 --solvers=6:6,6:4 --trace_batches=4096"
   "360 train_remat python3 -m experiments.bench_train --batches=96,192 --dtypes=bfloat16 --scan_blocks --remat --remat_policies=dots,nothing --notorch"
   "200 sim_caps python3 experiments/bench_sim.py --batches=1024,4096 --steps=100"
@@ -47,8 +50,9 @@ runs=(
   "130 physics_profile_min python3 experiments/bench_physics.py --batches=4096 --solvers=6:6 --trace_batches=4096 --repeats=2"
   "200 input_workers python3 -m experiments.bench_input --data_dir=runs/data224/forcesight_sim/1.0.0 --batch_size=96 --worker_processes=0,4,8 --threads=1,4,8 --device_prefetch=2 --batches=10"
   "220 train_lean python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=xla,cudnn --lean_backward=true,false --scan_blocks --notorch --steps=5 --warmup=1"
-  "200 train_unscanned python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --notorch --steps=5 --warmup=1 --profile_batches=96"
+  "420 train_unscanned python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --notorch --steps=5 --warmup=1 --profile_batches=96"
   "240 train_unscanned_192 python3 -m experiments.bench_train --batches=192 --dtypes=bfloat16 --attention=cudnn --notorch --steps=5 --warmup=1"
+  "480 train_unscanned_convs python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=lax,matmul --notorch --steps=5 --warmup=1"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"
