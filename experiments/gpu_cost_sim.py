@@ -1,12 +1,14 @@
-r"""The simulator's GPU cost, predicted on a CPU-only host: bench_physics's program (one env-step
-of `Command.hold`, `EnvConfig.substeps` MJX physics steps) and bench_rollout's render stage
-(`jax.vmap(env.observe)`) compiled for an H100 or H200 without one, and a roofline of every
-kernel they launch, the physics by MJX stage.
+r"""The closed loop's GPU cost, predicted on a CPU-only host: bench_physics's program (one env-step
+of `Command.hold`, `EnvConfig.substeps` MJX physics steps), bench_rollout's render stage
+(`jax.vmap(env.observe)`) and its model stage (the rollout's policy: preprocessing, the model,
+the goal's decode) compiled for an H100 or H200 without one, and a roofline of every kernel they
+launch, the physics by MJX stage and the model by module.
 
 The compile is gpu_cost's (XLA's GPU compiler from jax's CUDA plugin; the same two wheels):
 
   python experiments/gpu_cost_sim.py --batches=4096,8192 --solvers=6:6,6:4 --target=H200
   python experiments/gpu_cost_sim.py --programs=render --batches=4096 --image_size=112 --top=6
+  python experiments/gpu_cost_sim.py --programs=model --batches=4096 --conv_impl=lax,matmul
 
 About 2.5 minutes per (batch, solver) physics program on 2 CPU cores, 15-90 s per render. At
 main of 2026-12-21 the first prints, per env-step on the H200: batch 4096 at 6:6, 14,748
@@ -37,6 +39,11 @@ not known (they had a 49-dof tree and six free bodies).
 The render's kernels are further from their roofline: at 9d47ae1 its batch-4096 112 px frame
 (162 GB, 70 launches) measured 110.2 ms on the H200 against 33.8 ms of roofline, so
 `--render_efficiency` is 0.31.
+
+The model stage (`small`, bf16, 112 px) at batch 4096 measured 94.0 ms on an H100 with matmul
+convolutions (2026-12-21, main at 3d53045), against 71.3 ms of roofline and 709 launches here,
+so `--model_efficiency` is 0.76 (with 0.69 us per launch). A model program compiles in about
+10 s, after 1-2 minutes of setup.
 """
 import pathlib
 import sys
@@ -91,6 +98,52 @@ def compile_env_program(program, env, batch: int, target):
   return compiled.as_text(), float(compiled.memory_analysis().temp_size_in_bytes)
 
 
+MODEL_MODULES = ("affordance_decoder", "depth_decoder", "CrossAttention",
+                 "MultiHeadDotProductAttention", "MlpBlock", "LayerNorm", "PatchEmbedding")
+
+
+def model_category(kind: str, name: str, op_name: str, zero_init: bool) -> str:
+  """The module of a model-stage kernel (`hlo_roofline.kernels(categorize=...)`), first match."""
+  del kind, name, zero_init
+  return next((m for m in MODEL_MODULES if f"/{m}" in op_name),
+              "the rest (preprocessing, embeddings, heads, decode)")
+
+
+def compile_policy_program(config, env, batch: int, target):
+  """(the optimised HLO text, temp bytes) of bench_rollout's model stage, the rollout's policy on
+  a batch of `batch` observations, compiled for `target`."""
+  import jax
+  from jax.sharding import NamedSharding, PartitionSpec
+
+  from envs import prompts as prompts_lib
+  from envs import rollout as rollout_lib
+  from fsjax.models import forcesight
+  prompts = prompts_lib.task_prompts()
+  rollout = rollout_lib.Rollout(config, rollout_lib.RolloutConfig(max_steps=1, chunk_steps=1),
+                                prompts_lib.prompt_id_grid(prompts), config.model.image_size,
+                                env=env)
+  length, dim = config.text.max_length, forcesight.text_encoder_dim(config)
+  states = _abstract_states(env, batch)
+  abstract = (jax.eval_shape(lambda: forcesight.init_params(config, jax.random.PRNGKey(0))),
+              jax.ShapeDtypeStruct((len(prompts), length, dim), jax.numpy.float32),
+              jax.ShapeDtypeStruct((len(prompts), length), bool),
+              jax.eval_shape(jax.vmap(env.observe), states), states)
+  sharding = NamedSharding(gpu_cost.target_mesh(target, "envs"), PartitionSpec())
+  policy = rollout._policy  # pylint: disable=protected-access  (bench_rollout's model stage)
+  compiled = jax.jit(policy, in_shardings=sharding, out_shardings=sharding).lower(
+      *gpu_cost.placed(abstract, sharding)).compile()
+  return compiled.as_text(), float(compiled.memory_analysis().temp_size_in_bytes)
+
+
+def model_config(name: str, image_size: int, dtype: str, conv_impl: str, attention: str):
+  """bench_rollout's model config: `name` at `image_size` with the given compute options."""
+  config = bc.load_config(name)
+  config.model.image_size = image_size
+  config.model.dtype, config.model.conv_impl = dtype, conv_impl
+  config.model.attention_impl = attention
+  return config
+
+
 def _abstract_states(env, batch: int):
   import jax
   import jax.numpy as jp
@@ -104,17 +157,26 @@ def _abstract_states(env, batch: int):
 
 def _define_flags():
   """Flags live here, not at import: tests import this module beside other scripts' flags."""
-  flags.DEFINE_list("programs", ["physics"], "physics (one env-step), render (one frame)")
+  flags.DEFINE_list("programs", ["physics"], "physics (one env-step), render (one frame), model "
+                    "(one policy call)")
   flags.DEFINE_list("batches", ["4096", "8192"], "env batch sizes")
-  flags.DEFINE_integer("image_size", 112, "render size (square), for --programs=render")
+  flags.DEFINE_integer("image_size", 112, "render and model size (square)")
   flags.DEFINE_float("render_efficiency", 0.31, "fraction of the bandwidth the render's kernels "
                      "reach (calibrated above)")
+  flags.DEFINE_float("model_efficiency", 0.76, "fraction of the roofline the model stage's "
+                     "kernels reach (calibrated above)")
+  flags.DEFINE_string("config", "small", "the model's config, for --programs=model")
+  flags.DEFINE_string("dtype", "bfloat16", "the model's compute dtype, for --programs=model")
+  flags.DEFINE_list("conv_impl", ["matmul"], "model.conv_impl values, for --programs=model")
+  flags.DEFINE_string("attention", "xla", "model.attention_impl, for --programs=model")
   flags.DEFINE_list("solvers", ["6:6", "6:4"], "iterations:ls_iterations pairs")
   flags.DEFINE_integer("solver_trips", None, "trips priced for the constraint solver's loop "
                        "(default: its iteration cap)")
   flags.DEFINE_enum("target", "H100", list(gpu_cost.TARGETS), "the GPU compiled for")
   flags.DEFINE_float("bandwidth", None, "memory bandwidth, B/s (default: the target's)")
   flags.DEFINE_float("fp32_rate", 6.7e13, "fp32 FLOP/s (H100/H200 SXM datasheet)")
+  flags.DEFINE_float("matmul_rate", None, "bf16 matmul FLOP/s, for the model (default: the "
+                     "target's measured rate)")
   flags.DEFINE_float("bandwidth_efficiency", 0.97, "fraction of the bandwidth the physics' "
                      "kernels reach (calibrated above)")
   flags.DEFINE_float("launch_us", 0.69, "cost per kernel launch, us (calibrated above)")
@@ -156,25 +218,33 @@ def main(argv):
     solvers = bc.parse_solvers(opts.solvers)
   except ValueError as e:
     raise app.UsageError(f"--solvers: {e}") from e
-  unknown = set(opts.programs) - {"physics", "render"}
+  unknown = set(opts.programs) - {"physics", "render", "model"}
   if unknown:
-    raise app.UsageError(f"--programs: {sorted(unknown)} (known: physics, render)")
+    raise app.UsageError(f"--programs: {sorted(unknown)} (known: physics, render, model)")
   target = gpu_cost.TARGETS[opts.target]
-  datasheet, rate = opts.bandwidth or target.bandwidth, opts.fp32_rate
+  datasheet = opts.bandwidth or target.bandwidth
   launch = opts.launch_us * 1e-6
-  efficiency = {"physics": opts.bandwidth_efficiency, "render": opts.render_efficiency}
+  efficiency = {"physics": opts.bandwidth_efficiency, "render": opts.render_efficiency,
+                "model": opts.model_efficiency}
+  # Physics and render are fp32; the model's matmuls run at the card's bf16 rate, and its
+  # efficiency scales both of its roofs.
+  rates = {"physics": opts.fp32_rate, "render": opts.fp32_rate,
+           "model": (opts.matmul_rate or target.matmul_rate) * opts.model_efficiency}
   print(f"{opts.target} deviceless; per kernel, the roofline at a share of {datasheet:.3g} B/s "
-        f"(physics {efficiency['physics']:.0%}, render {efficiency['render']:.0%}) and "
-        f"{rate:.3g} FLOP/s, plus {opts.launch_us:g} us per launch", flush=True)
+        f"({', '.join(f'{p} {efficiency[p]:.0%}' for p in opts.programs)}), plus "
+        f"{opts.launch_us:g} us per launch", flush=True)
+  if "model" in opts.programs:
+    gpu_cost.answer_cudnn_checks(target)
   rows = []
   for program in opts.programs:
-    bandwidth = datasheet * efficiency[program]
-    pairs = solvers if program == "physics" else [None]
-    for pair in pairs:
+    bandwidth, rate = datasheet * efficiency[program], rates[program]
+    variants = {"physics": solvers, "render": [None], "model": opts.conv_impl}[program]
+    for variant in variants:
       for batch in map(int, opts.batches):
         start = time.perf_counter()
+        categorized = program != "render"
         if program == "physics":
-          iterations, ls_iterations = pair
+          iterations, ls_iterations = variant
           env = mujoco_c.engine_env("jax", batch, image_height=16, image_width=16,
                                     solver_iterations=iterations, ls_iterations=ls_iterations)
           trips = opts.solver_trips or iterations
@@ -183,23 +253,30 @@ def main(argv):
           label, steps = f"{iterations}:{ls_iterations}", batch * env.config.substeps
           title = f"physics, batch {batch}, solver {label} priced at {trips} trips, per env-step"
         else:
-          env = mujoco_c.engine_env("jax", batch, image_height=opts.image_size,
-                                    image_width=opts.image_size)
-          hlo, temp = compile_env_program(jax.vmap(env.observe), env, batch, target)
-          kernels = hlo_roofline.kernels(hlo, categorize=lambda *_: "render")
-          label, steps = f"{opts.image_size} px", batch
-          title = f"render, batch {batch}, {label}, per frame of the batch"
+          env = mujoco_c.engine_env("jax", batch if program == "render" else 16,
+                                    image_height=opts.image_size, image_width=opts.image_size)
+          if program == "render":
+            hlo, temp = compile_env_program(jax.vmap(env.observe), env, batch, target)
+            kernels = hlo_roofline.kernels(hlo, categorize=lambda *_: "render")
+            label, title = f"{opts.image_size} px", f"render, batch {batch}, per frame of the batch"
+          else:
+            config = model_config(opts.config, opts.image_size, opts.dtype, variant,
+                                  opts.attention)
+            hlo, temp = compile_policy_program(config, env, batch, target)
+            kernels = hlo_roofline.kernels(hlo, categorize=model_category)
+            label = f"{opts.config} {opts.image_size} px {opts.dtype} {variant} {opts.attention}"
+            title = f"model, batch {batch}, {label}, per policy call"
+          steps = batch
         title += f" (compiled in {time.perf_counter() - start:.0f} s)"
-        s = _print_program(title, kernels, bandwidth, rate, launch, opts.top,
-                           program == "physics")
+        s = _print_program(title, kernels, bandwidth, rate, launch, opts.top, categorized)
         ms = s["with_overhead"] * 1e3
         rows.append([program, batch, label, s["launches"], f"{s['bytes'] / 1e9:.1f}",
                      f"{s['seconds'] * 1e3:.1f}", f"{ms:.1f}",
                      f"{100 * (1 - s['seconds'] * 1e3 / ms):.0f}%",
                      f"{steps / (ms * 1e-3):,.0f}", f"{temp / 1e9:.2f}"])
   print(f"\nCompiled for the {opts.target}; physics per env-step (predicted rate: physics "
-        "steps/s), render per frame of the batch (predicted rate: frames/s)")
-  print(bc.markdown_table(["program", "batch", "solver / size", "launches", "GB moved",
+        "steps/s), render and model per call on the batch (predicted rate: frames/s)")
+  print(bc.markdown_table(["program", "batch", "variant", "launches", "GB moved",
                            "kernels ms", "ms with launches", "launch share", "predicted rate",
                            "temp GB"], rows))
 

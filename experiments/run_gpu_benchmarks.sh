@@ -24,7 +24,8 @@
 # 8192 in its 300 s: PERF.md). Runs 2 and 16 ran out of time under 200 s on a fresh H100 (its
 # first unscanned ViT-L compile took about 4 minutes); their limits are now 330 and 420 s. Run 17
 # (batch 192) needs more than an H100's memory (PERF.md): run it on nvidia-h200. Run 18 times the
-# decoders' matmul convolutions against cuDNN's in the unscanned step.
+# decoders' matmul convolutions against cuDNN's in the unscanned step, and run 19 the closed loop
+# with cuDNN's (lax) convolutions, beside run 2's matmul ones.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -53,6 +54,7 @@ runs=(
   "420 train_unscanned python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --notorch --steps=5 --warmup=1 --profile_batches=96"
   "240 train_unscanned_192 python3 -m experiments.bench_train --batches=192 --dtypes=bfloat16 --attention=cudnn --notorch --steps=5 --warmup=1"
   "480 train_unscanned_convs python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=lax,matmul --notorch --steps=5 --warmup=1"
+  "330 rollout_convs python3 experiments/bench_rollout.py --image_sizes=112 --batches=4096 --profile_batches=4096 --dtype=bfloat16 --conv_impl=lax"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"

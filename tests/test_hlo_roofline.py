@@ -308,3 +308,25 @@ def test_sim_scope_drops_jit_vmap_and_loop_wrappers():
   scope = gpu_cost_sim._jax_scope  # pylint: disable=protected-access
   assert scope(name) == "forward/solve/triangular_solve"
   assert scope("jit(observe)/vmap(vmap())/cond/branch_1_fun/mul") == "mul"
+
+
+@pytest.mark.parametrize("op_name, module", [
+    ("jit(_policy)/ForceSight/depth_decoder/ConvTranspose_3/bhwi,yxoi->bhwyxo/dot_general",
+     "depth_decoder"),
+    ("jit(_policy)/ForceSight/vit/Transformer/encoderblock_0/CrossAttention_0/norm/reduce_sum",
+     "CrossAttention"),
+    ("jit(_policy)/ForceSight/vit/Transformer/encoderblock_3/MlpBlock_0/mul", "MlpBlock"),
+    ("jit(_policy)/ForceSight/vit/Transformer/encoderblock_1/LayerNorm_2/rsqrt", "LayerNorm"),
+    ("jit(_policy)/div", "the rest (preprocessing, embeddings, heads, decode)"),
+])
+def test_model_stage_kernels_by_module(op_name, module):
+  from experiments import gpu_cost_sim
+  assert gpu_cost_sim.model_category("gemm", "k", op_name, False) == module
+
+
+def test_model_config_sets_the_compute_options():
+  from experiments import gpu_cost_sim
+  config = gpu_cost_sim.model_config("small", 64, "bfloat16", "matmul", "cudnn")
+  m = config.model
+  assert (m.image_size, m.dtype, m.conv_impl, m.attention_impl) == (64, "bfloat16", "matmul",
+                                                                      "cudnn")

@@ -280,6 +280,39 @@ def test_conv_transpose_equals_torch():
   assert shapes_["kernel"] == params["kernel"].shape
 
 
+@pytest.mark.parametrize("features", [1, 3])
+def test_overlap_add_conv_transpose_is_the_conv_transpose(features):
+  x = jax.random.normal(jax.random.PRNGKey(4), (2, 5, 7, 6))  # non-square, odd sizes
+  plain = heads.torch_conv_transpose(features)
+  params = plain.init(jax.random.PRNGKey(5), x)
+  params = jax.tree.map(lambda p: p + 0.1, params)  # a nonzero bias too
+  want = plain.apply(params, x)
+  got = heads.OverlapAddConvTranspose(features).apply(params, x)
+  assert got.shape == want.shape == (2, 10, 14, features)
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+  loss = lambda m: jax.grad(lambda p, x: jnp.sum(jnp.sin(m.apply(p, x))), argnums=(0, 1))
+  for g, w in zip(jax.tree.leaves(loss(heads.OverlapAddConvTranspose(features))(params, x)),
+                  jax.tree.leaves(loss(plain)(params, x))):
+    np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5)
+  bf16 = heads.OverlapAddConvTranspose(features, jnp.bfloat16).apply(params, x)
+  assert bf16.dtype == jnp.bfloat16
+  np.testing.assert_allclose(bf16.astype(np.float32), want, atol=0.02 * float(jnp.abs(want).max()))
+
+
+def test_decoder_is_a_chain_of_conv_transposes():
+  tokens = jax.random.normal(jax.random.PRNGKey(6), (2, 9, 8))
+  for impl in heads.CONV_IMPLS:
+    module = heads.ConvDecoder((4, 2), impl=impl)
+    params = module.init(jax.random.PRNGKey(7), tokens)["params"]
+    x = tokens.reshape(2, 3, 3, 8)
+    for i in range(3):
+      x = heads.torch_conv_transpose(1 if i == 2 else (4, 2)[i]).apply(
+          {"params": params[f"ConvTranspose_{i}"]}, x)
+      x = x if i == 2 else jax.nn.relu(x)
+    np.testing.assert_allclose(module.apply({"params": params}, tokens), x[..., 0], rtol=1e-5,
+                               atol=1e-6)
+
+
 def test_decoder_doubles_the_grid_per_stage():
   tokens = jnp.ones((1, 9, 8))
   module = heads.ConvDecoder((4, 2))

@@ -50,10 +50,14 @@ class CrossAttention(nn.Module):
     v = jnp.concatenate([null_v, v], axis=1)
     mask = jnp.concatenate([jnp.ones((b, 1), bool), context_mask.astype(bool)], axis=1)
 
-    logits = jnp.einsum("bqhd,bkd->bhqk", q * self.head_dim ** -0.5, k).astype(jnp.float32)
+    # The scale goes on the (B, 1 + L, d) keys, not the (B, T, H, d) queries: XLA leaves that
+    # multiply unfused, and for a power-of-two head_dim ** -0.5 (64: 1/8) it is exact either way.
+    # Logits stay (B, T, H, 1 + L), the queries' own layout, so neither einsum needs a transpose.
+    k = k * jnp.asarray(self.head_dim ** -0.5, k.dtype)
+    logits = jnp.einsum("bqhd,bkd->bqhk", q, k).astype(jnp.float32)
     logits = jnp.where(mask[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
     weights = lean.softmax_fn(self.lean_backward)(logits, v.dtype)
-    out = jnp.einsum("bhqk,bkd->bqhd", weights, v)
+    out = jnp.einsum("bqhk,bkd->bqhd", weights, v)
     out = nn.DenseGeneral(width, axis=(-2, -1), use_bias=False, dtype=self.dtype, name="to_out")(out)
     return x + out.astype(x.dtype)
 

@@ -13,10 +13,15 @@ kernel taps that reach it (PyTorch: o = 2i - 1 + k, so even rows take tap 1 at i
 (4 Cin, 4 Cout) matrix of the taps, then a depth-to-space. It has the same parameters, so
 checkpoints load either way; it exists because the lhs-dilated convolution a ConvT lowers to is a
 cuDNN special case, while this is a dense matmul.
+
+Either way the decoders' last layer (1 channel at full resolution) runs as
+`overlap_add_conv_transpose`: one matmul to its nine taps, then their overlap-add. A ConvT there
+would move a zero-dilated copy of its input, and the sub-pixel form four shifted ones.
 """
 from typing import Any, Sequence
 
 import flax.linen as nn
+from jax import lax
 import jax.numpy as jnp
 
 CONV_IMPLS = ("lax", "matmul")  # model.conv_impl: lax convolutions (cuDNN on a GPU) or matmuls
@@ -60,6 +65,49 @@ def subpixel_conv_transpose(x, kernel, bias=None):
   return y if bias is None else y + bias
 
 
+def overlap_add_conv_transpose(x, kernel, bias=None):
+  """`torch_conv_transpose` of x (B, H, W, Cin) with a flax kernel (3, 3, Cout, Cin) as one matmul
+  to all nine taps at the input's resolution, then their overlap-add (PyTorch: o = 2i - 1 + k).
+
+  Its intermediate is 9 Cout channels per input pixel, so for a narrow layer (the decoders' last,
+  Cout = 1) it moves a fraction of what the ConvT's zero-dilated input (4 Cin) or the sub-pixel
+  form's shifted copies (4 Cin) do. Returns (B, 2H, 2W, Cout), accumulated in float32.
+  """
+  b, h, w, _ = x.shape
+  cout = kernel.shape[2]
+  taps = jnp.einsum("bhwi,yxoi->bhwyxo", x, kernel, preferred_element_type=jnp.float32)
+
+  def phases(t, axis):
+    """(even, odd) output rows along spatial `axis` from the tap axis 3: even row 2m takes tap 1
+    at m; odd row 2m + 1 takes tap 2 at m and tap 0 at m + 1 (nothing past the edge)."""
+    tap = lambda k: jnp.take(t, k, axis=3)
+    widths = [(0, 0)] * (t.ndim - 1)
+    widths[axis] = (0, 1)
+    later = jnp.pad(lax.slice_in_dim(tap(0), 1, None, axis=axis), widths)
+    return tap(1), tap(2) + later
+
+  rows = phases(taps, 1)                                        # each (B, H, W, 3, Cout)
+  grid = [phases(r, 2) for r in rows]                           # [a][b]: (B, H, W, Cout)
+  y = jnp.stack([jnp.stack(grid[a], axis=3) for a in (0, 1)], axis=2)   # (B, H, 2, W, 2, Cout)
+  y = y.reshape(b, 2 * h, 2 * w, cout)
+  y = y if bias is None else y + bias.astype(jnp.float32)
+  return y.astype(x.dtype)
+
+
+class OverlapAddConvTranspose(nn.Module):
+  """`torch_conv_transpose` with the same params, as `overlap_add_conv_transpose`."""
+  features: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    kernel = self.param("kernel", nn.initializers.lecun_normal(),
+                        (3, 3, self.features, x.shape[-1]), jnp.float32)
+    bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+    x, kernel = nn.dtypes.promote_dtype(x, kernel, dtype=self.dtype)
+    return overlap_add_conv_transpose(x, kernel, bias)
+
+
 class SubpixelConvTranspose(nn.Module):
   """`torch_conv_transpose` with the same params (`kernel` (3, 3, out, in), `bias`), as a matmul."""
   features: int
@@ -93,7 +141,9 @@ class ConvDecoder(nn.Module):
     x = tokens.reshape(b, g, g, c)  # row-major, as the original's view(B, C, g, g) of token order
     for i, features in enumerate(self.channels):
       x = nn.relu(layer(features, self.dtype, name=f"ConvTranspose_{i}")(x))
-    x = layer(1, self.dtype, name=f"ConvTranspose_{len(self.channels)}")(x)
+    # The 1-channel layer at full resolution: either impl would move 4x its input (a zero-dilated
+    # or a shifted copy), where the overlap-add's nine taps per pixel are a fraction of it.
+    x = OverlapAddConvTranspose(1, self.dtype, name=f"ConvTranspose_{len(self.channels)}")(x)
     return x[..., 0].astype(jnp.float32)
 
 
