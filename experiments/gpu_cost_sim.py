@@ -37,8 +37,9 @@ cost agrees, its kernel efficiency does not, and which of the old programs' kern
 not known (they had a 49-dof tree and six free bodies).
 
 The render's kernels are further from their roofline: at 9d47ae1 its batch-4096 112 px frame
-(162 GB, 70 launches) measured 110.2 ms on the H200 against 33.8 ms of roofline, so
-`--render_efficiency` is 0.31.
+(162 GB, 70 launches) measured 110.2 ms on the H200 against 33.8 ms of roofline (0.31 of the
+bandwidth). The camera's own cast since then (56.8 GB, 58 launches) measured 50.1 ms on an H100
+(2026-12-21, main at 3d53045) against 17.0 ms, so `--render_efficiency` is 0.34.
 
 The model stage (`small`, bf16, 112 px) at batch 4096 measured 94.0 ms on an H100 with matmul
 convolutions (2026-12-21, main at 3d53045), against 71.3 ms of roofline and 709 launches here,
@@ -161,7 +162,7 @@ def _define_flags():
                     "(one policy call)")
   flags.DEFINE_list("batches", ["4096", "8192"], "env batch sizes")
   flags.DEFINE_integer("image_size", 112, "render and model size (square)")
-  flags.DEFINE_float("render_efficiency", 0.31, "fraction of the bandwidth the render's kernels "
+  flags.DEFINE_float("render_efficiency", 0.34, "fraction of the bandwidth the render's kernels "
                      "reach (calibrated above)")
   flags.DEFINE_float("model_efficiency", 0.76, "fraction of the roofline the model stage's "
                      "kernels reach (calibrated above)")

@@ -26,7 +26,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 IMAGE_SIZE = 64
 NUM_STEPS = 40
 CHECKPOINT_EVERY = 10
-LEARN_STEPS = 600
+LEARN_STEPS = 1000
 TASKS = {"pick up the apple": ("approach", "grasp", "lift"),
          "open the drawer": ("approach", "grasp", "pull", "ungrasp")}
 
@@ -168,7 +168,9 @@ def test_learns_beyond_the_train_mean_baseline(dataset, env, tmp_path):
   report = json.loads((workdir / "offline_report.json").read_text())
   model, baseline = report["model"]["all"], report["baseline"]["all"]
   assert model["count"] == 32
-  # A short CPU run: it only just localises the disc (about 5% under the baseline at 600 steps).
+  # A short CPU run that localises the disc only roughly, so float-level changes to the model
+  # (summation order) move its end point: three such variants ended 0.095-0.120 m against the
+  # baseline's 0.141 at 1000 steps, and 0.119-0.142 at 600, one of them above it.
   assert model["fingertip_distance"] < baseline["fingertip_distance"], report
 
 
