@@ -287,14 +287,16 @@ def test_overlap_add_conv_transpose_is_the_conv_transpose(features):
   params = plain.init(jax.random.PRNGKey(5), x)
   params = jax.tree.map(lambda p: p + 0.1, params)  # a nonzero bias too
   want = plain.apply(params, x)
-  got = heads.OverlapAddConvTranspose(features).apply(params, x)
+  got = heads.MatmulConvTranspose(features, form="overlap_add").apply(params, x)
   assert got.shape == want.shape == (2, 10, 14, features)
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
   loss = lambda m: jax.grad(lambda p, x: jnp.sum(jnp.sin(m.apply(p, x))), argnums=(0, 1))
-  for g, w in zip(jax.tree.leaves(loss(heads.OverlapAddConvTranspose(features))(params, x)),
+  for g, w in zip(jax.tree.leaves(loss(heads.MatmulConvTranspose(features, form="overlap_add"))(params, x)),
                   jax.tree.leaves(loss(plain)(params, x))):
     np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5)
-  bf16 = heads.OverlapAddConvTranspose(features, jnp.bfloat16).apply(params, x)
+  with pytest.raises(ValueError, match="form"):
+    heads.MatmulConvTranspose(features, form="fft").init(jax.random.PRNGKey(0), x)
+  bf16 = heads.MatmulConvTranspose(features, jnp.bfloat16, "overlap_add").apply(params, x)
   assert bf16.dtype == jnp.bfloat16
   np.testing.assert_allclose(bf16.astype(np.float32), want, atol=0.02 * float(jnp.abs(want).max()))
 

@@ -94,32 +94,25 @@ def overlap_add_conv_transpose(x, kernel, bias=None):
   return y.astype(x.dtype)
 
 
-class OverlapAddConvTranspose(nn.Module):
-  """`torch_conv_transpose` with the same params, as `overlap_add_conv_transpose`."""
+MATMUL_FORMS = {"subpixel": subpixel_conv_transpose, "overlap_add": overlap_add_conv_transpose}
+
+
+class MatmulConvTranspose(nn.Module):
+  """`torch_conv_transpose` with the same params (`kernel` (3, 3, out, in), `bias`), as matmuls:
+  `form` is 'subpixel' (`subpixel_conv_transpose`) or 'overlap_add'."""
   features: int
   dtype: Any = jnp.float32
+  form: str = "subpixel"
 
   @nn.compact
   def __call__(self, x):
-    kernel = self.param("kernel", nn.initializers.lecun_normal(),
-                        (3, 3, self.features, x.shape[-1]), jnp.float32)
-    bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
-    x, kernel = nn.dtypes.promote_dtype(x, kernel, dtype=self.dtype)
-    return overlap_add_conv_transpose(x, kernel, bias)
-
-
-class SubpixelConvTranspose(nn.Module):
-  """`torch_conv_transpose` with the same params (`kernel` (3, 3, out, in), `bias`), as a matmul."""
-  features: int
-  dtype: Any = jnp.float32
-
-  @nn.compact
-  def __call__(self, x):
+    if self.form not in MATMUL_FORMS:
+      raise ValueError(f"form must be one of {tuple(MATMUL_FORMS)}, got {self.form!r}")
     kernel = self.param("kernel", nn.initializers.lecun_normal(),
                         (3, 3, self.features, x.shape[-1]), jnp.float32)
     bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
     x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
-    return subpixel_conv_transpose(x, kernel, bias)
+    return MATMUL_FORMS[self.form](x, kernel, bias)
 
 
 class ConvDecoder(nn.Module):
@@ -137,13 +130,14 @@ class ConvDecoder(nn.Module):
     if self.impl not in CONV_IMPLS:
       raise ValueError(f"model.conv_impl must be one of {CONV_IMPLS}, got {self.impl!r}")
     layer = torch_conv_transpose if self.impl == "lax" else (
-        lambda features, dtype, name: SubpixelConvTranspose(features, dtype, name=name))
+        lambda features, dtype, name: MatmulConvTranspose(features, dtype, name=name))
     x = tokens.reshape(b, g, g, c)  # row-major, as the original's view(B, C, g, g) of token order
     for i, features in enumerate(self.channels):
       x = nn.relu(layer(features, self.dtype, name=f"ConvTranspose_{i}")(x))
     # The 1-channel layer at full resolution: either impl would move 4x its input (a zero-dilated
     # or a shifted copy), where the overlap-add's nine taps per pixel are a fraction of it.
-    x = OverlapAddConvTranspose(1, self.dtype, name=f"ConvTranspose_{len(self.channels)}")(x)
+    x = MatmulConvTranspose(1, self.dtype, "overlap_add",
+                            name=f"ConvTranspose_{len(self.channels)}")(x)
     return x[..., 0].astype(jnp.float32)
 
 
