@@ -287,11 +287,12 @@ def test_overlap_add_conv_transpose_is_the_conv_transpose(features):
   params = plain.init(jax.random.PRNGKey(5), x)
   params = jax.tree.map(lambda p: p + 0.1, params)  # a nonzero bias too
   want = plain.apply(params, x)
-  got = heads.MatmulConvTranspose(features, form="overlap_add").apply(params, x)
+  overlap_add = heads.MatmulConvTranspose(features, form="overlap_add")
+  got = overlap_add.apply(params, x)
   assert got.shape == want.shape == (2, 10, 14, features)
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
   loss = lambda m: jax.grad(lambda p, x: jnp.sum(jnp.sin(m.apply(p, x))), argnums=(0, 1))
-  for g, w in zip(jax.tree.leaves(loss(heads.MatmulConvTranspose(features, form="overlap_add"))(params, x)),
+  for g, w in zip(jax.tree.leaves(loss(overlap_add)(params, x)),
                   jax.tree.leaves(loss(plain)(params, x))):
     np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5)
   with pytest.raises(ValueError, match="form"):
