@@ -88,15 +88,21 @@ def physics_category(kind: str, name: str, op_name: str, zero_init: bool) -> str
   return "outside MuJoCo (the env's controls, health checks)"
 
 
-def compile_env_program(program, env, batch: int, target):
-  """(the optimised HLO text, temp bytes) of `program` (a function of a batch of `batch` env
-  states: `bc.hold_physics_program(env, 1)`, `jax.vmap(env.observe)`), compiled for `target`."""
+def _compiled(fn, args, target):
+  """(the optimised HLO text, temp bytes) of `fn` on the abstract `args`, compiled for one
+  `target` GPU with every argument and output replicated."""
   import jax
   from jax.sharding import NamedSharding, PartitionSpec
   sharding = NamedSharding(gpu_cost.target_mesh(target, "envs"), PartitionSpec())
-  compiled = jax.jit(program, in_shardings=sharding, out_shardings=sharding).lower(
-      gpu_cost.placed(_abstract_states(env, batch), sharding)).compile()
+  compiled = jax.jit(fn, in_shardings=sharding, out_shardings=sharding).lower(
+      *gpu_cost.placed(args, sharding)).compile()
   return compiled.as_text(), float(compiled.memory_analysis().temp_size_in_bytes)
+
+
+def compile_env_program(program, env, batch: int, target):
+  """(the optimised HLO text, temp bytes) of `program` (a function of a batch of `batch` env
+  states: `bc.hold_physics_program(env, 1)`, `jax.vmap(env.observe)`), compiled for `target`."""
+  return _compiled(program, (_abstract_states(env, batch),), target)
 
 
 MODEL_MODULES = ("affordance_decoder", "depth_decoder", "CrossAttention",
@@ -114,7 +120,6 @@ def compile_policy_program(config, env, batch: int, target):
   """(the optimised HLO text, temp bytes) of bench_rollout's model stage, the rollout's policy on
   a batch of `batch` observations, compiled for `target`."""
   import jax
-  from jax.sharding import NamedSharding, PartitionSpec
 
   from envs import prompts as prompts_lib
   from envs import rollout as rollout_lib
@@ -129,11 +134,8 @@ def compile_policy_program(config, env, batch: int, target):
               jax.ShapeDtypeStruct((len(prompts), length, dim), jax.numpy.float32),
               jax.ShapeDtypeStruct((len(prompts), length), bool),
               jax.eval_shape(jax.vmap(env.observe), states), states)
-  sharding = NamedSharding(gpu_cost.target_mesh(target, "envs"), PartitionSpec())
   policy = rollout._policy  # pylint: disable=protected-access  (bench_rollout's model stage)
-  compiled = jax.jit(policy, in_shardings=sharding, out_shardings=sharding).lower(
-      *gpu_cost.placed(abstract, sharding)).compile()
-  return compiled.as_text(), float(compiled.memory_analysis().temp_size_in_bytes)
+  return _compiled(policy, abstract, target)
 
 
 def model_config(name: str, image_size: int, dtype: str, conv_impl: str, attention: str):
@@ -207,21 +209,59 @@ def _print_program(title, kernels, bandwidth, rate, launch, top, categorized):
   return s
 
 
+def _physics(opts, solver, batch, target):
+  """(kernels, temp bytes, label, physics steps, title) of one env-step at `solver`."""
+  from envs import mujoco_c  # pylint: disable=g-import-not-at-top
+  iterations, ls_iterations = solver
+  env = mujoco_c.engine_env("jax", batch, image_height=16, image_width=16,
+                            solver_iterations=iterations, ls_iterations=ls_iterations)
+  trips = opts.solver_trips or iterations
+  hlo, temp = compile_env_program(bc.hold_physics_program(env, 1), env, batch, target)
+  kernels = hlo_roofline.kernels(hlo, unknown_trips=trips, categorize=physics_category)
+  label = f"{iterations}:{ls_iterations}"
+  return (kernels, temp, label, batch * env.config.substeps,
+          f"physics, batch {batch}, solver {label} priced at {trips} trips, per env-step")
+
+
+def _render(opts, _, batch, target):
+  """(kernels, temp bytes, label, frames, title) of one frame of the batch."""
+  import jax  # pylint: disable=g-import-not-at-top
+
+  from envs import mujoco_c  # pylint: disable=g-import-not-at-top
+  env = mujoco_c.engine_env("jax", batch, image_height=opts.image_size,
+                            image_width=opts.image_size)
+  hlo, temp = compile_env_program(jax.vmap(env.observe), env, batch, target)
+  return (hlo_roofline.kernels(hlo, categorize=lambda *_: "render"), temp,
+          f"{opts.image_size} px", batch, f"render, batch {batch}, per frame of the batch")
+
+
+def _model(opts, conv_impl, batch, target):
+  """(kernels, temp bytes, label, frames, title) of one policy call on the batch."""
+  from envs import mujoco_c  # pylint: disable=g-import-not-at-top
+  # The env only shapes the abstract states; its own batch size does not enter the program.
+  env = mujoco_c.engine_env("jax", 16, image_height=opts.image_size, image_width=opts.image_size)
+  config = model_config(opts.config, opts.image_size, opts.dtype, conv_impl, opts.attention)
+  hlo, temp = compile_policy_program(config, env, batch, target)
+  label = f"{opts.config} {opts.image_size} px {opts.dtype} {conv_impl} {opts.attention}"
+  return (hlo_roofline.kernels(hlo, categorize=model_category), temp, label, batch,
+          f"model, batch {batch}, {label}, per policy call")
+
+
+PROGRAMS = {"physics": _physics, "render": _render, "model": _model}
+
+
 def main(argv):
   del argv
   opts = flags.FLAGS
   gpu_cost.check_cuda_plugin()
-  gpu_cost.configure_environment()
-  import jax  # pylint: disable=g-import-not-at-top  (after the environment is set)
-
-  from envs import mujoco_c  # pylint: disable=g-import-not-at-top
+  gpu_cost.configure_environment()  # before anything imports jax
   try:
     solvers = bc.parse_solvers(opts.solvers)
   except ValueError as e:
     raise app.UsageError(f"--solvers: {e}") from e
-  unknown = set(opts.programs) - {"physics", "render", "model"}
+  unknown = set(opts.programs) - set(PROGRAMS)
   if unknown:
-    raise app.UsageError(f"--programs: {sorted(unknown)} (known: physics, render, model)")
+    raise app.UsageError(f"--programs: {sorted(unknown)} (known: {', '.join(PROGRAMS)})")
   target = gpu_cost.TARGETS[opts.target]
   datasheet = opts.bandwidth or target.bandwidth
   launch = opts.launch_us * 1e-6
@@ -243,33 +283,10 @@ def main(argv):
     for variant in variants:
       for batch in map(int, opts.batches):
         start = time.perf_counter()
-        categorized = program != "render"
-        if program == "physics":
-          iterations, ls_iterations = variant
-          env = mujoco_c.engine_env("jax", batch, image_height=16, image_width=16,
-                                    solver_iterations=iterations, ls_iterations=ls_iterations)
-          trips = opts.solver_trips or iterations
-          hlo, temp = compile_env_program(bc.hold_physics_program(env, 1), env, batch, target)
-          kernels = hlo_roofline.kernels(hlo, unknown_trips=trips, categorize=physics_category)
-          label, steps = f"{iterations}:{ls_iterations}", batch * env.config.substeps
-          title = f"physics, batch {batch}, solver {label} priced at {trips} trips, per env-step"
-        else:
-          env = mujoco_c.engine_env("jax", batch if program == "render" else 16,
-                                    image_height=opts.image_size, image_width=opts.image_size)
-          if program == "render":
-            hlo, temp = compile_env_program(jax.vmap(env.observe), env, batch, target)
-            kernels = hlo_roofline.kernels(hlo, categorize=lambda *_: "render")
-            label, title = f"{opts.image_size} px", f"render, batch {batch}, per frame of the batch"
-          else:
-            config = model_config(opts.config, opts.image_size, opts.dtype, variant,
-                                  opts.attention)
-            hlo, temp = compile_policy_program(config, env, batch, target)
-            kernels = hlo_roofline.kernels(hlo, categorize=model_category)
-            label = f"{opts.config} {opts.image_size} px {opts.dtype} {variant} {opts.attention}"
-            title = f"model, batch {batch}, {label}, per policy call"
-          steps = batch
+        kernels, temp, label, steps, title = PROGRAMS[program](opts, variant, batch, target)
         title += f" (compiled in {time.perf_counter() - start:.0f} s)"
-        s = _print_program(title, kernels, bandwidth, rate, launch, opts.top, categorized)
+        s = _print_program(title, kernels, bandwidth, rate, launch, opts.top,
+                           program != "render")
         ms = s["with_overhead"] * 1e3
         rows.append([program, batch, label, s["launches"], f"{s['bytes'] / 1e9:.1f}",
                      f"{s['seconds'] * 1e3:.1f}", f"{ms:.1f}",
