@@ -20,14 +20,15 @@ import tempfile
 from typing import Callable, NamedTuple
 
 # Kernel or HLO name fragments -> category, first match wins (lower case). Convolutions come before
-# matmuls: cuDNN names its convolution kernels "...fprop_implicit_gemm...".
+# matmuls: cuDNN names its convolution kernels "...fprop_implicit_gemm...". cuBLAS's Hopper gemms
+# are "nvjet_sm90_...".
 CATEGORIES = (
     ("collective", ("nccl", "all_reduce", "all-reduce", "all_gather", "all-gather",
                     "reduce_scatter", "reduce-scatter")),
     ("attention", ("flash", "fmha", "attention")),
     ("convolution", ("convolution", "conv_", "conv2d", "cudnn", "implicit_gemm", "fprop", "dgrad",
                      "wgrad")),
-    ("matmul", ("gemm", "cublas", "xmma", "cutlass", "dot", "matmul")),
+    ("matmul", ("gemm", "cublas", "nvjet", "xmma", "cutlass", "dot", "matmul")),
     ("copy / transpose", ("memcpy", "memset", "copy", "transpose")),
     ("reduction fusion", ("reduce", "reduction", "input_fusion")),
     ("elementwise fusion", ("fusion", "loop_", "ynn")),
@@ -47,6 +48,7 @@ class Profile(NamedTuple):
   source: str       # which trace events were summed
   scopes: list      # [model scope, ms/step, share]; empty without the program's text
   kept: str = ""    # where the trace was kept (`KEEP_TRACES_ENV`), or ""
+  path: str = ""    # the trace read
 
 
 # Set to a folder, this keeps each profile's trace there (trace-NN.json.gz, numbered in order), so
@@ -128,7 +130,7 @@ def op_table(trace_path: str, steps: int, top: int = 12, scopes: dict = None) ->
     by_op[label] += own
     by_category[category(f"{e['name']} {op}")] += own
     if scopes:
-      by_scope[scopes.get(op) or scopes.get(e["name"]) or "(no HLO instruction named)"] += own
+      by_scope[scopes.get(op) or scopes.get(e["name"]) or _unnamed(e["name"], op)] += own
   total = sum(by_category.values())
   if not total:
     raise RuntimeError(f"the trace {trace_path} holds no timed op")
@@ -137,6 +139,14 @@ def op_table(trace_path: str, steps: int, top: int = 12, scopes: dict = None) ->
   rows = lambda counter, n=None: [[k, per_step(us), share(us)] for k, us in counter.most_common(n)]
   ops = [[name, category(name), per_step(us), share(us)] for name, us in by_op.most_common(top)]
   return Profile(rows(by_category), ops, source, rows(by_scope, 2 * top))
+
+
+def _unnamed(kernel: str, op: str) -> str:
+  """The scope row of a kernel that no instruction names: inside a command buffer (a CUDA graph)
+  a kernel's `hlo_op` is only the buffer, and a fusion's kernel name is no key either (XLA names
+  a kernel shared by identical fusions after the first), so it is known only by its category."""
+  where = "in a command buffer" if op.startswith("command_buffer") else "no HLO instruction named"
+  return f"({where}: {category(kernel)})"
 
 
 def profile(call: Callable[[], None], sync: Callable[[], None], steps: int = 3,
@@ -154,7 +164,7 @@ def profile(call: Callable[[], None], sync: Callable[[], None], steps: int = 3,
   if not paths:
     raise RuntimeError(f"jax.profiler wrote no perfetto_trace.json.gz under {log_dir}")
   tables = op_table(paths[-1], steps, top, hlo_scopes(hlo_text) if hlo_text else None)
-  return tables._replace(kept=keep_trace(paths[-1]))
+  return tables._replace(kept=keep_trace(paths[-1]), path=paths[-1])
 
 
 def keep_trace(path: str) -> str:

@@ -43,6 +43,7 @@ from absl import flags
 
 from experiments import bench_common as bc
 from experiments import hlo_roofline
+from experiments import trace_roofline
 
 # GpuTargetConfig text proto of an NVIDIA H100 80GB HBM3 (SXM), the fields XLA would read off the
 # device (after openxla/xla#25919 and jax#28376).
@@ -220,6 +221,10 @@ def _define_flags():
   flags.DEFINE_float("matmul_rate", None, "Matmul rate, FLOP/s (default: the target's).")
   flags.DEFINE_float("launch_us", 4.0, "Overhead per kernel launch, us.")
   flags.DEFINE_integer("top", 0, "Also print the N kernels with the most roofline time.")
+  flags.DEFINE_string("trace", None, "A device trace of this step (device_profile's kept "
+                      "trace-NN.json.gz) to hold against the roofline, kernel by kernel "
+                      "(experiments/trace_roofline.py).")
+  flags.DEFINE_integer("trace_steps", 3, "How many steps the trace holds.")
 
 
 def main(argv):
@@ -262,6 +267,9 @@ def main(argv):
         print(bc.markdown_table(["kernel", "kind", "launches", "MB", "GFLOP", "us each", "ms/step",
                                  "bound", "category", "model scope"],
                                 hlo_roofline.top_rows(kernels, bandwidth, rate, opts.top)))
+      if opts.trace:
+        trace_roofline.print_tables(trace_roofline.join(opts.trace, kernels), kernels,
+                                    opts.trace_steps, bandwidth, rate)
   print(f"\nTraining step compiled for the {opts.target}, per-kernel roofline at "
         f"{bandwidth:.3g} B/s and {rate:.3g} FLOP/s")
   print(bc.markdown_table(["variant", "batch", "launches", "GB moved", "TFLOP", "roofline ms",

@@ -11,6 +11,7 @@ from experiments import device_profile
 
 def test_categories_of_gpu_kernel_names():
   assert device_profile.category("sm90_xmma_gemm_bf16bf16_bf16f32") == "matmul"
+  assert device_profile.category("nvjet_sm90_tst_128x288_64x4_2x1_v_bz_coopA_TNT") == "matmul"
   assert device_profile.category("cudnn_infer_conv2d_nhwc") == "convolution"
   assert device_profile.category("loop_multiply_fusion") == "elementwise fusion"
   assert device_profile.category("input_reduce_fusion_3") == "reduction fusion"
@@ -34,7 +35,7 @@ def test_device_events_are_summed_per_step(tmp_path):
                        "dur": 1000.0}
   host = {"ph": "X", "pid": 2, "tid": 3, "name": "PjitFunction(step)", "ts": 0.0, "dur": 99999.0}
   _write_trace(path, [gemm(0.0), gemm(5000.0), fusion(3000.0), fusion(9000.0), host])
-  categories, ops, source, scopes, kept = device_profile.op_table(str(path), steps=2)
+  categories, ops, source, scopes, kept, _ = device_profile.op_table(str(path), steps=2)
   assert kept == ""  # op_table only reads
   assert scopes == []  # no program text given
   assert source == "device streams"  # the host's dispatch event is not device time
@@ -53,7 +54,7 @@ def test_nested_events_count_only_their_own_time(tmp_path):
              "dur": 2000.0}
   with gzip.open(path, "wt") as f:
     json.dump({"traceEvents": meta + [executor, conv, convert]}, f)
-  categories, _, source, _, _ = device_profile.op_table(str(path), steps=1)
+  categories, _, source, _, _, _ = device_profile.op_table(str(path), steps=1)
   assert source.startswith("XLA runtime threads")
   assert dict((c, ms) for c, ms, _ in categories) == {"convolution": "6.00",
                                                       "elementwise fusion": "2.00",
@@ -77,6 +78,21 @@ def test_op_names_map_to_model_scopes():
   ROOT %loop_add_fusion.3 = f32[2]{0} fusion(%p), kind=kLoop, metadata={op_name="jit(f)/jvp(Net)/dec/ConvTranspose_1/add" source_file="x.py"}
 }"""
   assert device_profile.hlo_scopes(text) == {"loop_add_fusion.3": "dec/ConvTranspose_1"}
+
+
+def test_kernels_inside_a_command_buffer_are_named_by_their_category(tmp_path):
+  path = tmp_path / "perfetto_trace.json.gz"
+  in_buffer = lambda name, ts: {"ph": "X", "pid": 1, "tid": 7, "name": name, "ts": ts,
+                                "dur": 1000.0, "args": {"hlo_op": "command_buffer_42"}}
+  outside = {"ph": "X", "pid": 1, "tid": 7, "name": "k", "ts": 9e3, "dur": 1e3,
+             "args": {"hlo_op": "loop_add_fusion.3"}}
+  _write_trace(path, [in_buffer("loop_add_fusion_3", 0.0), in_buffer("nvjet_sm90_tst_NNT", 2e3),
+                      outside])
+  _, _, _, by_scope, _, _ = device_profile.op_table(
+      str(path), steps=1, scopes={"loop_add_fusion.3": "dec/ConvTranspose_1"})
+  assert sorted(row[0] for row in by_scope) == [
+      "(in a command buffer: elementwise fusion)", "(in a command buffer: matmul)",
+      "dec/ConvTranspose_1"]
 
 
 def test_a_real_cpu_trace_is_summarised(tmp_path):

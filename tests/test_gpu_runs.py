@@ -16,8 +16,10 @@ import pytest
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "experiments" / "run_gpu_benchmarks.sh"
-# One entry of the script's `runs` array: "LIMIT NAME python3 [-m] MODULE-OR-PATH FLAGS..."
-RUN = re.compile(r'^\s*"(\d+) (\w+) python3 (?:-m )?(\S+)((?: --\S+)*)"$', re.M)
+# One entry of the script's `runs` array:
+# "LIMIT NAME [env VAR=VALUE...] python3 [-m] MODULE-OR-PATH FLAGS..."
+RUN = re.compile(r'^\s*"(\d+) (\w+) (?:env (?:\w+=\S* )+)?python3 (?:-m )?(\S+)((?: --\S+)*)"$',
+                 re.M)
 
 _PARSE = """
 import importlib, json, sys

@@ -287,7 +287,7 @@ def test_overlap_add_conv_transpose_is_the_conv_transpose(features):
   params = plain.init(jax.random.PRNGKey(5), x)
   params = jax.tree.map(lambda p: p + 0.1, params)  # a nonzero bias too
   want = plain.apply(params, x)
-  overlap_add = heads.MatmulConvTranspose(features, form="overlap_add")
+  overlap_add = heads.MatmulConvTranspose(features)
   got = overlap_add.apply(params, x)
   assert got.shape == want.shape == (2, 10, 14, features)
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
@@ -295,9 +295,7 @@ def test_overlap_add_conv_transpose_is_the_conv_transpose(features):
   for g, w in zip(jax.tree.leaves(loss(overlap_add)(params, x)),
                   jax.tree.leaves(loss(plain)(params, x))):
     np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5)
-  with pytest.raises(ValueError, match="form"):
-    heads.MatmulConvTranspose(features, form="fft").init(jax.random.PRNGKey(0), x)
-  bf16 = heads.MatmulConvTranspose(features, jnp.bfloat16, "overlap_add").apply(params, x)
+  bf16 = heads.MatmulConvTranspose(features, jnp.bfloat16).apply(params, x)
   assert bf16.dtype == jnp.bfloat16
   np.testing.assert_allclose(bf16.astype(np.float32), want, atol=0.02 * float(jnp.abs(want).max()))
 
@@ -403,9 +401,9 @@ def _assert_same_function(plain, other, x, key):
 
 def test_matmul_decoder_is_the_conv_transpose_decoder():
   tokens = jax.random.normal(jax.random.PRNGKey(1), (2, 16, 8))
-  plain, subpixel = (heads.ConvDecoder((6, 4), impl=impl) for impl in heads.CONV_IMPLS)
-  params = _assert_same_function(plain, subpixel, tokens, jax.random.PRNGKey(2))
-  maps = [jax.jit(m.apply)(params, tokens) for m in (plain, subpixel)]
+  plain, matmul = (heads.ConvDecoder((6, 4), impl=impl) for impl in heads.CONV_IMPLS)
+  params = _assert_same_function(plain, matmul, tokens, jax.random.PRNGKey(2))
+  maps = [jax.jit(m.apply)(params, tokens) for m in (plain, matmul)]
   assert maps[0].shape == (2, 32, 32)
   np.testing.assert_allclose(maps[1], maps[0], rtol=1e-5, atol=1e-6)
   bf16 = [jax.jit(heads.ConvDecoder((6, 4), jnp.bfloat16, impl).apply)(params, tokens)

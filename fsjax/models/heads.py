@@ -6,17 +6,18 @@ and a spatially flipped kernel with in/out swapped, i.e. flax `ConvTranspose(pad
 (1, 2)), transpose_kernel=True)`. Its kernel is (kh, kw, out, in): a PyTorch weight (in, out, kh, kw)
 converts with `transpose(2, 3, 1, 0)`, no flip.
 
-`model.conv_impl = "matmul"` computes the same map without a transposed convolution: output
-pixel (2m + a, 2n + b) of phase (a, b) sums the input at (m, n) and its +1 neighbours through the
-kernel taps that reach it (PyTorch: o = 2i - 1 + k, so even rows take tap 1 at i = m, odd rows tap
-2 at i = m and tap 0 at i = m + 1). That is one matmul of the four shifted inputs (4 Cin) against a
-(4 Cin, 4 Cout) matrix of the taps, then a depth-to-space. It has the same parameters, so
-checkpoints load either way; it exists because the lhs-dilated convolution a ConvT lowers to is a
-cuDNN special case, while this is a dense matmul.
+`model.conv_impl = "matmul"` computes the same map without a transposed convolution
+(`overlap_add_conv_transpose`): one matmul from each input pixel to its nine kernel taps, then
+their overlap-add into the doubled grid (PyTorch: output row o = 2i - 1 + k). It has the same
+parameters, so checkpoints load either way. It exists because the lhs-dilated convolution a ConvT
+lowers to, and its weight gradient over a zero-dilated input, are cuDNN special cases that an H200
+ran at 4-8x their roofline (experiments/PERF.md, 2026-12-21 night), while these are dense gemms
+of exactly the ConvT's FLOPs. (A sub-pixel form, one matmul of four shifted inputs against a
+(4 Cin, 4 Cout) matrix of the taps, computes 16 taps for the 9 that exist; its compiled roofline
+is 4% above this one's for the training step and 10% above for the closed loop's model stage.)
 
-Either way the decoders' last layer (1 channel at full resolution) runs as
-`overlap_add_conv_transpose`: one matmul to its nine taps, then their overlap-add. A ConvT there
-would move a zero-dilated copy of its input, and the sub-pixel form four shifted ones.
+Either way the decoders' last layer (1 channel at full resolution) is the overlap-add: a ConvT
+there would move a zero-dilated copy of its input, where the nine taps per pixel are a fraction.
 """
 from typing import Any, Sequence
 
@@ -36,46 +37,19 @@ def torch_conv_transpose(features: int, dtype: Any = jnp.float32, name: str = No
                           transpose_kernel=True, dtype=dtype, name=name)
 
 
-# Per axis, the kernel tap that takes output phase a (row 2m + a) from input row m + offset.
-_SUBPIXEL_TAPS = {(0, 0): 1, (1, 0): 2, (1, 1): 0}
-
-
-def subpixel_conv_transpose(x, kernel, bias=None):
-  """`torch_conv_transpose` of x (B, H, W, Cin) with a flax kernel (3, 3, Cout, Cin) as one matmul.
-
-  Returns (B, 2H, 2W, Cout), equal to the ConvT up to float summation order.
-  """
-  b, h, w, cin = x.shape
-  cout = kernel.shape[2]
-  padded = jnp.pad(x, ((0, 0), (0, 1), (0, 1), (0, 0)))
-  shifted = jnp.concatenate([padded[:, dy:dy + h, dx:dx + w] for dy in (0, 1) for dx in (0, 1)],
-                            axis=-1)                                       # (B, H, W, 4 Cin)
-  zero = jnp.zeros((cin, cout), kernel.dtype)
-
-  def tap(a, dy, b_, dx):
-    if (a, dy) not in _SUBPIXEL_TAPS or (b_, dx) not in _SUBPIXEL_TAPS:
-      return zero
-    return kernel[_SUBPIXEL_TAPS[(a, dy)], _SUBPIXEL_TAPS[(b_, dx)]].T     # (Cin, Cout)
-
-  rows = [jnp.concatenate([tap(a, dy, b_, dx) for a in (0, 1) for b_ in (0, 1)], axis=-1)
-          for dy in (0, 1) for dx in (0, 1)]
-  matrix = jnp.concatenate(rows, axis=0)                                    # (4 Cin, 4 Cout)
-  y = jnp.einsum("bhwi,io->bhwo", shifted, matrix).reshape(b, h, w, 2, 2, cout)
-  y = y.transpose(0, 1, 3, 2, 4, 5).reshape(b, 2 * h, 2 * w, cout)
-  return y if bias is None else y + bias
-
-
 def overlap_add_conv_transpose(x, kernel, bias=None):
   """`torch_conv_transpose` of x (B, H, W, Cin) with a flax kernel (3, 3, Cout, Cin) as one matmul
   to all nine taps at the input's resolution, then their overlap-add (PyTorch: o = 2i - 1 + k).
 
-  Its intermediate is 9 Cout channels per input pixel, so for a narrow layer (the decoders' last,
-  Cout = 1) it moves a fraction of what the ConvT's zero-dilated input (4 Cin) or the sub-pixel
-  form's shifted copies (4 Cin) do. Returns (B, 2H, 2W, Cout), accumulated in float32.
+  It computes exactly the ConvT's multiply-adds, with no zero-dilated or shifted copy of the
+  input; its intermediate is 9 Cout channels per input pixel (2.25x the output). The taps are
+  summed in float32 and the result returned in x's dtype: (B, 2H, 2W, Cout).
   """
   b, h, w, _ = x.shape
   cout = kernel.shape[2]
-  taps = jnp.einsum("bhwi,yxoi->bhwyxo", x, kernel, preferred_element_type=jnp.float32)
+  # The taps stay in the compute dtype (the gemm accumulates in float32 either way), so that the
+  # backward's gemms take bf16 cotangents; float32 taps would make them float32 gemms.
+  taps = jnp.einsum("bhwi,yxoi->bhwyxo", x, kernel).astype(jnp.float32)
 
   def phases(t, axis):
     """(even, odd) output rows along spatial `axis` from the tap axis 3: even row 2m takes tap 1
@@ -94,32 +68,26 @@ def overlap_add_conv_transpose(x, kernel, bias=None):
   return y.astype(x.dtype)
 
 
-MATMUL_FORMS = {"subpixel": subpixel_conv_transpose, "overlap_add": overlap_add_conv_transpose}
-
-
 class MatmulConvTranspose(nn.Module):
-  """`torch_conv_transpose` with the same params (`kernel` (3, 3, out, in), `bias`), as matmuls:
-  `form` is 'subpixel' (`subpixel_conv_transpose`) or 'overlap_add'."""
+  """`torch_conv_transpose` with the same params (`kernel` (3, 3, out, in), `bias`), as
+  `overlap_add_conv_transpose`."""
   features: int
   dtype: Any = jnp.float32
-  form: str = "subpixel"
 
   @nn.compact
   def __call__(self, x):
-    if self.form not in MATMUL_FORMS:
-      raise ValueError(f"form must be one of {tuple(MATMUL_FORMS)}, got {self.form!r}")
     kernel = self.param("kernel", nn.initializers.lecun_normal(),
                         (3, 3, self.features, x.shape[-1]), jnp.float32)
     bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
     x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
-    return MATMUL_FORMS[self.form](x, kernel, bias)
+    return overlap_add_conv_transpose(x, kernel, bias)
 
 
 class ConvDecoder(nn.Module):
   """Patch tokens (B, N, C) -> a (B, H, W) map via ConvT/ReLU stages and a final 1-channel ConvT."""
   channels: Sequence[int]
   dtype: Any = jnp.float32
-  impl: str = "lax"  # or "matmul": the same function and params, as sub-pixel matmuls
+  impl: str = "lax"  # or "matmul": the same function and params, as overlap-add matmuls
 
   @nn.compact
   def __call__(self, tokens):
@@ -129,15 +97,13 @@ class ConvDecoder(nn.Module):
       raise ValueError(f"{n} patch tokens do not form a square grid")
     if self.impl not in CONV_IMPLS:
       raise ValueError(f"model.conv_impl must be one of {CONV_IMPLS}, got {self.impl!r}")
-    layer = torch_conv_transpose if self.impl == "lax" else (
-        lambda features, dtype, name: MatmulConvTranspose(features, dtype, name=name))
+    layer = torch_conv_transpose if self.impl == "lax" else MatmulConvTranspose
     x = tokens.reshape(b, g, g, c)  # row-major, as the original's view(B, C, g, g) of token order
     for i, features in enumerate(self.channels):
       x = nn.relu(layer(features, self.dtype, name=f"ConvTranspose_{i}")(x))
-    # The 1-channel layer at full resolution: either impl would move 4x its input (a zero-dilated
-    # or a shifted copy), where the overlap-add's nine taps per pixel are a fraction of it.
-    x = MatmulConvTranspose(1, self.dtype, "overlap_add",
-                            name=f"ConvTranspose_{len(self.channels)}")(x)
+    # The 1-channel layer at full resolution: a ConvT would move a zero-dilated copy of its
+    # input (4x), where the overlap-add's nine taps per pixel are a fraction of it.
+    x = MatmulConvTranspose(1, self.dtype, name=f"ConvTranspose_{len(self.channels)}")(x)
     return x[..., 0].astype(jnp.float32)
 
 
