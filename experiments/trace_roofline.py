@@ -72,7 +72,8 @@ def tables(joined: Joined, kernel_list, steps: int, bandwidth: float, rate: floa
     by_category[f"({label})"] = [us / 1e3 / steps, guess]
   ratio = lambda m, r: f"{m / r:.2f}" if r else "-"
   category_rows = [[c, f"{m:.2f}", f"{r:.2f}", ratio(m, r), f"{m - r:.2f}"]
-                   for c, (m, r) in sorted(by_category.items(), key=lambda kv: -kv[1][0])]
+                   for c, (m, r) in sorted(by_category.items(), key=lambda kv: -kv[1][0])
+                   if max(m, r) >= 0.005]  # rows that would print as 0.00 on both sides
   ranked = sorted(joined_kernels, key=lambda k: roofline(k) - measured(k))[:top]
   top_rows = [[k.name, k.kind, device_profile.scope(k.op_name) if k.op_name else "(no op_name)",
                k.launches, f"{measured(k):.2f}", f"{roofline(k):.2f}",
