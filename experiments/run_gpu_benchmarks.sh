@@ -23,7 +23,8 @@
 # one call: `13,15,16`. Run 3 now times batches 4096-16384 (measured 2026-12-21 on an H100 up to
 # 8192 in its 300 s: PERF.md). Runs 2 and 16 ran out of time under 200 s on a fresh H100 (its
 # first unscanned ViT-L compile took about 4 minutes); their limits are now 330 and 420 s. Run 17
-# (batch 192) needs more than an H100's memory (PERF.md): run it on nvidia-h200. Run 18 times the
+# (batch 192) fits an H200; on an H100 its 54 GiB temp buffer failed to allocate on demand
+# (PERF.md), so it now preallocates 95% of the card, which may let it fit there too. Run 18 times the
 # decoders' matmul convolutions against cuDNN's in the unscanned step, and run 19 the closed loop
 # with cuDNN's (lax) convolutions, beside run 2's matmul ones. Run 20 traces the unscanned step
 # with command buffers off, so that every kernel of the trace joins its roofline (bench_train's
@@ -54,7 +55,7 @@ runs=(
   "200 input_workers python3 -m experiments.bench_input --data_dir=runs/data224/forcesight_sim/1.0.0 --batch_size=96 --worker_processes=0,4,8 --threads=1,4,8 --device_prefetch=2 --batches=10"
   "220 train_lean python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=xla,cudnn --lean_backward=true,false --scan_blocks --notorch --steps=5 --warmup=1"
   "420 train_unscanned python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --notorch --steps=5 --warmup=1 --profile_batches=96"
-  "400 train_unscanned_192 python3 -m experiments.bench_train --batches=192 --dtypes=bfloat16 --attention=cudnn --conv_impls=lax,matmul --notorch --steps=5 --warmup=1"
+  "400 train_unscanned_192 env XLA_PYTHON_CLIENT_PREALLOCATE=true XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 python3 -m experiments.bench_train --batches=192 --dtypes=bfloat16 --attention=cudnn --conv_impls=lax,matmul --notorch --steps=5 --warmup=1"
   "480 train_unscanned_convs python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=lax,matmul --notorch --steps=5 --warmup=1"
   "330 rollout_convs python3 experiments/bench_rollout.py --image_sizes=112 --batches=4096 --profile_batches=4096 --dtype=bfloat16 --conv_impl=lax"
   "420 train_trace_unbuffered env XLA_FLAGS=--xla_gpu_enable_command_buffer= python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --notorch --steps=5 --warmup=1 --profile_batches=96"
