@@ -9,10 +9,10 @@ converts with `transpose(2, 3, 1, 0)`, no flip.
 `model.conv_impl = "matmul"` computes the same map without a transposed convolution
 (`overlap_add_conv_transpose`): one matmul from each input pixel to its nine kernel taps, then
 their overlap-add into the doubled grid (PyTorch: output row o = 2i - 1 + k). It has the same
-parameters, so checkpoints load either way. It exists because the lhs-dilated convolution a ConvT
-lowers to, and its weight gradient over a zero-dilated input, are cuDNN special cases that an H200
-ran at 4-8x their roofline (experiments/PERF.md, 2026-12-21 night), while these are dense gemms
-of exactly the ConvT's FLOPs. (A sub-pixel form, one matmul of four shifted inputs against a
+parameters, so checkpoints load either way. It exists because the weight gradient of the
+lhs-dilated convolution a ConvT lowers to is a convolution over a zero-dilated copy of the input,
+a cuDNN special case that an H200 ran at 2-8x its roofline (experiments/PERF.md, 2026-12-21
+night), while these are dense gemms of exactly the ConvT's FLOPs. (A sub-pixel form, one matmul of four shifted inputs against a
 (4 Cin, 4 Cout) matrix of the taps, computes 16 taps for the 9 that exist; its compiled roofline
 is 4% above this one's for the training step and 10% above for the closed loop's model stage.)
 
