@@ -85,20 +85,8 @@ def create_state(config: ml_collections.ConfigDict,
                     opt_state=optimizer.init(params), rng=state_rng)
 
 
-# Leaves up to this size are raveled into one vector for `tree_norm`: a ViT-L's 500-odd biases
-# and norm scales would otherwise be a reduction kernel each, every step, for each of the two
-# norms the step logs (an H200 spent about 4.5 us on each; experiments/PERF.md, 2026-12-21 night).
-_NORM_CONCAT_SIZE = 1 << 16
-
-
 def tree_norm(tree: PyTree) -> jax.Array:
-  """The L2 norm of all leaves together, in float32 (optax.tree.norm up to summation order)."""
-  leaves = [x.astype(jnp.float32) for x in jax.tree.leaves(tree)]
-  small = [jnp.ravel(x) for x in leaves if x.size <= _NORM_CONCAT_SIZE]
-  squares = [jnp.sum(jnp.square(x)) for x in leaves if x.size > _NORM_CONCAT_SIZE]
-  if small:
-    squares.append(jnp.sum(jnp.square(jnp.concatenate(small))))
-  return jnp.sqrt(sum(squares, jnp.zeros((), jnp.float32)))
+  return optax.tree.norm(jax.tree.map(lambda x: x.astype(jnp.float32), tree))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -346,26 +346,6 @@ def test_learning_rate_schedules():
       train_lib.learning_rate_schedule(bad)
 
 
-def test_tree_norm_is_the_norm_of_all_leaves():
-  import jax
-  import jax.numpy as jnp
-  import optax
-
-  from fsjax import train_lib
-  keys = jax.random.split(jax.random.PRNGKey(0), 4)
-  big = train_lib._NORM_CONCAT_SIZE + 1  # one leaf reduced alone, the rest raveled together
-  tree = {"kernel": jax.random.normal(keys[0], (big,)), "bias": jax.random.normal(keys[1], (7,)),
-          "scale": jax.random.normal(keys[2], (3, 5), jnp.bfloat16),
-          "blocks": [jax.random.normal(keys[3], (2, 4))]}
-  want = optax.tree.norm(jax.tree.map(lambda x: x.astype(jnp.float32), tree))
-  got = jax.jit(train_lib.tree_norm)(tree)
-  assert got.dtype == jnp.float32
-  np.testing.assert_allclose(got, want, rtol=1e-6)
-  assert float(train_lib.tree_norm({"bias": jnp.ones(4)})) == pytest.approx(2.0)  # small only
-  assert float(train_lib.tree_norm({"kernel": jnp.full((big,), 2.0)})) == pytest.approx(
-      2.0 * big ** 0.5, rel=1e-6)  # big only
-
-
 def test_seed_spread_reports_each_seed_and_gates_on_their_mean(dataset, env, reference_run,
                                                                tmp_path):
   root = tmp_path / "spread"
