@@ -84,24 +84,12 @@ def fsjax_step(config, per_device_batch: int, num_devices: int, steps: int, warm
     device_profile.print_profile(
         f"the train step ({m.variant}, {m.image_size}px, {m.dtype}, batch {per_device_batch})",
         tables)
-    print_against_roofline(tables.path, hlo_text, devices[0].device_kind)
+    from experiments import trace_roofline
+    trace_roofline.print_for_card(tables.path, hlo_text, devices[0].device_kind, PROFILE_STEPS)
   loss = float(holder["metrics"]["train/loss"])
   if not np.isfinite(loss):
     raise FloatingPointError(f"non-finite loss {loss} in the benchmark step")
   return seconds, flops
-
-
-def print_against_roofline(trace_path: str, hlo_text: str, device_kind: str) -> None:
-  """The trace held against the roofline of the program the card ran (experiments/
-  trace_roofline.py), at the card's bandwidth and matmul rate; nothing for a card without them."""
-  from experiments import gpu_cost, hlo_roofline, trace_roofline
-  card = next((t for name, t in gpu_cost.TARGETS.items() if name in device_kind), None)
-  if card is None:
-    print(f"(no roofline rates for a {device_kind}: the trace is not held against one)")
-    return
-  kernels = hlo_roofline.kernels(hlo_text)
-  trace_roofline.print_tables(trace_roofline.join(trace_path, kernels), kernels, PROFILE_STEPS,
-                              card.bandwidth, card.matmul_rate)
 
 
 def check_cudnn_attention(batch: int = 8, tokens: int = 197, heads: int = 16, head_dim: int = 64):

@@ -91,3 +91,19 @@ def print_tables(joined: Joined, kernel_list, steps: int, bandwidth: float, rate
                           categories))
   print(bc.markdown_table(["kernel", "kind", "model scope", "launches", "measured ms",
                            "roofline ms", "x roofline"], tops))
+
+
+def print_for_card(trace_path: str, hlo_text: str, device_kind: str, steps: int) -> None:
+  """`print_tables` of a trace against the program the card ran (its `compiled.as_text()`), at
+  the card's bandwidth and matmul rate (`gpu_cost.TARGETS`); a line instead for a device without
+  them, or where the join fails: it diagnoses a timing already taken, which must not be lost."""
+  from experiments import gpu_cost  # which imports this module
+  card = next((t for name, t in gpu_cost.TARGETS.items() if name in device_kind), None)
+  if card is None:
+    print(f"(no roofline rates for a {device_kind}: the trace is not held against one)")
+    return
+  try:
+    kernels = hlo_roofline.kernels(hlo_text)
+    print_tables(join(trace_path, kernels), kernels, steps, card.bandwidth, card.matmul_rate)
+  except (ValueError, KeyError, RuntimeError) as e:
+    print(f"(the trace could not be held against the roofline: {type(e).__name__}: {e})")

@@ -64,3 +64,30 @@ def test_a_cpu_trace_is_refused(tmp_path):
         {"ph": "X", "pid": 5, "tid": 1, "name": "fusion", "ts": 0.0, "dur": 5.0}]}, f)
   with pytest.raises(ValueError, match="GPU trace"):
     trace_roofline.join(str(path), KERNELS)
+
+
+_MODULE = """HloModule jit_step, is_scheduled=true
+
+%fused_add (p0: f32[1000000]) -> f32[1000000] {
+  %p0 = f32[1000000]{0} parameter(0)
+  ROOT %add.1 = f32[1000000]{0} add(%p0, %p0)
+}
+
+ENTRY %main (a: f32[1000000]) -> f32[1000000] {
+  %a = f32[1000000]{0} parameter(0)
+  ROOT %loop_add_fusion.3 = f32[1000000]{0} fusion(%a), kind=kLoop, calls=%fused_add, \
+metadata={op_name="jit(step)/jvp(Net)/dec/add"}
+}
+"""
+
+
+def test_a_card_prints_the_join_and_anything_else_a_line(tmp_path, capsys):
+  path = _trace(tmp_path, [("loop_add_fusion_3", "loop_add_fusion.3", 10.0)] * 3)
+  trace_roofline.print_for_card(path, _MODULE, "NVIDIA H200", steps=3)
+  out = capsys.readouterr().out
+  # 8 MB at the H200's 4.8 TB/s is 1.67 us; the kernel took 10 us a step
+  assert "| loop_add_fusion.3 | kLoop fusion | dec | 1 | 0.01 | 0.00 | 6.00 |" in out
+  trace_roofline.print_for_card(path, _MODULE, "cpu", steps=3)
+  assert "no roofline rates for a cpu" in capsys.readouterr().out
+  trace_roofline.print_for_card(path, "HloModule broken", "NVIDIA H100 80GB HBM3", steps=3)
+  assert "could not be held against the roofline: ValueError" in capsys.readouterr().out
