@@ -48,7 +48,8 @@ def overlap_add_conv_transpose(x, kernel, bias=None):
   b, h, w, _ = x.shape
   cout = kernel.shape[2]
   # The taps stay in the compute dtype (the gemm accumulates in float32 either way), so that the
-  # backward's gemms take bf16 cotangents; float32 taps would make them float32 gemms.
+  # backward's gemms take bf16 cotangents: with float32 taps (preferred_element_type), jax's
+  # transpose of the einsum gives each backward gemm a float32 operand.
   taps = jnp.einsum("bhwi,yxoi->bhwyxo", x, kernel).astype(jnp.float32)
 
   def phases(t, axis):
