@@ -77,14 +77,13 @@ def fsjax_step(config, per_device_batch: int, num_devices: int, steps: int, warm
 
   seconds = bc.time_calls(call, sync, steps, warmup)
   if profile:
-    from experiments import device_profile
+    from experiments import device_profile, trace_roofline
     m = config.model
     hlo_text = compiled.as_text()
     tables = device_profile.profile(call, sync, steps=PROFILE_STEPS, hlo_text=hlo_text)
     device_profile.print_profile(
         f"the train step ({m.variant}, {m.image_size}px, {m.dtype}, batch {per_device_batch})",
         tables)
-    from experiments import trace_roofline
     trace_roofline.print_for_card(tables.path, hlo_text, devices[0].device_kind, PROFILE_STEPS)
   loss = float(holder["metrics"]["train/loss"])
   if not np.isfinite(loss):

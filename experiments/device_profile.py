@@ -118,12 +118,19 @@ def _self_times(events):
       yield stack[-1][0], stack.pop()[2]
 
 
+def own_times(trace_path: str):
+  """(a list of (event, its own us), which events they are): the trace's device kernels, or on
+  the CPU its XLA runtime threads' ops, each with `_self_times`'s own time."""
+  events, source = _events(trace_path)
+  return list(_self_times(events)), source
+
+
 def op_table(trace_path: str, steps: int, top: int = 12, scopes: dict = None) -> Profile:
   """The trace of `steps` steps summed per category, per op and (given `hlo_scopes` of the
   program) per model scope: ms per step and share."""
-  events, source = _events(trace_path)
+  timed, source = own_times(trace_path)
   by_op, by_category, by_scope = (collections.Counter() for _ in range(3))
-  for e, own in _self_times(events):
+  for e, own in timed:
     args = e.get("args") or {}
     op = args.get("hlo_op") or e["name"]
     label = f"{e['name'][:48]} ({op})" if op != e["name"] else e["name"][:60]

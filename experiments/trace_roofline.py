@@ -27,7 +27,8 @@ IN_BUFFERS = "in command buffers: "
 
 class Joined(NamedTuple):
   by_kernel: dict   # roofline kernel name -> measured us over all steps
-  unnamed: dict     # 'in command buffers: library' / '...: fusions' / 'unknown op: <category>' -> us
+  unnamed: dict     # 'in command buffers: library' or '...: fusions', 'unknown op: <category>'
+                    # -> measured us of the events no kernel of the program names
 
 
 def _is_library(kernel_name: str) -> bool:
@@ -36,12 +37,12 @@ def _is_library(kernel_name: str) -> bool:
 
 def join(trace_path: str, kernel_list) -> Joined:
   """Sums each device event's own time onto the roofline kernel its `hlo_op` names."""
-  events, source = device_profile._events(trace_path)
+  timed, source = device_profile.own_times(trace_path)
   if source != "device streams":
     raise ValueError(f"{trace_path} holds no device streams ({source}): a GPU trace is needed")
   names = {k.name for k in kernel_list}
   by_kernel, unnamed = collections.Counter(), collections.Counter()
-  for e, own in device_profile._self_times(events):
+  for e, own in timed:
     op = (e.get("args") or {}).get("hlo_op", "")
     if op in names:
       by_kernel[op] += own

@@ -12,9 +12,10 @@ their overlap-add into the doubled grid (PyTorch: output row o = 2i - 1 + k). It
 parameters, so checkpoints load either way. It exists because the weight gradient of the
 lhs-dilated convolution a ConvT lowers to is a convolution over a zero-dilated copy of the input,
 a cuDNN special case that an H200 ran at 2-8x its roofline (experiments/PERF.md, 2026-12-21
-night), while these are dense gemms of exactly the ConvT's FLOPs. (A sub-pixel form, one matmul of four shifted inputs against a
-(4 Cin, 4 Cout) matrix of the taps, computes 16 taps for the 9 that exist; its compiled roofline
-is 4% above this one's for the training step and 10% above for the closed loop's model stage.)
+night), while these are dense gemms of exactly the ConvT's FLOPs. (A sub-pixel form, one matmul
+of four shifted inputs against a (4 Cin, 4 Cout) matrix of the taps, computes 16 taps for the 9
+that exist; its compiled roofline is 4% above this one's for the training step and 10% above for
+the closed loop's model stage.)
 
 Either way the decoders' last layer (1 channel at full resolution) is the overlap-add: a ConvT
 there would move a zero-dilated copy of its input, where the nine taps per pixel are a fraction.
