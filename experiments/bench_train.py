@@ -34,6 +34,9 @@ _REMAT_POLICIES = flags.DEFINE_list("remat_policies", ["nothing"], "model.remat_
                                     "the remat rows (what each block keeps for the backward pass).")
 _LEAN = flags.DEFINE_list("lean_backward", ["true"], "model.lean_backward values (true: "
                           "fsjax.models.lean's LayerNorm and softmax; false: Flax's).")
+_POS_GRAD = flags.DEFINE_list("pos_grad_matmul", ["true"], "model.pos_grad_matmul values "
+                              "(true: the position embedding's gradient as a matmul, which keeps "
+                              "the residual stream batch-major; false: XLA's reduce).")
 _SCAN = flags.DEFINE_bool("scan_blocks", False, "Plain variants scan over the blocks (no remat): "
                           "one ViT-L block compiled instead of 24, about a minute less per batch.")
 _DEVICES = flags.DEFINE_list("devices", ["1"], "Device counts (data parallel, fixed per-device batch).")
@@ -173,24 +176,27 @@ def main(argv):
   if "cudnn" in _ATTENTION.value:
     check_cudnn_attention()
   leans = [bc.parse_bool(v, "lean_backward") for v in _LEAN.value]
-  variants = [(d, a, conv, None, lean_) for d in _DTYPES.value for a in _ATTENTION.value
-              for conv in _CONVS.value for lean_ in leans]
+  pos_grads = [bc.parse_bool(v, "pos_grad_matmul") for v in _POS_GRAD.value]
+  variants = [(d, a, conv, None, lean_, pos) for d in _DTYPES.value for a in _ATTENTION.value
+              for conv in _CONVS.value for lean_ in leans for pos in pos_grads]
   if _REMAT.value:
-    variants += [(d, a, conv, policy, lean_) for d, a, conv, _, lean_ in variants
+    variants += [(d, a, conv, policy, lean_, pos) for d, a, conv, _, lean_, pos in variants
                  for policy in _REMAT_POLICIES.value]
   for num_devices in map(int, _DEVICES.value):
-    for dtype, attention, conv, policy, lean_backward in variants:
+    for dtype, attention, conv, policy, lean_backward, pos_grad in variants:
       for b in map(int, _BATCHES.value):
         config = copy.deepcopy(base)
         config.model.dtype, config.model.attention_impl = dtype, attention
         config.model.conv_impl, config.model.lean_backward = conv, lean_backward
+        config.model.pos_grad_matmul = pos_grad
         remat = policy is not None
         config.model.scan_blocks = remat or _SCAN.value
         config.model.remat = remat
         config.model.remat_policy = policy or "nothing"
         layout = f" remat({policy})" if remat else " scan" if _SCAN.value else ""
         norms = "" if lean_backward else " flax-norms"
-        label = f"c: fsjax {dtype} {attention} {conv}{layout}{norms}"
+        pos = "" if pos_grad else " pos-reduce"
+        label = f"c: fsjax {dtype} {attention} {conv}{layout}{norms}{pos}"
         try:
           sec, flops = fsjax_step(config, b, num_devices, _STEPS.value, _WARMUP.value,
                                   profile=str(b) in _PROFILE.value)

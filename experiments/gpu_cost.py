@@ -195,8 +195,9 @@ def compile_step(config, batch_size: int, target: Target):
   return compiled.as_text(), float(compiled.memory_analysis().temp_size_in_bytes)
 
 
-def variant_label(attention: str, conv: str, scan: bool, lean: bool) -> str:
-  return f"{attention} {conv}{' scan' if scan else ''}{'' if lean else ' flax-norms'}"
+def variant_label(attention: str, conv: str, scan: bool, lean: bool, pos_grad: bool = True) -> str:
+  return (f"{attention} {conv}{' scan' if scan else ''}{'' if lean else ' flax-norms'}"
+          f"{'' if pos_grad else ' pos-reduce'}")
 
 
 def summary_row(label, batch, s, temp) -> list:
@@ -215,6 +216,8 @@ def _define_flags():
   flags.DEFINE_list("lean_backward", ["true"], "model.lean_backward values (true: "
                     "fsjax.models.lean's LayerNorm and softmax; false: Flax's).")
   flags.DEFINE_list("conv_impl", ["lax"], "model.conv_impl values (lax, matmul).")
+  flags.DEFINE_list("pos_grad_matmul", ["true"], "model.pos_grad_matmul values (false: the "
+                    "position embedding's gradient as XLA's reduce).")
   flags.DEFINE_enum("target", "H100", list(TARGETS), "The GPU compiled for.")
   flags.DEFINE_float("bandwidth", None, "Memory bandwidth, B/s (default: the target's; the "
                      "H200's 4.8e12 prices the same program on it).")
@@ -225,6 +228,8 @@ def _define_flags():
                       "trace-NN.json.gz) to hold against the roofline, kernel by kernel "
                       "(experiments/trace_roofline.py).")
   flags.DEFINE_integer("trace_steps", 3, "How many steps the trace holds.")
+  flags.DEFINE_string("hlo_dir", None, "Also write each variant's optimised HLO text here "
+                      "(<variant>_b<batch>.hlo.txt), to read or join to a trace later.")
 
 
 def main(argv):
@@ -237,23 +242,30 @@ def main(argv):
   rate = opts.matmul_rate or target.matmul_rate
   answer_cudnn_checks(target)
   base = copy.deepcopy(bc.load_config(opts.config))
-  variants = [(a, c, bc.parse_bool(s, "scan_blocks"), bc.parse_bool(lb, "lean_backward"))
+  variants = [(a, c, bc.parse_bool(s, "scan_blocks"), bc.parse_bool(lb, "lean_backward"),
+               bc.parse_bool(p, "pos_grad_matmul"))
               for a in opts.attention for c in opts.conv_impl for s in opts.scan_blocks
-              for lb in opts.lean_backward]
+              for lb in opts.lean_backward for p in opts.pos_grad_matmul]
   m = base.model
   print(f"{opts.target} deviceless, config={opts.config} ({m.variant}, {m.image_size}px, "
         f"{opts.dtype}); roofline per kernel at {bandwidth:.3g} B/s and {rate:.3g} FLOP/s",
         flush=True)
   rows = []
-  for attention, conv, scan, lean in variants:
+  for attention, conv, scan, lean, pos_grad in variants:
     for batch in map(int, opts.batches):
       config = copy.deepcopy(base)
       config.model.dtype, config.model.attention_impl = opts.dtype, attention
       config.model.conv_impl, config.model.scan_blocks = conv, scan
       config.model.lean_backward, config.model.remat = lean, False
-      label = variant_label(attention, conv, scan, lean)
+      config.model.pos_grad_matmul = pos_grad
+      label = variant_label(attention, conv, scan, lean, pos_grad)
       start = time.perf_counter()
       hlo, temp = compile_step(config, batch, target)
+      if opts.hlo_dir:
+        os.makedirs(opts.hlo_dir, exist_ok=True)
+        name = f"{label.replace(' ', '_')}_b{batch}.hlo.txt"
+        with open(os.path.join(opts.hlo_dir, name), "w") as f:
+          f.write(hlo)
       kernels = hlo_roofline.kernels(hlo)
       s = hlo_roofline.summary(kernels, bandwidth, rate, opts.launch_us * 1e-6)
       rows.append(summary_row(label, batch, s, temp))

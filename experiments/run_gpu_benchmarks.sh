@@ -29,6 +29,8 @@
 # with cuDNN's (lax) convolutions, beside run 2's matmul ones. Run 20 traces the unscanned step
 # with command buffers off, so that every kernel of the trace joins its roofline (bench_train's
 # profile prints the join: experiments/trace_roofline.py), and times the step without them.
+# Run 21 times the position-embedding gradient as a matmul (model.pos_grad_matmul) against
+# the reduce that lays the residual stream out batch-minor (PERF.md, training).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -59,6 +61,7 @@ runs=(
   "480 train_unscanned_convs python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=lax,matmul --notorch --steps=5 --warmup=1"
   "330 rollout_convs python3 experiments/bench_rollout.py --image_sizes=112 --batches=4096 --profile_batches=4096 --dtype=bfloat16 --conv_impl=lax"
   "420 train_trace_unbuffered env XLA_FLAGS=--xla_gpu_enable_command_buffer= python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --notorch --steps=5 --warmup=1 --profile_batches=96"
+  "480 train_pos_grad python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --pos_grad_matmul=true,false --notorch --steps=5 --warmup=1"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"

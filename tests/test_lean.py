@@ -60,14 +60,32 @@ def test_softmax_is_the_fp32_softmax_cast(dtype):
   assert _relative_error(lean_d_logits, d_logits) < GRAD_TOLERANCE[dtype]
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_add_batch_shared_is_the_broadcast_add(dtype):
+  keys = jax.random.split(jax.random.PRNGKey(0), 3)
+  x = jax.random.normal(keys[0], (5, 7, 16)).astype(dtype)
+  shared = jax.random.normal(keys[1], (1, 7, 16)).astype(dtype)
+  cotangent = jax.random.normal(keys[2], x.shape).astype(dtype)
+  (y, vjp), (lean_y, lean_vjp) = (jax.vjp(f, x, shared)
+                                  for f in (jnp.add, lean.add_batch_shared))
+  np.testing.assert_array_equal(np.asarray(lean_y, np.float32), np.asarray(y, np.float32))
+  (d_x, d_shared), (lean_d_x, lean_d_shared) = vjp(cotangent), lean_vjp(cotangent)
+  np.testing.assert_array_equal(np.asarray(lean_d_x, np.float32), np.asarray(d_x, np.float32))
+  assert lean_d_shared.shape == shared.shape and lean_d_shared.dtype == dtype
+  exact = np.asarray(cotangent, np.float64).sum(0, keepdims=True)
+  assert _relative_error(lean_d_shared, exact) < GRAD_TOLERANCE[dtype]
+
+
 def test_lean_model_is_the_plain_model_and_keeps_less():
-  """The tiny ForceSight with Flax's norms and softmax and with lean's: one param tree, the same
-  gradients in fp32, gradients as close to fp32's in bf16, and less kept for the backward pass."""
+  """The tiny ForceSight with Flax's norms and softmax and the position embedding's reduce, and
+  with lean's: one param tree, the same gradients in fp32, gradients as close to fp32's in bf16,
+  and less kept for the backward pass."""
   configs = {}
   for dtype in ("float32", "bfloat16"):
     for lean_backward in (True, False):
       c = copy.deepcopy(bench_common.load_config("tiny"))
       c.model.dtype, c.model.lean_backward = dtype, lean_backward
+      c.model.pos_grad_matmul = lean_backward
       configs[dtype, lean_backward] = c
   params = forcesight.init_params(configs["float32", True], jax.random.PRNGKey(0))
   inputs = forcesight.dummy_inputs(configs["float32", True], 2)

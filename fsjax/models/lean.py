@@ -97,6 +97,35 @@ def _softmax_bwd(dtype, logits_dtype, probs, grad):
 _softmax.defvjp(_softmax_fwd, _softmax_bwd)
 
 
+@jax.custom_vjp
+def add_batch_shared(x, shared):
+  """`x + shared` for `shared` (1, ...) broadcast over x's batch; same values and gradients, but
+  the gradient for `shared`, a sum over the batch, is a matmul against ones.
+
+  As a reduce, that sum is the one op on a ViT's residual stream that XLA's GPU layout assignment
+  lays out by itself: it puts the batch minor-most for it, and every residual add and LayerNorm of
+  every block then transposes between that layout and the matmuls' batch-major rows (with the
+  LayerNorm weight gradients' fp32 products written out transposed). A matmul's operand is
+  batch-major, so the stream stays batch-major (experiments/PERF.md, training).
+  """
+  return x + shared
+
+
+def _add_batch_shared_fwd(x, shared):
+  return x + shared, None
+
+
+def _add_batch_shared_bwd(_, grad):
+  b = grad.shape[0]
+  ones = jnp.ones((1, b), grad.dtype)  # a (1, B) matrix: a vector would become a reduce again
+  summed = jnp.einsum("kb,bn->kn", ones, grad.reshape(b, -1),
+                      preferred_element_type=jnp.float32)
+  return grad, summed.reshape((1,) + grad.shape[1:]).astype(grad.dtype)
+
+
+add_batch_shared.defvjp(_add_batch_shared_fwd, _add_batch_shared_bwd)
+
+
 def norm_layer(lean: bool):
   """The LayerNorm class a model builds: this module's (`model.lean_backward`) or Flax's."""
   return LayerNorm if lean else nn.LayerNorm

@@ -187,9 +187,15 @@ class PatchEmbedding(nn.Module):
 
 
 class AddPositionEmbs(nn.Module):
+  """x + the learned (1, T, width) embedding; `grad_as_matmul`: its batch-summed gradient as a
+  matmul (`lean.add_batch_shared`), which keeps a GPU's residual stream batch-major."""
+  grad_as_matmul: bool = True
+
   @nn.compact
   def __call__(self, x):
     pos = self.param("pos_embedding", nn.initializers.normal(stddev=0.02), (1,) + x.shape[1:])
+    if self.grad_as_matmul:
+      return lean.add_batch_shared(x, pos.astype(x.dtype))
     return x + pos.astype(x.dtype)
 
 
@@ -206,10 +212,11 @@ class Encoder(nn.Module):
   remat: bool = False
   remat_policy: str = "nothing"
   lean_backward: bool = True
+  pos_grad_matmul: bool = True
 
   @nn.compact
   def __call__(self, x, context=None, context_mask=None):
-    x = AddPositionEmbs(name="posembed_input")(x)
+    x = AddPositionEmbs(self.pos_grad_matmul, name="posembed_input")(x)
     block_kwargs = dict(mlp_dim=self.mlp_dim, num_heads=self.num_heads, dtype=self.dtype,
                         attention_impl=self.attention_impl, cross_attn_heads=self.cross_attn_heads,
                         cross_attn_head_dim=self.cross_attn_head_dim,
@@ -245,6 +252,7 @@ class ViT(nn.Module):
   remat_policy: str = "nothing"
   conv_impl: str = "lax"  # or "matmul": the patch embedding as `PatchEmbedding`
   lean_backward: bool = True  # fsjax.models.lean's LayerNorm and softmax (model.lean_backward)
+  pos_grad_matmul: bool = True  # AddPositionEmbs.grad_as_matmul (model.pos_grad_matmul)
 
   @nn.compact
   def __call__(self, image, context=None, context_mask=None):
@@ -265,7 +273,8 @@ class ViT(nn.Module):
     x = jnp.concatenate([jnp.broadcast_to(cls.astype(x.dtype), (b, 1, c)), x], axis=1)
     return Encoder(self.depth, self.mlp_dim, self.num_heads, self.dtype, self.attention_impl,
                    self.cross_attn_heads, self.cross_attn_head_dim, self.scan, self.remat,
-                   self.remat_policy, self.lean_backward, name="Transformer")(
+                   self.remat_policy, self.lean_backward, self.pos_grad_matmul,
+                   name="Transformer")(
                        x, context, context_mask)
 
 
@@ -294,7 +303,8 @@ def vit_from_config(model_config, cross_attention_enabled: Optional[bool] = None
                 attention_impl=m.attention_impl, cross_attn_heads=m.cross_attn_heads if enabled else 0,
                 cross_attn_head_dim=m.cross_attn_head_dim, scan=m.scan_blocks, remat=m.remat,
                 remat_policy=m.get("remat_policy", "nothing"), conv_impl=m.get("conv_impl", "lax"),
-                lean_backward=m.get("lean_backward", True))
+                lean_backward=m.get("lean_backward", True),
+                pos_grad_matmul=m.get("pos_grad_matmul", True))
   if m.attention_impl not in ATTENTION_IMPLS:
     raise ValueError(f"model.attention_impl must be one of {ATTENTION_IMPLS}, got {m.attention_impl!r}")
   kwargs.update(overrides)
