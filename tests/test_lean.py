@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.special import erfc
 
 from experiments import bench_common, train_cost
 from fsjax.models import forcesight, lean
@@ -58,6 +59,23 @@ def test_softmax_is_the_fp32_softmax_cast(dtype):
   (d_logits,), (lean_d_logits,) = vjp(cotangent), lean_vjp(cotangent)
   assert lean_d_logits.dtype == logits.dtype
   assert _relative_error(lean_d_logits, d_logits) < GRAD_TOLERANCE[dtype]
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_gelu_is_the_exact_gelu(dtype):
+  x = (3 * jax.random.normal(jax.random.PRNGKey(0), (4, 9, 33))).astype(dtype)
+  cotangent = jax.random.normal(jax.random.PRNGKey(1), x.shape).astype(dtype)
+  (y, vjp), (lean_y, lean_vjp) = (jax.vjp(f, x) for f in (
+      lambda v: jax.nn.gelu(v, approximate=False), lean.gelu))
+  np.testing.assert_array_equal(np.asarray(lean_y, np.float32), np.asarray(y, np.float32))
+  (d_x,), (lean_d_x,) = vjp(cotangent), lean_vjp(cotangent)
+  assert lean_d_x.dtype == dtype
+  # Against the fp64 derivative: the lean backward (fp32 inside) is no further from it than
+  # autodiff's, which in bf16 works in bf16.
+  x64, g64 = np.asarray(x, np.float64), np.asarray(cotangent, np.float64)
+  exact = g64 * (0.5 * erfc(-x64 / np.sqrt(2)) + x64 * np.exp(-0.5 * x64 ** 2) / np.sqrt(2 * np.pi))
+  assert _relative_error(lean_d_x, exact) <= max(_relative_error(d_x, exact), 1e-6)
+  assert _relative_error(lean_d_x, d_x) < GRAD_TOLERANCE[dtype]
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])

@@ -41,7 +41,7 @@ def base_config() -> ml_collections.ConfigDict:
   m.scan_blocks = False
   m.remat = False                  # recompute each block in the backward pass instead of keeping it
   m.remat_policy = "nothing"       # what remat keeps: 'nothing', 'dots' or 'dots_with_no_batch_dims'
-  m.lean_backward = True           # LayerNorm, softmax keep no fp32 copies for backward (lean.py)
+  m.lean_backward = True           # LayerNorm, softmax, GELU keep less for the backward (lean.py)
   m.pos_grad_matmul = True         # position-embedding gradient as a matmul: no transposes on GPU
   m.pretrained_npz = ""            # AugReg .npz path; '' = random init ("w/o pre-training")
 

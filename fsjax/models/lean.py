@@ -7,6 +7,8 @@ of what each block keeps, and on a GPU every kept tensor is also zero-filled, wr
 scan's stacked buffer and read back: memory traffic, not arithmetic (experiments/PERF.md,
 training). These versions compute the same forward values bit for bit and keep only
 - LayerNorm: its input (in its own dtype) and the per-token mean and reciprocal deviation;
+- the exact GELU: its input, from which the backward recomputes erfc in fp32 (autodiff keeps
+  erfc's bf16 output too: one more activation of the MLP's width to write and read back);
 - softmax: its output in the output dtype (bf16 under the bf16 policy), from which the backward
   recomputes what it needs in fp32. That rounds the probabilities the backward uses to bf16,
   within the bf16 policy's tolerance.
@@ -97,6 +99,30 @@ def _softmax_bwd(dtype, logits_dtype, probs, grad):
 _softmax.defvjp(_softmax_fwd, _softmax_bwd)
 
 
+_SQRT_HALF = 0.5 ** 0.5
+_RSQRT_2PI = (2 * 3.141592653589793) ** -0.5
+
+
+@jax.custom_vjp
+def gelu(x):
+  """The exact (erf) GELU, `jax.nn.gelu(x, approximate=False)`'s values bit for bit, keeping only
+  its input for the backward pass (autodiff also keeps erfc's output, in x's dtype)."""
+  return jax.nn.gelu(x, approximate=False)
+
+
+def _gelu_fwd(x):
+  return jax.nn.gelu(x, approximate=False), x
+
+
+def _gelu_bwd(x, grad):
+  x32 = x.astype(jnp.float32)
+  slope = 0.5 * jax.lax.erfc(-x32 * _SQRT_HALF) + x32 * _RSQRT_2PI * jnp.exp(-0.5 * x32 * x32)
+  return ((grad.astype(jnp.float32) * slope).astype(x.dtype),)
+
+
+gelu.defvjp(_gelu_fwd, _gelu_bwd)
+
+
 @jax.custom_vjp
 def add_batch_shared(x, shared):
   """`x + shared` for `shared` (1, ...) broadcast over x's batch; same values and gradients, but
@@ -129,6 +155,11 @@ add_batch_shared.defvjp(_add_batch_shared_fwd, _add_batch_shared_bwd)
 def norm_layer(lean: bool):
   """The LayerNorm class a model builds: this module's (`model.lean_backward`) or Flax's."""
   return LayerNorm if lean else nn.LayerNorm
+
+
+def gelu_fn(lean: bool):
+  """x -> the exact GELU: this module's (`model.lean_backward`) or jax.nn's."""
+  return gelu if lean else (lambda x: jax.nn.gelu(x, approximate=False))
 
 
 def softmax_fn(lean: bool):

@@ -129,12 +129,13 @@ class MultiHeadDotProductAttention(nn.Module):
 class MlpBlock(nn.Module):
   mlp_dim: int
   dtype: Any = jnp.float32
+  lean_backward: bool = True  # fsjax.models.lean's GELU
 
   @nn.compact
   def __call__(self, x):
     width = x.shape[-1]
     x = nn.Dense(self.mlp_dim, dtype=self.dtype, name="Dense_0")(x)
-    x = nn.gelu(x, approximate=False)  # exact erf GELU, as timm / PyTorch nn.GELU
+    x = lean.gelu_fn(self.lean_backward)(x)  # exact erf GELU, as timm / PyTorch nn.GELU
     return nn.Dense(width, dtype=self.dtype, name="Dense_1")(x)
 
 
@@ -149,7 +150,7 @@ class Encoder1DBlock(nn.Module):
   attention_impl: str = "xla"
   cross_attn_heads: int = 0  # 0: no cross-attention
   cross_attn_head_dim: int = 64
-  lean_backward: bool = True  # fsjax.models.lean's LayerNorm and softmax
+  lean_backward: bool = True  # fsjax.models.lean's LayerNorm, softmax and GELU
 
   @nn.compact
   def __call__(self, x, context=None, context_mask=None):
@@ -159,7 +160,7 @@ class Encoder1DBlock(nn.Module):
                                      self.lean_backward, name="MultiHeadDotProductAttention_0")(y)
     x = x + y
     y = norm(epsilon=LN_EPS, dtype=self.dtype, name="LayerNorm_2")(x)
-    x = x + MlpBlock(self.mlp_dim, self.dtype, name="MlpBlock_0")(y)
+    x = x + MlpBlock(self.mlp_dim, self.dtype, self.lean_backward, name="MlpBlock_0")(y)
     if self.cross_attn_heads and context is not None:
       x = cross_attention.CrossAttention(self.cross_attn_heads, self.cross_attn_head_dim,
                                          dtype=self.dtype, lean_backward=self.lean_backward,
