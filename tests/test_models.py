@@ -218,6 +218,45 @@ def test_padded_attention_equals_attention_over_the_unpadded_tokens():
                              plain(even, even, even), rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("scan", [False, True])
+def test_padded_token_stream_is_the_unpadded_encoder(scan):
+  """Encoder.token_multiple pads the tokens once (5 -> 8) and masks them as keys in every block:
+  the real tokens' outputs and every gradient are the unpadded encoder's."""
+  rng = np.random.default_rng(0)
+  x = jnp.asarray(rng.normal(size=(2, 5, 16)), jnp.float32)
+  context = jnp.asarray(rng.normal(size=(2, 3, 12)), jnp.float32)
+  mask = jnp.asarray([[1, 1, 0], [1, 0, 0]], bool)
+  encoder = lambda multiple: vit.Encoder(depth=2, mlp_dim=32, num_heads=2, cross_attn_heads=2,
+                                         cross_attn_head_dim=8, scan=scan,
+                                         token_multiple=multiple)
+  params = jax.jit(encoder(0).init)(jax.random.PRNGKey(0), x, context, mask)
+  assert shapes(jax.eval_shape(encoder(8).init, jax.random.PRNGKey(0), x, context, mask)) == \
+      shapes(params)
+
+  @jax.jit
+  def outputs_and_grads(params, x):
+    results = []
+    for module in (encoder(0), encoder(8)):
+      f = lambda p, x, module=module: module.apply(p, x, context, mask)
+      results.append((f(params, x), jax.grad(lambda p, x: jnp.sum(jnp.sin(f(p, x))), (0, 1))(
+          params, x)))
+    return results
+
+  (plain, plain_grads), (padded, padded_grads) = outputs_and_grads(params, x)
+  assert padded.shape == plain.shape == x.shape
+  np.testing.assert_allclose(padded, plain, rtol=1e-5, atol=1e-5)
+  for got, want in zip(jax.tree.leaves(padded_grads), jax.tree.leaves(plain_grads)):
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+
+
+def test_cudnn_attention_pads_the_token_stream_once():
+  config = tiny_config(attention_impl="cudnn")
+  assert vit.vit_from_config(config.model).token_multiple == vit.CUDNN_TOKEN_MULTIPLE
+  config.model.pad_token_stream = False
+  assert vit.vit_from_config(config.model).token_multiple == 0
+  assert vit.vit_from_config(tiny_config().model).token_multiple == 0  # xla attention: no padding
+
+
 def _layer_norm(x, p, eps):
   mu, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
   return (x - mu) / np.sqrt(var + eps) * p["scale"] + p["bias"]

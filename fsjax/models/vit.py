@@ -94,16 +94,29 @@ def remat_policy(name: str):
   return getattr(jax.checkpoint_policies, f"{name}_saveable")
 
 
-def dot_product_attention(q, k, v, impl: str = "xla", lean_backward: bool = True):
+def dot_product_attention(q, k, v, impl: str = "xla", lean_backward: bool = True,
+                          valid_tokens: Optional[int] = None):
   """Softmax attention over (B, T, H, D) tensors; 'xla' is a plain einsum with an fp32 softmax
-  (`lean_backward`: fsjax.models.lean's), 'cudnn' the fused kernel (bf16/fp16 only, on a GPU)."""
+  (`lean_backward`: fsjax.models.lean's), 'cudnn' the fused kernel (bf16/fp16 only, on a GPU).
+
+  `valid_tokens`: the tokens are a padded stream whose first `valid_tokens` are real: the rest are
+  masked as keys, and their rows of the output are finite values that nothing should read.
+  """
+  t = q.shape[1]
+  padded = valid_tokens is not None and valid_tokens < t
   if impl == "xla":
     scale = q.shape[-1] ** -0.5
     logits = jnp.einsum("bqhd,bkhd->bhqk", q * scale, k)
+    if padded:
+      logits = jnp.where(jnp.arange(t) < valid_tokens, logits, jnp.finfo(logits.dtype).min)
     weights = lean.softmax_fn(lean_backward)(logits, v.dtype)
     return jnp.einsum("bhqk,bkhd->bqhd", weights, v)
   if impl == "cudnn":
-    return padded_dot_product_attention(q, k, v)
+    if not padded:
+      return padded_dot_product_attention(q, k, v)
+    lengths = jnp.full((q.shape[0],), valid_tokens, jnp.int32)
+    return jax.nn.dot_product_attention(q, k, v, query_seq_lengths=lengths,
+                                        key_value_seq_lengths=lengths, implementation="cudnn")
   raise ValueError(f"model.attention_impl must be one of {ATTENTION_IMPLS}, got {impl!r}")
 
 
@@ -113,6 +126,7 @@ class MultiHeadDotProductAttention(nn.Module):
   dtype: Any = jnp.float32
   attention_impl: str = "xla"
   lean_backward: bool = True  # fsjax.models.lean's softmax
+  valid_tokens: Optional[int] = None  # a padded token stream's real tokens (dot_product_attention)
 
   @nn.compact
   def __call__(self, x):
@@ -122,7 +136,8 @@ class MultiHeadDotProductAttention(nn.Module):
     dense = lambda name: nn.DenseGeneral((self.num_heads, width // self.num_heads), dtype=self.dtype,
                                          name=name)
     q, k, v = dense("query")(x), dense("key")(x), dense("value")(x)
-    out = dot_product_attention(q, k, v, self.attention_impl, self.lean_backward)
+    out = dot_product_attention(q, k, v, self.attention_impl, self.lean_backward,
+                                self.valid_tokens)
     return nn.DenseGeneral(width, axis=(-2, -1), dtype=self.dtype, name="out")(out)
 
 
@@ -151,13 +166,15 @@ class Encoder1DBlock(nn.Module):
   cross_attn_heads: int = 0  # 0: no cross-attention
   cross_attn_head_dim: int = 64
   lean_backward: bool = True  # fsjax.models.lean's LayerNorm, softmax and GELU
+  valid_tokens: Optional[int] = None  # a padded token stream's real tokens (Encoder)
 
   @nn.compact
   def __call__(self, x, context=None, context_mask=None):
     norm = lean.norm_layer(self.lean_backward)
     y = norm(epsilon=LN_EPS, dtype=self.dtype, name="LayerNorm_0")(x)
     y = MultiHeadDotProductAttention(self.num_heads, self.dtype, self.attention_impl,
-                                     self.lean_backward, name="MultiHeadDotProductAttention_0")(y)
+                                     self.lean_backward, self.valid_tokens,
+                                     name="MultiHeadDotProductAttention_0")(y)
     x = x + y
     y = norm(epsilon=LN_EPS, dtype=self.dtype, name="LayerNorm_2")(x)
     x = x + MlpBlock(self.mlp_dim, self.dtype, self.lean_backward, name="MlpBlock_0")(y)
@@ -214,14 +231,22 @@ class Encoder(nn.Module):
   remat_policy: str = "nothing"
   lean_backward: bool = True
   pos_grad_matmul: bool = True
+  # Pad the token stream once to a multiple of this (0: never), for cuDNN attention: each
+  # attention then masks the padding by lengths instead of padding its q, k, v and slicing its
+  # output (four copies of the stream per block forward, four more backward).
+  token_multiple: int = 0
 
   @nn.compact
   def __call__(self, x, context=None, context_mask=None):
     x = AddPositionEmbs(self.pos_grad_matmul, name="posembed_input")(x)
+    tokens = x.shape[1]
+    pad = -tokens % self.token_multiple if self.token_multiple else 0
+    if pad:  # padded rows mix into no real token: per-token layers, and masked as keys
+      x = jnp.pad(x, ((0, 0), (0, pad), (0, 0)))
     block_kwargs = dict(mlp_dim=self.mlp_dim, num_heads=self.num_heads, dtype=self.dtype,
                         attention_impl=self.attention_impl, cross_attn_heads=self.cross_attn_heads,
                         cross_attn_head_dim=self.cross_attn_head_dim,
-                        lean_backward=self.lean_backward)
+                        lean_backward=self.lean_backward, valid_tokens=tokens if pad else None)
     block = Encoder1DBlock
     if self.remat:
       # Inside scan the loop already stops CSE from undoing the rematerialisation.
@@ -233,6 +258,7 @@ class Encoder(nn.Module):
     else:
       for i in range(self.depth):
         x, _ = block(name=f"encoderblock_{i}", **block_kwargs)(x, context, context_mask)
+    x = x[:, :tokens]
     return lean.norm_layer(self.lean_backward)(epsilon=LN_EPS, dtype=self.dtype,
                                                name="encoder_norm")(x)
 
@@ -254,6 +280,7 @@ class ViT(nn.Module):
   conv_impl: str = "lax"  # or "matmul": the patch embedding as `PatchEmbedding`
   lean_backward: bool = True  # fsjax.models.lean's LayerNorm and softmax (model.lean_backward)
   pos_grad_matmul: bool = True  # AddPositionEmbs.grad_as_matmul (model.pos_grad_matmul)
+  token_multiple: int = 0  # Encoder.token_multiple (cuDNN attention and model.pad_token_stream)
 
   @nn.compact
   def __call__(self, image, context=None, context_mask=None):
@@ -275,7 +302,7 @@ class ViT(nn.Module):
     return Encoder(self.depth, self.mlp_dim, self.num_heads, self.dtype, self.attention_impl,
                    self.cross_attn_heads, self.cross_attn_head_dim, self.scan, self.remat,
                    self.remat_policy, self.lean_backward, self.pos_grad_matmul,
-                   name="Transformer")(
+                   self.token_multiple, name="Transformer")(
                        x, context, context_mask)
 
 
@@ -305,7 +332,9 @@ def vit_from_config(model_config, cross_attention_enabled: Optional[bool] = None
                 cross_attn_head_dim=m.cross_attn_head_dim, scan=m.scan_blocks, remat=m.remat,
                 remat_policy=m.get("remat_policy", "nothing"), conv_impl=m.get("conv_impl", "lax"),
                 lean_backward=m.get("lean_backward", True),
-                pos_grad_matmul=m.get("pos_grad_matmul", True))
+                pos_grad_matmul=m.get("pos_grad_matmul", True),
+                token_multiple=CUDNN_TOKEN_MULTIPLE if (m.attention_impl == "cudnn" and m.get(
+                    "pad_token_stream", True)) else 0)
   if m.attention_impl not in ATTENTION_IMPLS:
     raise ValueError(f"model.attention_impl must be one of {ATTENTION_IMPLS}, got {m.attention_impl!r}")
   kwargs.update(overrides)
