@@ -61,7 +61,7 @@ runs=(
   "480 train_unscanned_convs python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=lax,matmul --notorch --steps=5 --warmup=1"
   "330 rollout_convs python3 experiments/bench_rollout.py --image_sizes=112 --batches=4096 --profile_batches=4096 --dtype=bfloat16 --conv_impl=lax"
   "420 train_trace_unbuffered env XLA_FLAGS=--xla_gpu_enable_command_buffer= python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --notorch --steps=5 --warmup=1 --profile_batches=96"
-  "480 train_pos_grad python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --pos_grad_matmul=true,false --notorch --steps=5 --warmup=1"
+  "560 train_pos_grad python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --pos_grad_matmul=true,false --notorch --steps=5 --warmup=1"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"
