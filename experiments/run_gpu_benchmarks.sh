@@ -30,7 +30,8 @@
 # with command buffers off, so that every kernel of the trace joins its roofline (bench_train's
 # profile prints the join: experiments/trace_roofline.py), and times the step without them.
 # Run 21 times the position-embedding gradient as a matmul (model.pos_grad_matmul) against
-# the reduce that lays the residual stream out batch-minor (PERF.md, training).
+# the reduce that lays the residual stream out batch-minor (PERF.md, training); run 22 is its
+# first row alone (one compile), for a call with under 10 minutes of device time left.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -62,6 +63,7 @@ runs=(
   "330 rollout_convs python3 experiments/bench_rollout.py --image_sizes=112 --batches=4096 --profile_batches=4096 --dtype=bfloat16 --conv_impl=lax"
   "420 train_trace_unbuffered env XLA_FLAGS=--xla_gpu_enable_command_buffer= python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --notorch --steps=5 --warmup=1 --profile_batches=96"
   "560 train_pos_grad python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --pos_grad_matmul=true,false --notorch --steps=5 --warmup=1"
+  "330 train_now python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --notorch --steps=5 --warmup=1"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"
