@@ -37,6 +37,9 @@ _LEAN = flags.DEFINE_list("lean_backward", ["true"], "model.lean_backward values
 _POS_GRAD = flags.DEFINE_list("pos_grad_matmul", ["true"], "model.pos_grad_matmul values "
                               "(true: the position embedding's gradient as a matmul, which keeps "
                               "the residual stream batch-major; false: XLA's reduce).")
+_CROSS = flags.DEFINE_list("cross_attention", [], "model.cross_attention_impl values (xla, "
+                           "cudnn: the text cross-attention as cuDNN's fused kernel); none: the "
+                           "config's.")
 _SCAN = flags.DEFINE_bool("scan_blocks", False, "Plain variants scan over the blocks (no remat): "
                           "one ViT-L block compiled instead of 24, about a minute less per batch.")
 _DEVICES = flags.DEFINE_list("devices", ["1"], "Device counts (data parallel, fixed per-device batch).")
@@ -177,18 +180,21 @@ def main(argv):
     check_cudnn_attention()
   leans = [bc.parse_bool(v, "lean_backward") for v in _LEAN.value]
   pos_grads = [bc.parse_bool(v, "pos_grad_matmul") for v in _POS_GRAD.value]
-  variants = [(d, a, conv, None, lean_, pos) for d in _DTYPES.value for a in _ATTENTION.value
-              for conv in _CONVS.value for lean_ in leans for pos in pos_grads]
+  crosses = _CROSS.value or [base.model.get("cross_attention_impl", "xla")]
+  variants = [(d, a, conv, None, lean_, pos, cross) for d in _DTYPES.value
+              for a in _ATTENTION.value for conv in _CONVS.value for lean_ in leans
+              for pos in pos_grads for cross in crosses]
   if _REMAT.value:
-    variants += [(d, a, conv, policy, lean_, pos) for d, a, conv, _, lean_, pos in variants
+    variants += [(d, a, conv, policy, lean_, pos, cross)
+                 for d, a, conv, _, lean_, pos, cross in variants
                  for policy in _REMAT_POLICIES.value]
   for num_devices in map(int, _DEVICES.value):
-    for dtype, attention, conv, policy, lean_backward, pos_grad in variants:
+    for dtype, attention, conv, policy, lean_backward, pos_grad, cross in variants:
       for b in map(int, _BATCHES.value):
         config = copy.deepcopy(base)
         config.model.dtype, config.model.attention_impl = dtype, attention
         config.model.conv_impl, config.model.lean_backward = conv, lean_backward
-        config.model.pos_grad_matmul = pos_grad
+        config.model.pos_grad_matmul, config.model.cross_attention_impl = pos_grad, cross
         remat = policy is not None
         config.model.scan_blocks = remat or _SCAN.value
         config.model.remat = remat
@@ -196,7 +202,8 @@ def main(argv):
         layout = f" remat({policy})" if remat else " scan" if _SCAN.value else ""
         norms = "" if lean_backward else " flax-norms"
         pos = "" if pos_grad else " pos-reduce"
-        label = f"c: fsjax {dtype} {attention} {conv}{layout}{norms}{pos}"
+        text = " cross-cudnn" if cross == "cudnn" else ""
+        label = f"c: fsjax {dtype} {attention} {conv}{layout}{norms}{pos}{text}"
         try:
           sec, flops = fsjax_step(config, b, num_devices, _STEPS.value, _WARMUP.value,
                                   profile=str(b) in _PROFILE.value)

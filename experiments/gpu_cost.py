@@ -195,9 +195,10 @@ def compile_step(config, batch_size: int, target: Target):
   return compiled.as_text(), float(compiled.memory_analysis().temp_size_in_bytes)
 
 
-def variant_label(attention: str, conv: str, scan: bool, lean: bool, pos_grad: bool = True) -> str:
+def variant_label(attention: str, conv: str, scan: bool, lean: bool, pos_grad: bool = True,
+                  cross: str = "xla") -> str:
   return (f"{attention} {conv}{' scan' if scan else ''}{'' if lean else ' flax-norms'}"
-          f"{'' if pos_grad else ' pos-reduce'}")
+          f"{'' if pos_grad else ' pos-reduce'}{' cross-cudnn' if cross == 'cudnn' else ''}")
 
 
 def summary_row(label, batch, s, temp) -> list:
@@ -216,6 +217,7 @@ def _define_flags():
   flags.DEFINE_list("lean_backward", ["true"], "model.lean_backward values (true: "
                     "fsjax.models.lean's LayerNorm and softmax; false: Flax's).")
   flags.DEFINE_list("conv_impl", ["lax"], "model.conv_impl values (lax, matmul).")
+  flags.DEFINE_list("cross_attention", ["xla"], "model.cross_attention_impl values (xla, cudnn).")
   flags.DEFINE_list("pos_grad_matmul", ["true"], "model.pos_grad_matmul values (false: the "
                     "position embedding's gradient as XLA's reduce).")
   flags.DEFINE_enum("target", "H100", list(TARGETS), "The GPU compiled for.")
@@ -243,22 +245,23 @@ def main(argv):
   answer_cudnn_checks(target)
   base = copy.deepcopy(bc.load_config(opts.config))
   variants = [(a, c, bc.parse_bool(s, "scan_blocks"), bc.parse_bool(lb, "lean_backward"),
-               bc.parse_bool(p, "pos_grad_matmul"))
+               bc.parse_bool(p, "pos_grad_matmul"), x)
               for a in opts.attention for c in opts.conv_impl for s in opts.scan_blocks
-              for lb in opts.lean_backward for p in opts.pos_grad_matmul]
+              for lb in opts.lean_backward for p in opts.pos_grad_matmul
+              for x in opts.cross_attention]
   m = base.model
   print(f"{opts.target} deviceless, config={opts.config} ({m.variant}, {m.image_size}px, "
         f"{opts.dtype}); roofline per kernel at {bandwidth:.3g} B/s and {rate:.3g} FLOP/s",
         flush=True)
   rows = []
-  for attention, conv, scan, lean, pos_grad in variants:
+  for attention, conv, scan, lean, pos_grad, cross in variants:
     for batch in map(int, opts.batches):
       config = copy.deepcopy(base)
       config.model.dtype, config.model.attention_impl = opts.dtype, attention
       config.model.conv_impl, config.model.scan_blocks = conv, scan
       config.model.lean_backward, config.model.remat = lean, False
-      config.model.pos_grad_matmul = pos_grad
-      label = variant_label(attention, conv, scan, lean, pos_grad)
+      config.model.pos_grad_matmul, config.model.cross_attention_impl = pos_grad, cross
+      label = variant_label(attention, conv, scan, lean, pos_grad, cross)
       start = time.perf_counter()
       hlo, temp = compile_step(config, batch, target)
       if opts.hlo_dir:

@@ -31,7 +31,9 @@
 # profile prints the join: experiments/trace_roofline.py), and times the step without them.
 # Run 21 times the position-embedding gradient as a matmul (model.pos_grad_matmul) against
 # the reduce that lays the residual stream out batch-minor (PERF.md, training); run 22 is its
-# first row alone (one compile), for a call with under 10 minutes of device time left.
+# first row alone (one compile), for a call with under 10 minutes of device time left. Run 23
+# times the text cross-attention as cuDNN's fused kernel (model.cross_attention_impl) against
+# XLA's einsums.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -64,6 +66,7 @@ runs=(
   "420 train_trace_unbuffered env XLA_FLAGS=--xla_gpu_enable_command_buffer= python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --notorch --steps=5 --warmup=1 --profile_batches=96"
   "560 train_pos_grad python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --pos_grad_matmul=true,false --notorch --steps=5 --warmup=1"
   "330 train_now python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --notorch --steps=5 --warmup=1"
+  "560 train_cross_cudnn python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --cross_attention=cudnn,xla --notorch --steps=5 --warmup=1"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"

@@ -92,6 +92,7 @@ def test_add_batch_shared_is_the_broadcast_add(dtype):
   assert lean_d_shared.shape == shared.shape and lean_d_shared.dtype == dtype
   exact = np.asarray(cotangent, np.float64).sum(0, keepdims=True)
   assert _relative_error(lean_d_shared, exact) < GRAD_TOLERANCE[dtype]
+  assert _relative_error(lean_d_shared, d_shared) < GRAD_TOLERANCE[dtype]
 
 
 def test_lean_model_is_the_plain_model_and_keeps_less():

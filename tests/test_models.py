@@ -293,6 +293,31 @@ def test_cross_attention_matches_a_numpy_reference_with_mask_and_null_kv():
   assert not any("bias" in k for k in ("to_q", "to_kv", "to_out") for k in p[k])
 
 
+def test_fused_cross_attention_is_the_masked_einsum_attention():
+  """The cuDNN form of the multi-query cross-attention (padding to multiples of 8, the mask as a
+  full bias), checked with XLA's kernel of the same call (cuDNN needs a GPU), against the einsum
+  path; the mask need not be a prefix."""
+  keys = jax.random.split(jax.random.PRNGKey(0), 3)
+  q = jax.random.normal(keys[0], (2, 13, 3, 8))
+  k, v = (jax.random.normal(key, (2, 5, 8)) for key in keys[1:])
+  keep = jnp.asarray([[1, 0, 1, 1, 0], [1, 1, 0, 0, 0]], bool)
+
+  def einsum_attention(q, k, v):
+    logits = jnp.einsum("bqhd,bkd->bqhk", q, k * 8 ** -0.5)
+    logits = jnp.where(keep[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
+    return jnp.einsum("bqhk,bkd->bqhd", jax.nn.softmax(logits, -1), v)
+
+  fused = lambda q, k, v: cross_attention.fused_attention(q, k, v, keep, implementation="xla")
+  np.testing.assert_allclose(jax.jit(fused)(q, k, v), jax.jit(einsum_attention)(q, k, v),
+                             rtol=1e-5, atol=1e-5)
+  grads = lambda f: jax.jit(jax.grad(lambda *a: jnp.sum(jnp.sin(f(*a))), (0, 1, 2)))(q, k, v)
+  for got, want in zip(grads(fused), grads(einsum_attention)):
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+  with pytest.raises(ValueError, match="cross_attention_impl"):
+    cross_attention.CrossAttention(2, 4, impl="flash").init(
+        jax.random.PRNGKey(0), jnp.zeros((1, 3, 8)), jnp.zeros((1, 2, 6)))
+
+
 def test_text_projection_zeroes_padded_rows():
   tokens = jnp.ones((1, 4, 3))
   mask = jnp.array([[True, True, False, False]])

@@ -17,6 +17,24 @@ import jax.numpy as jnp
 from fsjax.models import lean
 
 LN_EPS = 1e-5
+IMPLS = ("xla", "cudnn")
+# cuDNN's fused attention wants sequence lengths in multiples of 8 (vit.CUDNN_TOKEN_MULTIPLE).
+_CUDNN_MULTIPLE = 8
+
+
+def fused_attention(q, k, v, keep, implementation: str = "cudnn"):
+  """Multi-query attention as `jax.nn.dot_product_attention`: q (B, T, H, d), one key/value head
+  k, v (B, S, d) and `keep` (B, S) bool. The keys are padded to a multiple of 8 (masked), the
+  queries too where they are not already; the mask goes in whole, so any mask works."""
+  b, t = q.shape[:2]
+  pad_q, pad_k = -t % _CUDNN_MULTIPLE, -k.shape[1] % _CUDNN_MULTIPLE
+  q = jnp.pad(q, ((0, 0), (0, pad_q), (0, 0), (0, 0)))
+  k, v = (jnp.pad(a, ((0, 0), (0, pad_k), (0, 0)))[:, :, None, :] for a in (k, v))
+  keep = jnp.pad(keep, ((0, 0), (0, pad_k)))
+  # cuDNN takes the mask as a bias of the full (B, 1, T, S) shape, not broadcast over queries.
+  mask = jnp.broadcast_to(keep[:, None, None, :], (b, 1, t + pad_q, keep.shape[1]))
+  out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=implementation)
+  return out[:, :t]
 
 
 class CrossAttention(nn.Module):
@@ -25,6 +43,7 @@ class CrossAttention(nn.Module):
   head_dim: int
   dtype: Any = jnp.float32
   lean_backward: bool = True  # fsjax.models.lean's LayerNorm and softmax
+  impl: str = "xla"  # or "cudnn": `fused_attention` (model.cross_attention_impl)
 
   @nn.compact
   def __call__(self, x, context, context_mask: Optional[jax.Array] = None):
@@ -35,6 +54,8 @@ class CrossAttention(nn.Module):
       context_mask = jnp.ones(context.shape[:2], bool)
     if context_mask.shape != context.shape[:2]:
       raise ValueError(f"context_mask {context_mask.shape} does not match context {context.shape}")
+    if self.impl not in IMPLS:
+      raise ValueError(f"model.cross_attention_impl must be one of {IMPLS}, got {self.impl!r}")
 
     norm = lean.norm_layer(self.lean_backward)
     h = norm(epsilon=LN_EPS, dtype=self.dtype, name="norm")(x)
@@ -49,15 +70,18 @@ class CrossAttention(nn.Module):
     k = jnp.concatenate([null_k, k], axis=1)                              # (B, 1 + L, d)
     v = jnp.concatenate([null_v, v], axis=1)
     mask = jnp.concatenate([jnp.ones((b, 1), bool), context_mask.astype(bool)], axis=1)
-
-    # The scale goes on the (B, 1 + L, d) keys, not the (B, T, H, d) queries: XLA leaves that
-    # multiply unfused, and for a power-of-two head_dim ** -0.5 (64: 1/8) it is exact either way.
-    # Logits stay (B, T, H, 1 + L), the queries' own layout, so neither einsum needs a transpose.
-    k = k * jnp.asarray(self.head_dim ** -0.5, k.dtype)
-    logits = jnp.einsum("bqhd,bkd->bqhk", q, k).astype(jnp.float32)
-    logits = jnp.where(mask[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
-    weights = lean.softmax_fn(self.lean_backward)(logits, v.dtype)
-    out = jnp.einsum("bqhk,bkd->bqhd", weights, v)
+    if self.impl == "cudnn":
+      out = fused_attention(q, k, v, mask)
+    else:
+      # The scale goes on the (B, 1 + L, d) keys, not the (B, T, H, d) queries: XLA leaves that
+      # multiply unfused, and for a power-of-two head_dim ** -0.5 (64: 1/8) it is exact either
+      # way. Logits stay (B, T, H, 1 + L), the queries' own layout, so neither einsum needs a
+      # transpose.
+      k = k * jnp.asarray(self.head_dim ** -0.5, k.dtype)
+      logits = jnp.einsum("bqhd,bkd->bqhk", q, k).astype(jnp.float32)
+      logits = jnp.where(mask[:, None, None, :], logits, jnp.finfo(jnp.float32).min)
+      weights = lean.softmax_fn(self.lean_backward)(logits, v.dtype)
+      out = jnp.einsum("bqhk,bkd->bqhd", weights, v)
     out = nn.DenseGeneral(width, axis=(-2, -1), use_bias=False, dtype=self.dtype, name="to_out")(out)
     return x + out.astype(x.dtype)
 

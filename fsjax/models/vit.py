@@ -167,6 +167,7 @@ class Encoder1DBlock(nn.Module):
   cross_attn_head_dim: int = 64
   lean_backward: bool = True  # fsjax.models.lean's LayerNorm, softmax and GELU
   valid_tokens: Optional[int] = None  # a padded token stream's real tokens (Encoder)
+  cross_attn_impl: str = "xla"  # CrossAttention.impl (model.cross_attention_impl)
 
   @nn.compact
   def __call__(self, x, context=None, context_mask=None):
@@ -181,7 +182,7 @@ class Encoder1DBlock(nn.Module):
     if self.cross_attn_heads and context is not None:
       x = cross_attention.CrossAttention(self.cross_attn_heads, self.cross_attn_head_dim,
                                          dtype=self.dtype, lean_backward=self.lean_backward,
-                                         name="CrossAttention_0")(
+                                         impl=self.cross_attn_impl, name="CrossAttention_0")(
                                              x, context, context_mask)
     return x, None
 
@@ -235,6 +236,7 @@ class Encoder(nn.Module):
   # attention then masks the padding by lengths instead of padding its q, k, v and slicing its
   # output (four copies of the stream per block forward, four more backward).
   token_multiple: int = 0
+  cross_attn_impl: str = "xla"
 
   @nn.compact
   def __call__(self, x, context=None, context_mask=None):
@@ -246,7 +248,8 @@ class Encoder(nn.Module):
     block_kwargs = dict(mlp_dim=self.mlp_dim, num_heads=self.num_heads, dtype=self.dtype,
                         attention_impl=self.attention_impl, cross_attn_heads=self.cross_attn_heads,
                         cross_attn_head_dim=self.cross_attn_head_dim,
-                        lean_backward=self.lean_backward, valid_tokens=tokens if pad else None)
+                        lean_backward=self.lean_backward, valid_tokens=tokens if pad else None,
+                        cross_attn_impl=self.cross_attn_impl)
     block = Encoder1DBlock
     if self.remat:
       # Inside scan the loop already stops CSE from undoing the rematerialisation.
@@ -281,6 +284,7 @@ class ViT(nn.Module):
   lean_backward: bool = True  # fsjax.models.lean's LayerNorm and softmax (model.lean_backward)
   pos_grad_matmul: bool = True  # AddPositionEmbs.grad_as_matmul (model.pos_grad_matmul)
   token_multiple: int = 0  # Encoder.token_multiple (cuDNN attention and model.pad_token_stream)
+  cross_attn_impl: str = "xla"  # CrossAttention.impl (model.cross_attention_impl)
 
   @nn.compact
   def __call__(self, image, context=None, context_mask=None):
@@ -302,7 +306,7 @@ class ViT(nn.Module):
     return Encoder(self.depth, self.mlp_dim, self.num_heads, self.dtype, self.attention_impl,
                    self.cross_attn_heads, self.cross_attn_head_dim, self.scan, self.remat,
                    self.remat_policy, self.lean_backward, self.pos_grad_matmul,
-                   self.token_multiple, name="Transformer")(
+                   self.token_multiple, self.cross_attn_impl, name="Transformer")(
                        x, context, context_mask)
 
 
@@ -334,7 +338,8 @@ def vit_from_config(model_config, cross_attention_enabled: Optional[bool] = None
                 lean_backward=m.get("lean_backward", True),
                 pos_grad_matmul=m.get("pos_grad_matmul", True),
                 token_multiple=CUDNN_TOKEN_MULTIPLE if (m.attention_impl == "cudnn" and m.get(
-                    "pad_token_stream", True)) else 0)
+                    "pad_token_stream", True)) else 0,
+                cross_attn_impl=m.get("cross_attention_impl", "xla"))
   if m.attention_impl not in ATTENTION_IMPLS:
     raise ValueError(f"model.attention_impl must be one of {ATTENTION_IMPLS}, got {m.attention_impl!r}")
   kwargs.update(overrides)
