@@ -281,7 +281,7 @@ class ViT(nn.Module):
   remat: bool = False
   remat_policy: str = "nothing"
   conv_impl: str = "lax"  # or "matmul": the patch embedding as `PatchEmbedding`
-  lean_backward: bool = True  # fsjax.models.lean's LayerNorm and softmax (model.lean_backward)
+  lean_backward: bool = True  # lean's LayerNorm, softmax and GELU (model.lean_backward)
   pos_grad_matmul: bool = True  # AddPositionEmbs.grad_as_matmul (model.pos_grad_matmul)
   token_multiple: int = 0  # Encoder.token_multiple (cuDNN attention and model.pad_token_stream)
   cross_attn_impl: str = "xla"  # CrossAttention.impl (model.cross_attention_impl)
