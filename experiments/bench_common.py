@@ -54,6 +54,14 @@ def parse_bool(value: str, flag: str) -> bool:
   return value.lower() in ("true", "1")
 
 
+def backward_flags_label(model) -> str:
+  """' flax-norms', ' pos-reduce', ' cross-cudnn' for a `model` config's speed flags that are off
+  their default (lean_backward, pos_grad_matmul, cross_attention_impl): a variant's label."""
+  return ("" if model.get("lean_backward", True) else " flax-norms") + (
+      "" if model.get("pos_grad_matmul", True) else " pos-reduce") + (
+      " cross-cudnn" if model.get("cross_attention_impl", "xla") == "cudnn" else "")
+
+
 def contact_caps(*cap_flags) -> dict:
   """{name: value} of absl flags named after EnvConfig's contact caps (`max_geom_pairs`,
   `max_contact_points`), EnvConfig's default where a flag is unset (None)."""

@@ -200,10 +200,8 @@ def main(argv):
         config.model.remat = remat
         config.model.remat_policy = policy or "nothing"
         layout = f" remat({policy})" if remat else " scan" if _SCAN.value else ""
-        norms = "" if lean_backward else " flax-norms"
-        pos = "" if pos_grad else " pos-reduce"
-        text = " cross-cudnn" if cross == "cudnn" else ""
-        label = f"c: fsjax {dtype} {attention} {conv}{layout}{norms}{pos}{text}"
+        label = (f"c: fsjax {dtype} {attention} {conv}{layout}"
+                 f"{bc.backward_flags_label(config.model)}")
         try:
           sec, flops = fsjax_step(config, b, num_devices, _STEPS.value, _WARMUP.value,
                                   profile=str(b) in _PROFILE.value)

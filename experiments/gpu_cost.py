@@ -195,10 +195,10 @@ def compile_step(config, batch_size: int, target: Target):
   return compiled.as_text(), float(compiled.memory_analysis().temp_size_in_bytes)
 
 
-def variant_label(attention: str, conv: str, scan: bool, lean: bool, pos_grad: bool = True,
-                  cross: str = "xla") -> str:
-  return (f"{attention} {conv}{' scan' if scan else ''}{'' if lean else ' flax-norms'}"
-          f"{'' if pos_grad else ' pos-reduce'}{' cross-cudnn' if cross == 'cudnn' else ''}")
+def variant_label(model) -> str:
+  """A compiled variant's label, from its `model` config."""
+  return (f"{model.attention_impl} {model.conv_impl}{' scan' if model.scan_blocks else ''}"
+          f"{bc.backward_flags_label(model)}")
 
 
 def summary_row(label, batch, s, temp) -> list:
@@ -261,7 +261,7 @@ def main(argv):
       config.model.conv_impl, config.model.scan_blocks = conv, scan
       config.model.lean_backward, config.model.remat = lean, False
       config.model.pos_grad_matmul, config.model.cross_attention_impl = pos_grad, cross
-      label = variant_label(attention, conv, scan, lean, pos_grad, cross)
+      label = variant_label(config.model)
       start = time.perf_counter()
       hlo, temp = compile_step(config, batch, target)
       if opts.hlo_dir:

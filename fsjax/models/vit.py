@@ -72,16 +72,19 @@ CUDNN_TOKEN_MULTIPLE = 8
 
 
 def padded_dot_product_attention(q, k, v, multiple: int = CUDNN_TOKEN_MULTIPLE,
-                                 implementation: Optional[str] = "cudnn"):
+                                 implementation: Optional[str] = "cudnn",
+                                 valid_tokens: Optional[int] = None):
   """`jax.nn.dot_product_attention` over tokens padded to `multiple`; the padded keys are masked
-  (sequence lengths) and the padded queries sliced off, so it equals attention over the T tokens."""
+  (sequence lengths) and the padded queries sliced off, so it equals attention over the T tokens.
+  `valid_tokens`: only the first this many of the T are real (a padded stream), masked alike."""
   b, t = q.shape[:2]
   pad = -t % multiple
-  if not pad:
+  valid = t if valid_tokens is None else valid_tokens
+  if not pad and valid == t:
     return jax.nn.dot_product_attention(q, k, v, implementation=implementation)
   widths = ((0, 0), (0, pad), (0, 0), (0, 0))
   q, k, v = (jnp.pad(x, widths) for x in (q, k, v))
-  lengths = jnp.full((b,), t, jnp.int32)
+  lengths = jnp.full((b,), valid, jnp.int32)
   out = jax.nn.dot_product_attention(q, k, v, query_seq_lengths=lengths,
                                      key_value_seq_lengths=lengths, implementation=implementation)
   return out[:, :t]
@@ -112,11 +115,7 @@ def dot_product_attention(q, k, v, impl: str = "xla", lean_backward: bool = True
     weights = lean.softmax_fn(lean_backward)(logits, v.dtype)
     return jnp.einsum("bhqk,bkhd->bqhd", weights, v)
   if impl == "cudnn":
-    if not padded:
-      return padded_dot_product_attention(q, k, v)
-    lengths = jnp.full((q.shape[0],), valid_tokens, jnp.int32)
-    return jax.nn.dot_product_attention(q, k, v, query_seq_lengths=lengths,
-                                        key_value_seq_lengths=lengths, implementation="cudnn")
+    return padded_dot_product_attention(q, k, v, valid_tokens=valid_tokens if padded else None)
   raise ValueError(f"model.attention_impl must be one of {ATTENTION_IMPLS}, got {impl!r}")
 
 
