@@ -1,7 +1,11 @@
-"""The card's two ceilings, measured: bf16 matmul rate and device-to-device copy bandwidth.
+"""The card's two ceilings, measured: bf16 matmul rate and device-to-device copy bandwidth; and
+how near the second the exact GELU's elementwise kernels come, in each of its forms.
 
 Command (GPU): python -m experiments.bench_roofline
-Copy bandwidth counts bytes read plus bytes written.
+Copy bandwidth counts bytes read plus bytes written. The GELU rows run at one ViT-L MLP's
+activation of a batch-96 step (19,200 tokens x 4,096, bf16): the forward alone, and the backward
+alone (from the forward's residuals), each counted at the bytes it must move (2 and 3 tensors)
+and put against the copy's bandwidth. A row far under the copy is bound by its arithmetic.
 """
 from fsjax import _platform  # noqa: F401
 
@@ -10,9 +14,58 @@ import jax.numpy as jnp
 from absl import app, flags
 
 from experiments import bench_common as bc
+from fsjax.models import lean
 
 _N = flags.DEFINE_integer("n", 8192, "Matmul size (n x n x n).")
 _COPY_MB = flags.DEFINE_integer("copy_mb", 2048, "Bytes copied per call, MiB.")
+_GELU_SHAPE = flags.DEFINE_list("gelu_shape", ["19200", "4096"], "The GELU rows' (tokens, width).")
+
+
+
+@jax.custom_vjp
+def erfc_gelu(x):
+  """lean.gelu as it was to 2026-12-22: jax.nn's erfc forward, erfc recomputed in fp32 backward."""
+  return jax.nn.gelu(x, approximate=False)
+
+
+def _erfc_gelu_bwd(x, grad):
+  x32 = x.astype(jnp.float32)
+  slope = (0.5 * jax.lax.erfc(-x32 * 0.5 ** 0.5)
+           + x32 * (2 * jnp.pi) ** -0.5 * jnp.exp(-0.5 * x32 * x32))
+  return ((grad.astype(jnp.float32) * slope).astype(x.dtype),)
+
+
+erfc_gelu.defvjp(lambda x: (erfc_gelu(x), x), _erfc_gelu_bwd)
+
+# Each form of the exact GELU, and the tanh approximation for scale.
+GELU_FORMS = {
+    "jax.nn.gelu (erfc, in bf16; autodiff)": lambda x: jax.nn.gelu(x, approximate=False),
+    "erfc in fp32, custom backward (lean.gelu to 2026-12-22)": erfc_gelu,
+    "lean.gelu (erf, in fp32; custom backward)": lean.gelu,
+    "jax.nn.gelu tanh approximation": lambda x: jax.nn.gelu(x, approximate=True),
+}
+
+
+def _timed(fn, *args):
+  holder = {}
+  return bc.time_calls(lambda: holder.update(out=fn(*args)),
+                       lambda: jax.block_until_ready(holder["out"]), steps=20, warmup=3)
+
+
+def gelu_rows(shape, copy_gbs: float) -> list:
+  """[form, direction, ms, GB/s, fraction of the copy's] for each GELU form, forward and backward."""
+  x = jax.random.normal(jax.random.PRNGKey(0), shape, jnp.bfloat16)
+  g = jax.random.normal(jax.random.PRNGKey(1), shape, jnp.bfloat16)
+  rows = []
+  for name, gelu in GELU_FORMS.items():
+    forward = jax.jit(gelu)
+    _, vjp = jax.vjp(gelu, x)  # its residuals are device arrays: the backward alone is timed
+    backward = jax.jit(lambda vjp, g: vjp(g)[0])
+    for direction, sec, tensors in (("forward", _timed(forward, x), 2),
+                                    ("backward", _timed(backward, vjp, g), 3)):
+      gbs = tensors * x.nbytes / sec / 1e9
+      rows.append([name, direction, f"{sec * 1e3:.3f}", f"{gbs:.0f}", f"{gbs / copy_gbs:.2f}"])
+  return rows
 
 
 def main(argv):
@@ -33,6 +86,9 @@ def main(argv):
   gbs = 2 * x.nbytes / sec_copy / 1e9
   print(bc.markdown_table(["card", f"bf16 matmul {n}^3 TFLOP/s", "copy GB/s (read+write)"],
                           [[jax.devices()[0].device_kind, f"{tflops:.0f}", f"{gbs:.0f}"]]))
+  shape = tuple(int(v) for v in _GELU_SHAPE.value)
+  print(f"\nThe exact GELU's kernels at {shape[0]} x {shape[1]} bf16")
+  print(bc.markdown_table(["form", "pass", "ms", "GB/s moved", "x copy"], gelu_rows(shape, gbs)))
 
 
 if __name__ == "__main__":

@@ -33,7 +33,9 @@
 # the reduce that lays the residual stream out batch-minor (PERF.md, training); run 22 is its
 # first row alone (one compile), for a call with under 10 minutes of device time left. Run 23
 # times the text cross-attention as cuDNN's fused kernel (model.cross_attention_impl) against
-# XLA's einsums.
+# XLA's einsums. Run 24 measures the card's ceilings and the exact GELU's kernels in each form
+# (erfc against erf: bound by arithmetic, not memory; PERF.md, training, 2026-12-23); with run 22
+# (the step with the erf GELU) it fits one call: `24,22`.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -67,6 +69,7 @@ runs=(
   "560 train_pos_grad python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --pos_grad_matmul=true,false --notorch --steps=5 --warmup=1"
   "330 train_now python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --notorch --steps=5 --warmup=1"
   "560 train_cross_cudnn python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --cross_attention=cudnn,xla --notorch --steps=5 --warmup=1"
+  "150 roofline_gelu python3 -m experiments.bench_roofline"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"

@@ -47,3 +47,16 @@ def test_expert_batch_covers_every_task_on_both_splits():
   for split in (0, 1):
     np.testing.assert_array_equal(np.sort(task_ids[split_ids == split]),
                                   np.arange(tasks.NUM_TASKS))
+
+
+def test_gelu_rows_time_every_form_both_ways():
+  from experiments import bench_roofline
+  rows = bench_roofline.gelu_rows((64, 32), copy_gbs=100.0)
+  assert [(r[0], r[1]) for r in rows] == [(name, direction) for name in bench_roofline.GELU_FORMS
+                                          for direction in ("forward", "backward")]
+  assert all(float(r[2]) > 0 and np.isfinite(float(r[4])) for r in rows)
+  x = jax.numpy.linspace(-6, 6, 97)
+  gelu = bench_roofline.GELU_FORMS["erfc in fp32, custom backward (lean.gelu to 2026-12-22)"]
+  np.testing.assert_allclose(jax.grad(lambda v: gelu(v).sum())(x),
+                             jax.grad(lambda v: jax.nn.gelu(v, approximate=False).sum())(x),
+                             rtol=1e-5, atol=1e-6)

@@ -61,18 +61,32 @@ def test_softmax_is_the_fp32_softmax_cast(dtype):
   assert _relative_error(lean_d_logits, d_logits) < GRAD_TOLERANCE[dtype]
 
 
+def _exact_gelu(x64):
+  return 0.5 * x64 * erfc(-x64 / np.sqrt(2))
+
+
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
 def test_gelu_is_the_exact_gelu(dtype):
   x = (3 * jax.random.normal(jax.random.PRNGKey(0), (4, 9, 33))).astype(dtype)
+  x = jnp.concatenate([x.ravel(), jnp.linspace(-12, 6, 301, dtype=dtype)])  # and the far tail
   cotangent = jax.random.normal(jax.random.PRNGKey(1), x.shape).astype(dtype)
   (y, vjp), (lean_y, lean_vjp) = (jax.vjp(f, x) for f in (
       lambda v: jax.nn.gelu(v, approximate=False), lean.gelu))
-  np.testing.assert_array_equal(np.asarray(lean_y, np.float32), np.asarray(y, np.float32))
+  assert lean_y.dtype == dtype
+  x64, g64 = np.asarray(x, np.float64), np.asarray(cotangent, np.float64)
+  # Forward: within fp32 rounding of the exact GELU everywhere, tail included (erf's 1 + erf
+  # cancels there, where |GELU| < 1e-5), and in bf16 no further from it than jax.nn's, which
+  # rounds erfc's output and the product to bf16 on the way.
+  exact = _exact_gelu(x64)
+  lean_error = np.abs(np.asarray(lean_y, np.float64) - exact)
+  half_step = np.abs(exact) * float(jnp.finfo(dtype).eps) / 2  # the final rounding's bound
+  assert (lean_error <= half_step * 1.0001 + 1e-6).all()
+  if dtype == jnp.bfloat16:
+    assert lean_error.mean() < np.abs(np.asarray(y, np.float64) - exact).mean()
+  # Backward (fp32 inside) against the fp64 derivative: no further from it than autodiff's, which
+  # in bf16 works in bf16.
   (d_x,), (lean_d_x,) = vjp(cotangent), lean_vjp(cotangent)
   assert lean_d_x.dtype == dtype
-  # Against the fp64 derivative: the lean backward (fp32 inside) is no further from it than
-  # autodiff's, which in bf16 works in bf16.
-  x64, g64 = np.asarray(x, np.float64), np.asarray(cotangent, np.float64)
   exact = g64 * (0.5 * erfc(-x64 / np.sqrt(2)) + x64 * np.exp(-0.5 * x64 ** 2) / np.sqrt(2 * np.pi))
   assert _relative_error(lean_d_x, exact) <= max(_relative_error(d_x, exact), 1e-6)
   assert _relative_error(lean_d_x, d_x) < GRAD_TOLERANCE[dtype]

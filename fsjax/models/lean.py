@@ -5,10 +5,13 @@ Autodiff of Flax's LayerNorm in bf16 keeps three fp32 tensors of the input's siz
 fp32 probabilities beside the bf16 ones. In a scanned ViT-L these fp32 copies are over a third
 of what each block keeps, and on a GPU every kept tensor is also zero-filled, written into the
 scan's stacked buffer and read back: memory traffic, not arithmetic (experiments/PERF.md,
-training). These versions compute the same forward values bit for bit and keep only
+training). These versions compute the same forward values (bit for bit, but for the GELU's, which
+are within fp32 rounding of the exact one) and keep only
 - LayerNorm: its input (in its own dtype) and the per-token mean and reciprocal deviation;
-- the exact GELU: its input, from which the backward recomputes erfc in fp32 (autodiff keeps
-  erfc's bf16 output too: one more activation of the MLP's width to write and read back);
+- the exact GELU: its input, from which the backward recomputes the slope in fp32 (autodiff keeps
+  erfc's bf16 output too: one more activation of the MLP's width to write and read back). Both
+  directions use erf, not erfc: on a GPU these elementwise kernels are bound by arithmetic, and
+  XLA's fp32 erfc is about three times erf's instructions (experiments/PERF.md, training);
 - softmax: its output in the output dtype (bf16 under the bf16 policy), from which the backward
   recomputes what it needs in fp32. That rounds the probabilities the backward uses to bf16,
   within the bf16 policy's tolerance.
@@ -105,18 +108,32 @@ _RSQRT_2PI = (2 * 3.141592653589793) ** -0.5
 
 @jax.custom_vjp
 def gelu(x):
-  """The exact (erf) GELU, `jax.nn.gelu(x, approximate=False)`'s values bit for bit, keeping only
-  its input for the backward pass (autodiff also keeps erfc's output, in x's dtype)."""
-  return jax.nn.gelu(x, approximate=False)
+  """The exact (erf) GELU, computed in fp32 and rounded once to x's dtype, keeping only its input
+  for the backward pass (autodiff also keeps erfc's output, in x's dtype).
+
+  `jax.nn.gelu(x, approximate=False)` computes x * erfc(-x / sqrt 2) / 2 in x's dtype. Here it is
+  x * (1 + erf(x / sqrt 2)) / 2 in fp32: the same function, within fp32 rounding. erfc keeps its
+  relative precision in the far negative tail, where 1 + erf cancels, but there |GELU| is under
+  1e-5 and the absolute error stays under 1e-6; in bf16 the one rounding makes this form the
+  closer of the two to the exact GELU. XLA's fp32 erfc is two rational approximations and an exp
+  under a select, about 80 PTX instructions an element against erf's 29, and on a GPU the GELU's
+  kernels are bound by that arithmetic, not by memory (experiments/PERF.md, training).
+  """
+  return _gelu_fwd(x)[0]
+
+
+def _half_one_plus_erf(x32):
+  return 0.5 + 0.5 * jax.lax.erf(x32 * _SQRT_HALF)
 
 
 def _gelu_fwd(x):
-  return jax.nn.gelu(x, approximate=False), x
+  x32 = x.astype(jnp.float32)
+  return (x32 * _half_one_plus_erf(x32)).astype(x.dtype), x
 
 
 def _gelu_bwd(x, grad):
   x32 = x.astype(jnp.float32)
-  slope = 0.5 * jax.lax.erfc(-x32 * _SQRT_HALF) + x32 * _RSQRT_2PI * jnp.exp(-0.5 * x32 * x32)
+  slope = _half_one_plus_erf(x32) + x32 * _RSQRT_2PI * jnp.exp(-0.5 * x32 * x32)
   return ((grad.astype(jnp.float32) * slope).astype(x.dtype),)
 
 
