@@ -90,6 +90,25 @@ def test_jitter_identity_and_order(image):
     augment.color_jitter(key, x, hue=0.7)
 
 
+@pytest.mark.parametrize("strengths", [(0.5, 0.5, 0.5, 0.25), (0.5, 0.5, 0.5, 0.0),
+                                       (0.0, 0.4, 0.0, 0.3), (0.0, 0.0, 0.0, 0.2)])
+def test_random_order_applies_each_op_once_in_the_drawn_order(image, strengths):
+  """The batched jitter (the hue once, the blends around it) against each image's ops applied
+  one by one, eagerly, in the order its key draws."""
+  batch = np.stack([np.roll(image, s, axis=(0, 1)) for s in range(6)])
+  keys = jax.random.split(jax.random.PRNGKey(7), len(batch))
+  got = jax.jit(jax.vmap(lambda k, x: augment.color_jitter(k, x, *strengths)))(keys, batch)
+  active = [i for i, s in enumerate(strengths) if s]
+  for key, x, out in zip(keys, batch, np.asarray(got)):
+    factor_rng, order_rng = jax.random.split(key)
+    factors = augment.sample_factors(factor_rng, *strengths)
+    want = jnp.asarray(x)
+    for position in np.asarray(jax.random.permutation(order_rng, len(active))):
+      op = active[position]
+      want = augment._OPS[op](want, factors[op])
+    np.testing.assert_allclose(out, want, atol=2e-6)
+
+
 def test_augment_batch_range_and_scale(image):
   config = tiny.get_config().data
   config.jitter_brightness = config.jitter_contrast = config.jitter_saturation = 0.9

@@ -89,11 +89,26 @@ def sample_factors(rng, brightness=0.5, contrast=0.5, saturation=0.5, hue=0.25):
 
 
 _OPS = (adjust_brightness, adjust_contrast, adjust_saturation, adjust_hue)
+_HUE = 3  # the one op that is not a blend
+
+
+def _blend_op(image, op, factors):
+  """adjust_brightness, adjust_contrast or adjust_saturation (op 0, 1 or 2, a traced int) with
+  factor `factors[op]`: one blend against the op's other image, the same arithmetic as each."""
+  gray = _grayscale(image)
+  other = jnp.where(op == 0, 0.0, jnp.where(op == 1, jnp.mean(gray), gray))
+  return _blend(image, other, factors[op])
 
 
 def color_jitter(rng, rgb_float, brightness=0.5, contrast=0.5, saturation=0.5, hue=0.25,
                  random_order=True):
-  """Jitters one (H, W, 3) float image in [0, 1]; the result stays in [0, 1]. vmap for batches."""
+  """Jitters one (H, W, 3) float image in [0, 1]; the result stays in [0, 1]. vmap for batches.
+
+  The random order is one permutation of the active ops per image. Under vmap a `lax.switch` on
+  it computes every op at every position and selects, the hue round trip four times; instead
+  the blends (brightness, contrast, saturation: one formula) run in their drawn order before
+  and after the hue, which runs once, at its drawn place. The same ops in the same order.
+  """
   factor_rng, order_rng = jax.random.split(rng)
   factors = sample_factors(factor_rng, brightness, contrast, saturation, hue)
   active = [i for i, strength in enumerate((brightness, contrast, saturation, hue)) if strength]
@@ -104,10 +119,21 @@ def color_jitter(rng, rgb_float, brightness=0.5, contrast=0.5, saturation=0.5, h
     for i in active:
       image = _OPS[i](image, factors[i])
     return image
-  branches = [lambda x, i=i: _OPS[i](x, factors[i]) for i in active]
-  order = jax.random.permutation(order_rng, len(active))
-  for position in range(len(active)):
-    image = jax.lax.switch(order[position], branches, image)
+  ops = jnp.asarray(active, jnp.int32)[jax.random.permutation(order_rng, len(active))]
+  if _HUE not in active:
+    for op in ops:
+      image = _blend_op(image, op, factors)
+    return image
+  hue_at = jnp.argmax(ops == _HUE)
+  # The blends in their drawn order with the hue taken out: the j-th is ops[j] before the hue
+  # and ops[j + 1] after it.
+  blends = [jnp.where(j < hue_at, ops[j], ops[j + 1]) for j in range(len(active) - 1)]
+  for j, op in enumerate(blends):
+    image = jnp.where(j < hue_at, _blend_op(image, op, factors), image)
+  # Kept whole, so that the next contrast's mean does not redo the round trip per pixel it sums.
+  image = jax.lax.optimization_barrier(adjust_hue(image, factors[_HUE]))
+  for j, op in enumerate(blends):
+    image = jnp.where(j >= hue_at, _blend_op(image, op, factors), image)
   return image
 
 
