@@ -86,7 +86,8 @@ def fsjax_step(config, per_device_batch: int, num_devices: int, steps: int, warm
     from experiments import device_profile, trace_roofline
     m = config.model
     hlo_text = compiled.as_text()
-    tables = device_profile.profile(call, sync, steps=PROFILE_STEPS, hlo_text=hlo_text)
+    tables = device_profile.profile(call, sync, steps=PROFILE_STEPS, hlo_text=hlo_text,
+                                    keep_program=True)
     device_profile.print_profile(
         f"the train step ({m.variant}, {m.image_size}px, {m.dtype}, batch {per_device_batch})",
         tables)

@@ -157,9 +157,11 @@ def _unnamed(kernel: str, op: str) -> str:
 
 
 def profile(call: Callable[[], None], sync: Callable[[], None], steps: int = 3,
-            log_dir: str = "", top: int = 12, hlo_text: str = "") -> Profile:
+            log_dir: str = "", top: int = 12, hlo_text: str = "",
+            keep_program: bool = False) -> Profile:
   """Traces `steps` calls (warm them up first) and returns `op_table` of the trace; `hlo_text`
-  (the compiled program's `as_text()`) adds the per-scope table."""
+  (the compiled program's `as_text()`) adds the per-scope table, and with `keep_program` it is
+  kept beside a kept trace (`keep_trace`)."""
   import jax
   log_dir = log_dir or tempfile.mkdtemp(prefix="fsjax-profile-")
   with jax.profiler.trace(log_dir, create_perfetto_trace=True):
@@ -171,11 +173,14 @@ def profile(call: Callable[[], None], sync: Callable[[], None], steps: int = 3,
   if not paths:
     raise RuntimeError(f"jax.profiler wrote no perfetto_trace.json.gz under {log_dir}")
   tables = op_table(paths[-1], steps, top, hlo_scopes(hlo_text) if hlo_text else None)
-  return tables._replace(kept=keep_trace(paths[-1]), path=paths[-1])
+  kept = keep_trace(paths[-1], hlo_text if keep_program else "")
+  return tables._replace(kept=kept, path=paths[-1])
 
 
-def keep_trace(path: str) -> str:
-  """Copies a trace into the `KEEP_TRACES_ENV` folder as its next trace-NN.json.gz; "" if unset."""
+def keep_trace(path: str, hlo_text: str = "") -> str:
+  """Copies a trace into the `KEEP_TRACES_ENV` folder as its next trace-NN.json.gz, with the
+  program the card compiled (`hlo_text`, if given) as trace-NN.hlo.txt.gz: the two join offline
+  kernel by kernel (`python -m experiments.trace_roofline`). "" if the variable is unset."""
   folder = os.environ.get(KEEP_TRACES_ENV, "")
   if not folder:
     return ""
@@ -183,7 +188,15 @@ def keep_trace(path: str) -> str:
   number = len(glob.glob(os.path.join(folder, "trace-*.json.gz")))
   kept = os.path.join(folder, f"trace-{number:02d}.json.gz")
   shutil.copyfile(path, kept)
+  if hlo_text:
+    with gzip.open(program_path(kept), "wt") as f:
+      f.write(hlo_text)
   return kept
+
+
+def program_path(kept_trace: str) -> str:
+  """Where `keep_trace` keeps the program of the trace it kept at `kept_trace`."""
+  return re.sub(r"\.json\.gz$", ".hlo.txt.gz", kept_trace)
 
 
 def print_profile(title: str, tables: Profile) -> None:

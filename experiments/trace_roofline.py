@@ -15,6 +15,9 @@ profile does this on the card). Two limits:
 The deviceless compile (`experiments.gpu_cost --trace`) numbers its library calls as the card's
 compile does (`cudnn-conv.31` is the same decoder convolution in both), but not all its fusions,
 where the card's autotuning chose differently, so against it only the library calls are exact.
+bench_train's profile keeps the card's program beside the trace (`device_profile.keep_trace`), so a
+kept trace joins exactly on any host later:
+  python -m experiments.trace_roofline --trace=trace-00.json.gz --card="NVIDIA H200" --top=40
 """
 import collections
 from typing import NamedTuple
@@ -94,7 +97,8 @@ def print_tables(joined: Joined, kernel_list, steps: int, bandwidth: float, rate
                            "roofline ms", "x roofline"], tops))
 
 
-def print_for_card(trace_path: str, hlo_text: str, device_kind: str, steps: int) -> None:
+def print_for_card(trace_path: str, hlo_text: str, device_kind: str, steps: int,
+                   top: int = 15) -> None:
   """`print_tables` of a trace against the program the card ran (its `compiled.as_text()`), at
   the card's bandwidth and matmul rate (`gpu_cost.TARGETS`); a line instead for a device without
   them, or where the join fails: it diagnoses a timing already taken, which must not be lost."""
@@ -105,6 +109,35 @@ def print_for_card(trace_path: str, hlo_text: str, device_kind: str, steps: int)
     return
   try:
     kernels = hlo_roofline.kernels(hlo_text)
-    print_tables(join(trace_path, kernels), kernels, steps, card.bandwidth, card.matmul_rate)
+    print_tables(join(trace_path, kernels), kernels, steps, card.bandwidth, card.matmul_rate, top)
   except (ValueError, KeyError, RuntimeError) as e:
     print(f"(the trace could not be held against the roofline: {type(e).__name__}: {e})")
+
+
+def print_kept(trace_path: str, device_kind: str, program: str = "", steps: int = 3,
+               top: int = 40) -> None:
+  """`print_for_card` of a kept trace and the program kept beside it (or `program`, a text file,
+  gzipped or not): the command line's work."""
+  import gzip
+  program = program or device_profile.program_path(trace_path)
+  with gzip.open(program, "rt") if program.endswith(".gz") else open(program) as f:
+    hlo_text = f.read()
+  print_for_card(trace_path, hlo_text, device_kind, steps, top)
+
+
+def main(argv):
+  del argv
+  from absl import flags
+  opts = flags.FLAGS
+  print_kept(opts.trace, opts.card, opts.program, opts.steps, opts.top)
+
+
+if __name__ == "__main__":
+  from absl import app, flags
+  flags.DEFINE_string("trace", None, "A kept trace (trace-NN.json.gz).", required=True)
+  flags.DEFINE_string("program", "", "The program the card ran, as text (.gz or not); default: "
+                      "the one kept beside the trace.")
+  flags.DEFINE_string("card", None, "The card's device kind, e.g. 'NVIDIA H200'.", required=True)
+  flags.DEFINE_integer("steps", 3, "How many steps the trace holds.")
+  flags.DEFINE_integer("top", 40, "How many kernels to list, furthest under their roofline first.")
+  app.run(main)

@@ -91,3 +91,17 @@ def test_a_card_prints_the_join_and_anything_else_a_line(tmp_path, capsys):
   assert "no roofline rates for a cpu" in capsys.readouterr().out
   trace_roofline.print_for_card(path, "HloModule broken", "NVIDIA H100 80GB HBM3", steps=3)
   assert "could not be held against the roofline: ValueError" in capsys.readouterr().out
+
+
+def test_a_kept_trace_and_its_program_join_offline(tmp_path, monkeypatch, capsys):
+  """bench_train keeps the card's program beside its trace; trace_roofline's command joins them
+  later, on any host, as the card's own join did."""
+  from experiments import device_profile
+  path = _trace(tmp_path, [("loop_add_fusion_3", "loop_add_fusion.3", 10.0)] * 3)
+  monkeypatch.setenv(device_profile.KEEP_TRACES_ENV, str(tmp_path / "kept"))
+  kept = device_profile.keep_trace(path, _MODULE)
+  assert gzip.open(device_profile.program_path(kept), "rt").read() == _MODULE
+  assert device_profile.keep_trace(path).endswith("trace-01.json.gz")  # programs aren't counted
+  assert len(list((tmp_path / "kept").glob("*.hlo.txt.gz"))) == 1  # none kept unless given
+  trace_roofline.print_kept(kept, "NVIDIA H200")
+  assert "| loop_add_fusion.3 | kLoop fusion | dec | 1 | 0.01 | 0.00 | 6.00 |" in capsys.readouterr().out
