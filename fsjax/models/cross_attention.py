@@ -18,8 +18,9 @@ from fsjax.models import lean
 
 LN_EPS = 1e-5
 IMPLS = ("xla", "cudnn")
-# cuDNN's fused attention wants sequence lengths in multiples of 8 (vit.CUDNN_TOKEN_MULTIPLE).
-_CUDNN_MULTIPLE = 8
+# cuDNN's fused attention wants sequence lengths in multiples of 8, here and in the ViT's
+# self-attention (vit.CUDNN_TOKEN_MULTIPLE, which is this).
+CUDNN_MULTIPLE = 8
 
 
 def fused_attention(q, k, v, keep, implementation: str = "cudnn"):
@@ -27,7 +28,7 @@ def fused_attention(q, k, v, keep, implementation: str = "cudnn"):
   k, v (B, S, d) and `keep` (B, S) bool. The keys are padded to a multiple of 8 (masked), the
   queries too where they are not already; the mask goes in whole, so any mask works."""
   b, t = q.shape[:2]
-  pad_q, pad_k = -t % _CUDNN_MULTIPLE, -k.shape[1] % _CUDNN_MULTIPLE
+  pad_q, pad_k = -t % CUDNN_MULTIPLE, -k.shape[1] % CUDNN_MULTIPLE
   q = jnp.pad(q, ((0, 0), (0, pad_q), (0, 0), (0, 0)))
   k, v = (jnp.pad(a, ((0, 0), (0, pad_k), (0, 0)))[:, :, None, :] for a in (k, v))
   keep = jnp.pad(keep, ((0, 0), (0, pad_k)))

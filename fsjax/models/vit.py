@@ -68,7 +68,7 @@ def rgbd_kernel_init(base_init=nn.initializers.lecun_normal()):
 # by sequence lengths. jax (0.10-0.11) passes an empty placeholder bias to the cuDNN training rule,
 # whose check then rejects odd lengths as if there were a bias ("Unsupported sequence length Q 197,
 # KV 197" for ViT's 196 patches + CLS); a padding mask adds no bias.
-CUDNN_TOKEN_MULTIPLE = 8
+CUDNN_TOKEN_MULTIPLE = cross_attention.CUDNN_MULTIPLE
 
 
 def padded_dot_product_attention(q, k, v, multiple: int = CUDNN_TOKEN_MULTIPLE,
