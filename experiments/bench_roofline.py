@@ -21,7 +21,6 @@ _COPY_MB = flags.DEFINE_integer("copy_mb", 2048, "Bytes copied per call, MiB.")
 _GELU_SHAPE = flags.DEFINE_list("gelu_shape", ["19200", "4096"], "The GELU rows' (tokens, width).")
 
 
-
 @jax.custom_vjp
 def erfc_gelu(x):
   """lean.gelu as it was to 2026-12-22: jax.nn's erfc forward, erfc recomputed in fp32 backward."""
