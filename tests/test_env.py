@@ -312,7 +312,11 @@ class _SensorsEveryPhysicsStep(env_lib.StretchEnv):
 
 def test_sensors_only_in_the_last_physics_step_change_nothing(env, start, fns):
   """StretchEnv._physics skips the sensors in all but the last physics step of a control step:
-  every leaf of the state it returns equals mjx.step's, the wrist's and the pads' readings too."""
+  every leaf of the state it returns equals mjx.step's, the wrist's and the pads' readings too.
+
+  Equal to float32 rounding, not bit for bit: the two are different XLA programs, and on some
+  hosts' CPUs (an AMD EPYC here) their fusions round a few accelerations differently in the last
+  bit (2 of 1,440, 1e-10 apart), where on others they agree exactly."""
   step, _ = fns
   command = jax.vmap(lambda s: env_lib.Command.hold(s).replace(lift=0.01, gripper=-0.01))(start)
   got = jax.device_get(step(start, command))
@@ -321,6 +325,9 @@ def test_sensors_only_in_the_last_physics_step_change_nothing(env, start, fns):
   leaves = jax.tree_util.tree_leaves_with_path(got)
   assert len(leaves) == len(jax.tree_util.tree_leaves(want))
   for (path, a), b in zip(leaves, jax.tree_util.tree_leaves(want)):
-    np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
+    if np.issubdtype(np.asarray(a).dtype, np.floating):
+      np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9, err_msg=jax.tree_util.keystr(path))
+    else:
+      np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
   # The readings are this control step's, not the start's: the lift pulls on the wrist.
   assert not np.array_equal(got.data.sensordata, np.asarray(start.data.sensordata))

@@ -5,6 +5,8 @@ import numpy as np
 import pytest
 
 from experiments import bench_common, train_cost
+from fsjax.configs import common
+from fsjax.models import forcesight
 
 
 def test_split_bytes_recovers_a_line():
@@ -18,9 +20,19 @@ def test_split_bytes_recovers_a_line():
 def test_hand_flops_match_xla_on_the_cpu():
   config = copy.deepcopy(bench_common.load_config("tiny"))
   config.model.dtype, config.model.scan_blocks = "bfloat16", False
-  cost = train_cost.step_cost(config, 4, compile_step=False)  # a compile counts the same FLOPs
-  # XLA also counts the elementwise ops, norms and Adam that the hand count leaves out.
-  assert 1.0 <= cost["flops"] / cost["hand"] < 1.1, cost
+  batch = 4
+  cost = train_cost.step_cost(config, batch, compile_step=False)  # a compile counts the same FLOPs
+  # The hand count is three times the forward's matmuls, but autodiff computes no input gradient
+  # for the first matmuls, whose inputs (the image, the frozen text table) are not differentiated:
+  # 0.3% of ViT-L's count and 6% of this tiny model's. Less those, XLA counts at least as many:
+  # it also counts the elementwise ops, norms and Adam that the hand count leaves out.
+  m = config.model
+  grid, patch = m.image_size // int(m.variant.split("/")[1]), int(m.variant.split("/")[1])
+  width = common.VIT_VARIANTS[m.variant.split("/")[0]][0]
+  never_computed = batch * (
+      2 * grid * grid * (4 if m.use_depth else 3) * patch * patch * width
+      + 2 * config.text.max_length * forcesight.text_encoder_dim(config) * m.context_dim)
+  assert 1.0 <= cost["flops"] / (cost["hand"] - never_computed) < 1.1, cost
   assert cost["bytes"] > 0 and np.isnan(cost["temp"])
 
 
