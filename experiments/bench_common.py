@@ -154,6 +154,22 @@ def record_expert_episodes(env_overrides: dict, seed: int, episode_ids, task_ids
   return env, jax.device_get(state), *stacked
 
 
+def input_matmul_flops_per_image(config, text_length: int, text_dim: int) -> float:
+  """FLOPs of the forward's first matmuls, on inputs no gradient flows to: the patch embedding
+  (of the image) and the text projection (of the frozen text table)."""
+  from fsjax.configs import common
+  m = config.model
+  name, patch = m.variant.split("/")
+  width = common.VIT_VARIANTS[name][0]
+  patch = int(patch)
+  grid = m.image_size // patch
+  channels = 4 if m.use_depth else 3
+  flops = 2 * grid * grid * channels * patch * patch * width
+  if m.text_conditioning:
+    flops += 2 * text_length * text_dim * m.context_dim
+  return float(flops)
+
+
 def forward_flops_per_image(config, text_length: int, text_dim: int) -> float:
   """FLOPs of one image's forward pass, counted by hand (a multiply-add = 2 FLOPs).
 
@@ -167,8 +183,7 @@ def forward_flops_per_image(config, text_length: int, text_dim: int) -> float:
   patch = int(patch)
   grid = m.image_size // patch
   tokens = grid * grid + 1
-  channels = 4 if m.use_depth else 3
-  flops = 2 * grid * grid * channels * patch * patch * width
+  flops = input_matmul_flops_per_image(config, text_length, text_dim)
   attn = 2 * tokens * width * 3 * width + 4 * tokens * tokens * width + 2 * tokens * width * width
   mlp = 4 * tokens * width * mlp_dim
   flops += depth * (attn + mlp)
@@ -176,7 +191,7 @@ def forward_flops_per_image(config, text_length: int, text_dim: int) -> float:
     inner = m.cross_attn_heads * m.cross_attn_head_dim
     cross = (2 * tokens * width * inner + 2 * text_length * m.context_dim * 2 * m.cross_attn_head_dim
              + 4 * tokens * (text_length + 1) * inner + 2 * tokens * inner * width)
-    flops += depth * cross + 2 * text_length * text_dim * m.context_dim
+    flops += depth * cross
   channels_in, side = width, grid
   for channels_out in list(m.decoder_channels) + [1]:
     flops += 2 * 2 * side * side * channels_in * channels_out * 9  # two decoders

@@ -73,15 +73,10 @@ def main(argv):
   k1, k2 = jax.random.split(jax.random.PRNGKey(0))
   a = jax.random.normal(k1, (n, n), jnp.bfloat16)
   b = jax.random.normal(k2, (n, n), jnp.bfloat16)
-  matmul = jax.jit(lambda a, b: a @ b)
-  holder = {}
-  sec = bc.time_calls(lambda: holder.update(out=matmul(a, b)),
-                      lambda: jax.block_until_ready(holder["out"]), steps=20, warmup=3)
+  sec = _timed(jax.jit(lambda a, b: a @ b), a, b)
   tflops = 2 * n ** 3 / sec / 1e12
   x = jax.random.normal(k1, (_COPY_MB.value * 2 ** 20 // 4,), jnp.float32)
-  copy = jax.jit(lambda x: x * 1.0001)
-  sec_copy = bc.time_calls(lambda: holder.update(out=copy(x)),
-                           lambda: jax.block_until_ready(holder["out"]), steps=20, warmup=3)
+  sec_copy = _timed(jax.jit(lambda x: x * 1.0001), x)
   gbs = 2 * x.nbytes / sec_copy / 1e9
   print(bc.markdown_table(["card", f"bf16 matmul {n}^3 TFLOP/s", "copy GB/s (read+write)"],
                           [[jax.devices()[0].device_kind, f"{tflops:.0f}", f"{gbs:.0f}"]]))

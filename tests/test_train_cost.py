@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 
 from experiments import bench_common, train_cost
-from fsjax.configs import common
 from fsjax.models import forcesight
 
 
@@ -26,12 +25,8 @@ def test_hand_flops_match_xla_on_the_cpu():
   # for the first matmuls, whose inputs (the image, the frozen text table) are not differentiated:
   # 0.3% of ViT-L's count and 6% of this tiny model's. Less those, XLA counts at least as many:
   # it also counts the elementwise ops, norms and Adam that the hand count leaves out.
-  m = config.model
-  grid, patch = m.image_size // int(m.variant.split("/")[1]), int(m.variant.split("/")[1])
-  width = common.VIT_VARIANTS[m.variant.split("/")[0]][0]
-  never_computed = batch * (
-      2 * grid * grid * (4 if m.use_depth else 3) * patch * patch * width
-      + 2 * config.text.max_length * forcesight.text_encoder_dim(config) * m.context_dim)
+  never_computed = batch * bench_common.input_matmul_flops_per_image(
+      config, config.text.max_length, forcesight.text_encoder_dim(config))
   assert 1.0 <= cost["flops"] / (cost["hand"] - never_computed) < 1.1, cost
   assert cost["bytes"] > 0 and np.isnan(cost["temp"])
 
