@@ -85,6 +85,11 @@ def fsjax_step(config, per_device_batch: int, num_devices: int, steps: int, warm
   if profile:
     from experiments import device_profile, trace_roofline
     m = config.model
+    # Before the trace and its join, which take minutes on a device host: a call cut off there
+    # still has the timing.
+    print(f"timed before the profile: batch {per_device_batch * num_devices}, "
+          f"{1e3 * seconds:.1f} ms a step, {per_device_batch * num_devices / seconds:.1f} img/s",
+          flush=True)
     hlo_text = compiled.as_text()
     tables = device_profile.profile(call, sync, steps=PROFILE_STEPS, hlo_text=hlo_text,
                                     keep_program=True)

@@ -91,6 +91,15 @@ for n in "${order[@]}"; do  # every number checked before anything runs
     exit 2
   fi
 done
+# After every run, not once at the end: a call's own time limit may cut a later run off, and the
+# traces of the runs before it still come back.
+keep_traces() {
+  compgen -G "$FSJAX_KEEP_TRACES/trace-*.json.gz" > /dev/null || return 0
+  tar -cf "$out/traces.tar" -C "$FSJAX_KEEP_TRACES" . || return 0
+  if [ "$(stat -c %s "$out/traces.tar")" -gt 16000000 ]; then  # over what the device tool returns
+    echo "   traces.tar is over 16 MB: left out" && rm "$out/traces.tar"
+  fi
+}
 for n in "${order[@]}"; do
   i=$((n - 1))
   read -r limit name cmd <<< "${runs[$i]}"
@@ -99,11 +108,6 @@ for n in "${order[@]}"; do
   timeout "$limit" $cmd > "$out/$n-$name.log" 2>&1
   rc=$?
   echo "   exit $rc after $(( $(date +%s) - start )) s; table:"
-  grep -E '^\||FAILED|failed|Error' "$out/$n-$name.log" | tail -30
+  grep -E '^\||^timed before|FAILED|failed|Error' "$out/$n-$name.log" | tail -30
+  keep_traces
 done
-if compgen -G "$FSJAX_KEEP_TRACES/trace-*.json.gz" > /dev/null; then
-  tar -cf "$out/traces.tar" -C "$FSJAX_KEEP_TRACES" . && ls -l "$out/traces.tar"
-  if [ "$(stat -c %s "$out/traces.tar")" -gt 16000000 ]; then  # over what the device tool returns
-    echo "traces.tar is over 16 MB: left out" && rm "$out/traces.tar"
-  fi
-fi

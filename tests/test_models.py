@@ -4,6 +4,7 @@ import pathlib
 import subprocess
 import sys
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -484,3 +485,24 @@ def test_matmul_patch_embedding_is_the_convolution():
   _assert_same_function(plain, matmul, image, jax.random.PRNGKey(0))
   with pytest.raises(ValueError, match="conv_impl"):
     vit.ViT(**kwargs, conv_impl="fft").init(jax.random.PRNGKey(0), image)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_heads_dense_is_dense_general(dtype):
+  """The q/k/v projection as one 2-D matmul and a 1-D bias: DenseGeneral's params, init, values
+  and gradients (the bias made non-zero, so that its broadcast is checked)."""
+  x = jax.random.normal(jax.random.PRNGKey(4), (2, 7, 24), dtype)
+  ours, flax_general = vit.HeadsDense((3, 8), dtype), nn.DenseGeneral((3, 8), dtype=dtype)
+  key = jax.random.PRNGKey(5)
+  params = ours.init(key, x)["params"]
+  jax.tree.map(np.testing.assert_array_equal, params, flax_general.init(key, x)["params"])
+  params = dict(params, bias=jax.random.normal(jax.random.PRNGKey(6), (3, 8)))
+  loss = lambda m: lambda p, x: jnp.sum(m.apply({"params": p}, x).astype(jnp.float32) ** 2)
+  assert ours.apply({"params": params}, x).shape == (2, 7, 3, 8)
+  np.testing.assert_array_equal(ours.apply({"params": params}, x),
+                                flax_general.apply({"params": params}, x))
+  for got, want in zip(jax.grad(loss(ours), (0, 1))(params, x),
+                       jax.grad(loss(flax_general), (0, 1))(params, x)):
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(
+        np.asarray(a, np.float32), np.asarray(b, np.float32), rtol=1e-6 if dtype == jnp.float32
+        else 1e-2, atol=1e-6 if dtype == jnp.float32 else 1e-2), got, want)

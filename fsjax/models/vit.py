@@ -9,6 +9,7 @@ have and leaves at its initial value.
 With `scan=True` the blocks are one `nn.scan` over `Transformer/encoderblock` whose params carry a
 leading `depth` axis; `stack_block_params` / `unstack_block_params` convert between the layouts.
 """
+import math
 from typing import Any, Optional
 
 import flax.linen as nn
@@ -119,6 +120,32 @@ def dot_product_attention(q, k, v, impl: str = "xla", lean_backward: bool = True
   raise ValueError(f"model.attention_impl must be one of {ATTENTION_IMPLS}, got {impl!r}")
 
 
+class HeadsDense(nn.Module):
+  """`nn.DenseGeneral((heads, head_dim))`: the same params (`kernel` (D, heads, head_dim), `bias`
+  (heads, head_dim)), init and values, computed as one (..., D) x (D, heads * head_dim) matmul with
+  a 1-D bias before the split into heads.
+
+  On a GPU, XLA folds a 1-D bias into cuBLAS's epilogue. DenseGeneral adds its 2-D bias to the
+  4-D output, which XLA instead broadcasts into the output buffer for the gemm to accumulate onto:
+  one more write and read of the projection's output, three per block (experiments/PERF.md,
+  training, 2026-12-23 evening)."""
+  features: tuple
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    width, flat = x.shape[-1], math.prod(self.features)
+
+    def kernel_init(key, shape, dtype):  # as DenseGeneral: drawn flat, so the same values
+      return nn.initializers.lecun_normal()(key, (width, flat), dtype).reshape(shape)
+
+    kernel = self.param("kernel", kernel_init, (width,) + tuple(self.features), jnp.float32)
+    bias = self.param("bias", nn.initializers.zeros_init(), tuple(self.features), jnp.float32)
+    x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+    y = jax.lax.dot_general(x, kernel.reshape(width, flat), (((x.ndim - 1,), (0,)), ((), ())))
+    return (y + bias.reshape(flat)).reshape(x.shape[:-1] + tuple(self.features))
+
+
 class MultiHeadDotProductAttention(nn.Module):
   """Self-attention with biased q/k/v/out projections, laid out as (D, heads, head_dim)."""
   num_heads: int
@@ -132,8 +159,7 @@ class MultiHeadDotProductAttention(nn.Module):
     width = x.shape[-1]
     if width % self.num_heads:
       raise ValueError(f"width {width} is not divisible by {self.num_heads} heads")
-    dense = lambda name: nn.DenseGeneral((self.num_heads, width // self.num_heads), dtype=self.dtype,
-                                         name=name)
+    dense = lambda name: HeadsDense((self.num_heads, width // self.num_heads), self.dtype, name=name)
     q, k, v = dense("query")(x), dense("key")(x), dense("value")(x)
     out = dot_product_attention(q, k, v, self.attention_impl, self.lean_backward,
                                 self.valid_tokens)
