@@ -37,6 +37,9 @@ _LEAN = flags.DEFINE_list("lean_backward", ["true"], "model.lean_backward values
 _POS_GRAD = flags.DEFINE_list("pos_grad_matmul", ["true"], "model.pos_grad_matmul values "
                               "(true: the position embedding's gradient as a matmul, which keeps "
                               "the residual stream batch-major; false: XLA's reduce).")
+_RESIDUAL = flags.DEFINE_list("residual_barrier", ["true"], "model.residual_barrier values "
+                              "(true: residual adds not folded into the gemms in training, which "
+                              "spares a copy of the residual stream; false: folded).")
 _CROSS = flags.DEFINE_list("cross_attention", [], "model.cross_attention_impl values (xla, "
                            "cudnn: the text cross-attention as cuDNN's fused kernel); none: the "
                            "config's.")
@@ -186,21 +189,23 @@ def main(argv):
     check_cudnn_attention()
   leans = [bc.parse_bool(v, "lean_backward") for v in _LEAN.value]
   pos_grads = [bc.parse_bool(v, "pos_grad_matmul") for v in _POS_GRAD.value]
+  residuals = [bc.parse_bool(v, "residual_barrier") for v in _RESIDUAL.value]
   crosses = _CROSS.value or [base.model.get("cross_attention_impl", "xla")]
-  variants = [(d, a, conv, None, lean_, pos, cross) for d in _DTYPES.value
+  variants = [(d, a, conv, None, lean_, pos, cross, res) for d in _DTYPES.value
               for a in _ATTENTION.value for conv in _CONVS.value for lean_ in leans
-              for pos in pos_grads for cross in crosses]
+              for pos in pos_grads for cross in crosses for res in residuals]
   if _REMAT.value:
-    variants += [(d, a, conv, policy, lean_, pos, cross)
-                 for d, a, conv, _, lean_, pos, cross in variants
+    variants += [(d, a, conv, policy, lean_, pos, cross, res)
+                 for d, a, conv, _, lean_, pos, cross, res in variants
                  for policy in _REMAT_POLICIES.value]
   for num_devices in map(int, _DEVICES.value):
-    for dtype, attention, conv, policy, lean_backward, pos_grad, cross in variants:
+    for dtype, attention, conv, policy, lean_backward, pos_grad, cross, residual in variants:
       for b in map(int, _BATCHES.value):
         config = copy.deepcopy(base)
         config.model.dtype, config.model.attention_impl = dtype, attention
         config.model.conv_impl, config.model.lean_backward = conv, lean_backward
         config.model.pos_grad_matmul, config.model.cross_attention_impl = pos_grad, cross
+        config.model.residual_barrier = residual
         remat = policy is not None
         config.model.scan_blocks = remat or _SCAN.value
         config.model.remat = remat

@@ -37,7 +37,10 @@
 # (erfc against erf: bound by arithmetic, not memory; PERF.md, training, 2026-12-23); with run 22
 # (the step with the erf GELU) it fits one call: `24,22`. Run 25 traces the step with every gemm
 # left to cuBLAS (XLA's Triton gemms off): on the card each MLP block's forward had a second
-# MLP-wide kernel that the deviceless compile (no autotuning, no Triton) does not have.
+# MLP-wide kernel that the deviceless compile (no autotuning, no Triton) does not have. Run 26
+# times the residual adds kept out of the gemms in training (model.residual_barrier, as now)
+# against their folding into the gemms with a copy of the stream each (as before 2026-12-23
+# evening); its first row alone is run 22 (one compile), for a call with little time left.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -73,6 +76,7 @@ runs=(
   "560 train_cross_cudnn python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --cross_attention=cudnn,xla --notorch --steps=5 --warmup=1"
   "150 roofline_gelu python3 -m experiments.bench_roofline"
   "420 train_cublas_only env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --notorch --steps=5 --warmup=1 --profile_batches=96"
+  "560 train_residual python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --residual_barrier=true,false --notorch --steps=5 --warmup=1"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"

@@ -143,3 +143,43 @@ def test_lean_model_is_the_plain_model_and_keeps_less():
   kept = [train_cost.saved_bytes_per_image(configs["bfloat16", lean_backward])
           for lean_backward in (True, False)]
   assert 0 < kept[0] < 0.8 * kept[1], kept
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_residual_add_is_the_add_with_a_barrier_only_when_differentiated(dtype):
+  x, y = (jax.random.normal(jax.random.PRNGKey(i), (3, 5, 8), dtype) for i in (0, 1))
+  np.testing.assert_array_equal(lean.residual_add(x, y), x + y)
+  cotangent = jax.random.normal(jax.random.PRNGKey(2), x.shape, dtype)
+  out, vjp = jax.vjp(lean.residual_add, x, y)
+  np.testing.assert_array_equal(out, x + y)
+  for grad in vjp(cotangent):
+    np.testing.assert_array_equal(grad, cotangent)
+  # Inference keeps the plain add (XLA may fold it into the gemm); the differentiated forward
+  # keeps the block's output whole.
+  assert "optimization_barrier" not in str(jax.make_jaxpr(lean.residual_add)(x, y))
+  assert "optimization_barrier" in str(jax.make_jaxpr(lambda a, b: jax.vjp(
+      lean.residual_add, a, b)[0])(x, y))
+
+
+def test_residual_barrier_is_the_same_model():
+  """The tiny ForceSight with and without `model.residual_barrier`: the same outputs and
+  gradients."""
+  configs = []
+  for barrier in (True, False):
+    c = copy.deepcopy(bench_common.load_config("tiny"))
+    c.model.residual_barrier = barrier
+    configs.append(c)
+  params = forcesight.init_params(configs[0], jax.random.PRNGKey(0))
+  inputs = forcesight.dummy_inputs(configs[0], 2)
+  inputs = (jax.random.uniform(jax.random.PRNGKey(1), inputs[0].shape), *inputs[1:])
+
+  def loss(config):
+    model = forcesight.build_model(config)
+    return lambda p: sum(jnp.sum(y.astype(jnp.float32) ** 2)
+                         for y in jax.tree.leaves(model.apply({"params": p}, *inputs)))
+
+  (with_barrier, without) = jax.jit(lambda p: [jax.value_and_grad(loss(c))(p) for c in configs])(
+      params)
+  np.testing.assert_allclose(with_barrier[0], without[0], rtol=1e-6)
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7),
+               with_barrier[1], without[1])

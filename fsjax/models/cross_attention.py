@@ -45,6 +45,7 @@ class CrossAttention(nn.Module):
   dtype: Any = jnp.float32
   lean_backward: bool = True  # fsjax.models.lean's LayerNorm and softmax
   impl: str = "xla"  # or "cudnn": `fused_attention` (model.cross_attention_impl)
+  residual_barrier: bool = True  # lean.residual_add (model.residual_barrier)
 
   @nn.compact
   def __call__(self, x, context, context_mask: Optional[jax.Array] = None):
@@ -84,7 +85,7 @@ class CrossAttention(nn.Module):
       weights = lean.softmax_fn(self.lean_backward)(logits, v.dtype)
       out = jnp.einsum("bqhk,bkd->bqhd", weights, v)
     out = nn.DenseGeneral(width, axis=(-2, -1), use_bias=False, dtype=self.dtype, name="to_out")(out)
-    return x + out.astype(x.dtype)
+    return (lean.residual_add if self.residual_barrier else jnp.add)(x, out.astype(x.dtype))
 
 
 class TextProjection(nn.Module):

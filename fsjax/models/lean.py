@@ -169,6 +169,31 @@ def _add_batch_shared_bwd(_, grad):
 add_batch_shared.defvjp(_add_batch_shared_fwd, _add_batch_shared_bwd)
 
 
+@jax.custom_vjp
+def residual_add(x, y):
+  """`x + y` for a residual stream x and a block's output y; the same values and gradients.
+
+  Differentiated, the forward keeps y whole (an optimization barrier) so that XLA cannot fold
+  the add into the gemm that made y. Folded, the gemm accumulates onto x's buffer in place
+  (cuBLAS's beta = 1), and since the next LayerNorm's backward still reads x, XLA first copies
+  the stream: one more write and read of it per residual add, three per ViT block. Unfolded, the
+  add joins the next LayerNorm's statistics kernel, which reads x anyway (experiments/PERF.md,
+  training, 2026-12-23 evening). Without differentiation (inference) nothing keeps x, so the
+  add stays folded and free."""
+  return x + y
+
+
+def _residual_add_fwd(x, y):
+  return x + jax.lax.optimization_barrier(y), None
+
+
+def _residual_add_bwd(_, grad):
+  return grad, grad
+
+
+residual_add.defvjp(_residual_add_fwd, _residual_add_bwd)
+
+
 def norm_layer(lean: bool):
   """The LayerNorm class a model builds: this module's (`model.lean_backward`) or Flax's."""
   return LayerNorm if lean else nn.LayerNorm

@@ -193,6 +193,7 @@ class Encoder1DBlock(nn.Module):
   lean_backward: bool = True  # fsjax.models.lean's LayerNorm, softmax and GELU
   valid_tokens: Optional[int] = None  # a padded token stream's real tokens (Encoder)
   cross_attn_impl: str = "xla"  # CrossAttention.impl (model.cross_attention_impl)
+  residual_barrier: bool = True  # lean.residual_add for the residual adds (model.residual_barrier)
 
   @nn.compact
   def __call__(self, x, context=None, context_mask=None):
@@ -201,13 +202,16 @@ class Encoder1DBlock(nn.Module):
     y = MultiHeadDotProductAttention(self.num_heads, self.dtype, self.attention_impl,
                                      self.lean_backward, self.valid_tokens,
                                      name="MultiHeadDotProductAttention_0")(y)
-    x = x + y
+    add = lean.residual_add if self.residual_barrier else jnp.add
+    x = add(x, y)
     y = norm(epsilon=LN_EPS, dtype=self.dtype, name="LayerNorm_2")(x)
-    x = x + MlpBlock(self.mlp_dim, self.dtype, self.lean_backward, name="MlpBlock_0")(y)
+    x = add(x, MlpBlock(self.mlp_dim, self.dtype, self.lean_backward, name="MlpBlock_0")(y))
     if self.cross_attn_heads and context is not None:
       x = cross_attention.CrossAttention(self.cross_attn_heads, self.cross_attn_head_dim,
                                          dtype=self.dtype, lean_backward=self.lean_backward,
-                                         impl=self.cross_attn_impl, name="CrossAttention_0")(
+                                         impl=self.cross_attn_impl,
+                                         residual_barrier=self.residual_barrier,
+                                         name="CrossAttention_0")(
                                              x, context, context_mask)
     return x, None
 
@@ -262,6 +266,7 @@ class Encoder(nn.Module):
   # output (four copies of the stream per block forward, four more backward).
   token_multiple: int = 0
   cross_attn_impl: str = "xla"
+  residual_barrier: bool = True
 
   @nn.compact
   def __call__(self, x, context=None, context_mask=None):
@@ -274,7 +279,8 @@ class Encoder(nn.Module):
                         attention_impl=self.attention_impl, cross_attn_heads=self.cross_attn_heads,
                         cross_attn_head_dim=self.cross_attn_head_dim,
                         lean_backward=self.lean_backward, valid_tokens=tokens if pad else None,
-                        cross_attn_impl=self.cross_attn_impl)
+                        cross_attn_impl=self.cross_attn_impl,
+                        residual_barrier=self.residual_barrier)
     block = Encoder1DBlock
     if self.remat:
       # Inside scan the loop already stops CSE from undoing the rematerialisation.
@@ -310,6 +316,7 @@ class ViT(nn.Module):
   pos_grad_matmul: bool = True  # AddPositionEmbs.grad_as_matmul (model.pos_grad_matmul)
   token_multiple: int = 0  # Encoder.token_multiple (cuDNN attention and model.pad_token_stream)
   cross_attn_impl: str = "xla"  # CrossAttention.impl (model.cross_attention_impl)
+  residual_barrier: bool = True  # Encoder1DBlock.residual_barrier (model.residual_barrier)
 
   @nn.compact
   def __call__(self, image, context=None, context_mask=None):
@@ -331,7 +338,8 @@ class ViT(nn.Module):
     return Encoder(self.depth, self.mlp_dim, self.num_heads, self.dtype, self.attention_impl,
                    self.cross_attn_heads, self.cross_attn_head_dim, self.scan, self.remat,
                    self.remat_policy, self.lean_backward, self.pos_grad_matmul,
-                   self.token_multiple, self.cross_attn_impl, name="Transformer")(
+                   self.token_multiple, self.cross_attn_impl, self.residual_barrier,
+                   name="Transformer")(
                        x, context, context_mask)
 
 
@@ -364,7 +372,8 @@ def vit_from_config(model_config, cross_attention_enabled: Optional[bool] = None
                 pos_grad_matmul=m.get("pos_grad_matmul", True),
                 token_multiple=CUDNN_TOKEN_MULTIPLE if (m.attention_impl == "cudnn" and m.get(
                     "pad_token_stream", True)) else 0,
-                cross_attn_impl=m.get("cross_attention_impl", "xla"))
+                cross_attn_impl=m.get("cross_attention_impl", "xla"),
+                residual_barrier=m.get("residual_barrier", True))
   if m.attention_impl not in ATTENTION_IMPLS:
     raise ValueError(f"model.attention_impl must be one of {ATTENTION_IMPLS}, got {m.attention_impl!r}")
   kwargs.update(overrides)
