@@ -122,13 +122,15 @@ def dot_product_attention(q, k, v, impl: str = "xla", lean_backward: bool = True
 
 class HeadsDense(nn.Module):
   """`nn.DenseGeneral((heads, head_dim))`: the same params (`kernel` (D, heads, head_dim), `bias`
-  (heads, head_dim)), init and values, computed as one (..., D) x (D, heads * head_dim) matmul with
-  a 1-D bias before the split into heads.
+  (heads, head_dim)), init and values, with the bias added as a 1-D vector to the output
+  flattened to heads * head_dim.
 
   On a GPU, XLA folds a 1-D bias into cuBLAS's epilogue. DenseGeneral adds its 2-D bias to the
   4-D output, which XLA instead broadcasts into the output buffer for the gemm to accumulate onto:
   one more write and read of the projection's output, three per block (experiments/PERF.md,
-  training, 2026-12-23 evening)."""
+  training, 2026-12-23 evening). The matmul keeps the 3-D kernel, as DenseGeneral's: against the
+  kernel reshaped to 2-D, XLA lays the weight gradient out transposed and splits the optimizer's
+  update of each q/k/v kernel into three kernels to transpose it back."""
   features: tuple
   dtype: Any = jnp.float32
 
@@ -142,8 +144,8 @@ class HeadsDense(nn.Module):
     kernel = self.param("kernel", kernel_init, (width,) + tuple(self.features), jnp.float32)
     bias = self.param("bias", nn.initializers.zeros_init(), tuple(self.features), jnp.float32)
     x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
-    y = jax.lax.dot_general(x, kernel.reshape(width, flat), (((x.ndim - 1,), (0,)), ((), ())))
-    return (y + bias.reshape(flat)).reshape(x.shape[:-1] + tuple(self.features))
+    y = jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())))
+    return (y.reshape(x.shape[:-1] + (flat,)) + bias.reshape(flat)).reshape(y.shape)
 
 
 class MultiHeadDotProductAttention(nn.Module):
