@@ -159,6 +159,10 @@ def test_residual_add_is_the_add_with_a_barrier_only_when_differentiated(dtype):
   assert "optimization_barrier" not in str(jax.make_jaxpr(lean.residual_add)(x, y))
   assert "optimization_barrier" in str(jax.make_jaxpr(lambda a, b: jax.vjp(
       lean.residual_add, a, b)[0])(x, y))
+  with pytest.raises(ValueError, match="one shape and dtype"):
+    lean.residual_add(x, y[:1])
+  with pytest.raises(ValueError, match="one shape and dtype"):
+    jax.grad(lambda a: jnp.sum(lean.residual_add(a, y.astype(jnp.float16))))(x)
 
 
 def test_residual_barrier_is_the_same_model():

@@ -180,10 +180,18 @@ def residual_add(x, y):
   add joins the next LayerNorm's statistics kernel, which reads x anyway (experiments/PERF.md,
   training, 2026-12-23 evening). Without differentiation (inference) nothing keeps x, so the
   add stays folded and free."""
+  _check_residual(x, y)
   return x + y
 
 
+def _check_residual(x, y):
+  if x.shape != y.shape or x.dtype != y.dtype:  # a broadcast or a promotion: not a residual add
+    raise ValueError(f"residual_add takes two arrays of one shape and dtype, got "
+                     f"{x.shape} {x.dtype} and {y.shape} {y.dtype}")
+
+
 def _residual_add_fwd(x, y):
+  _check_residual(x, y)
   return x + jax.lax.optimization_barrier(y), None
 
 
