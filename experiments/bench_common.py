@@ -159,14 +159,13 @@ def record_expert_episodes(env_overrides: dict, seed: int, episode_ids, task_ids
 def input_matmul_flops_per_image(config, text_length: int, text_dim: int) -> float:
   """FLOPs of the forward's first matmuls, on inputs no gradient flows to: the patch embedding
   (of the image) and the text projection (of the frozen text table)."""
-  from fsjax.configs import common
+  from fsjax.models import vit
   m = config.model
-  name, patch = m.variant.split("/")
-  width = common.VIT_VARIANTS[name][0]
-  patch = int(patch)
+  v = vit.parse_variant(m.variant)
+  patch = v["patch_size"]
   grid = m.image_size // patch
   channels = 4 if m.use_depth else 3
-  flops = 2 * grid * grid * channels * patch * patch * width
+  flops = 2 * grid * grid * channels * patch * patch * v["width"]
   if m.text_conditioning:
     flops += 2 * text_length * text_dim * m.context_dim
   return float(flops)
@@ -178,12 +177,11 @@ def forward_flops_per_image(config, text_length: int, text_dim: int) -> float:
   Matmuls and convolutions only (norms, softmax and elementwise ops are a few per cent at most).
   XLA's GPU cost analysis leaves out cuBLAS/cuDNN custom calls, so it undercounts badly there.
   """
-  from fsjax.configs import common
+  from fsjax.models import vit
   m = config.model
-  name, patch = m.variant.split("/")
-  width, depth, mlp_dim, _ = common.VIT_VARIANTS[name]
-  patch = int(patch)
-  grid = m.image_size // patch
+  v = vit.parse_variant(m.variant)
+  width, depth, mlp_dim = v["width"], v["depth"], v["mlp_dim"]
+  grid = m.image_size // v["patch_size"]
   tokens = grid * grid + 1
   flops = input_matmul_flops_per_image(config, text_length, text_dim)
   attn = 2 * tokens * width * 3 * width + 4 * tokens * tokens * width + 2 * tokens * width * width

@@ -489,8 +489,8 @@ def test_matmul_patch_embedding_is_the_convolution():
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
 def test_heads_dense_is_dense_general(dtype):
-  """The q/k/v projection as one 2-D matmul and a 1-D bias: DenseGeneral's params, init, values
-  and gradients (the bias made non-zero, so that its broadcast is checked)."""
+  """The q/k/v projection with its bias added as a 1-D vector: DenseGeneral's params, init,
+  values and gradients (the bias made non-zero, so that its broadcast is checked)."""
   x = jax.random.normal(jax.random.PRNGKey(4), (2, 7, 24), dtype)
   ours, flax_general = vit.HeadsDense((3, 8), dtype), nn.DenseGeneral((3, 8), dtype=dtype)
   key = jax.random.PRNGKey(5)

@@ -85,7 +85,7 @@ class CrossAttention(nn.Module):
       weights = lean.softmax_fn(self.lean_backward)(logits, v.dtype)
       out = jnp.einsum("bqhk,bkd->bqhd", weights, v)
     out = nn.DenseGeneral(width, axis=(-2, -1), use_bias=False, dtype=self.dtype, name="to_out")(out)
-    return (lean.residual_add if self.residual_barrier else jnp.add)(x, out.astype(x.dtype))
+    return lean.residual_add_fn(self.residual_barrier)(x, out.astype(x.dtype))
 
 
 class TextProjection(nn.Module):

@@ -212,6 +212,11 @@ def gelu_fn(lean: bool):
   return gelu if lean else (lambda x: jax.nn.gelu(x, approximate=False))
 
 
+def residual_add_fn(barrier: bool):
+  """(x, y) -> x + y for the residual adds: `residual_add` (`model.residual_barrier`) or jnp's."""
+  return residual_add if barrier else jnp.add
+
+
 def softmax_fn(lean: bool):
   """(logits, dtype) -> probabilities in dtype: this module's softmax or `plain_softmax`."""
   return softmax if lean else plain_softmax

@@ -204,7 +204,7 @@ class Encoder1DBlock(nn.Module):
     y = MultiHeadDotProductAttention(self.num_heads, self.dtype, self.attention_impl,
                                      self.lean_backward, self.valid_tokens,
                                      name="MultiHeadDotProductAttention_0")(y)
-    add = lean.residual_add if self.residual_barrier else jnp.add
+    add = lean.residual_add_fn(self.residual_barrier)
     x = add(x, y)
     y = norm(epsilon=LN_EPS, dtype=self.dtype, name="LayerNorm_2")(x)
     x = add(x, MlpBlock(self.mlp_dim, self.dtype, self.lean_backward, name="MlpBlock_0")(y))
