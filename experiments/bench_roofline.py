@@ -1,11 +1,15 @@
 """The card's two ceilings, measured: bf16 matmul rate and device-to-device copy bandwidth; and
-how near the second the exact GELU's elementwise kernels come, in each of its forms.
+how near the second the exact GELU's elementwise kernels come, in each of its forms; and the
+same for a residual add and the LayerNorm after it, as XLA fuses them and as one Pallas op.
 
 Command (GPU): python -m experiments.bench_roofline
 Copy bandwidth counts bytes read plus bytes written. The GELU rows run at one ViT-L MLP's
 activation of a batch-96 step (19,200 tokens x 4,096, bf16): the forward alone, and the backward
 alone (from the forward's residuals), each counted at the bytes it must move (2 and 3 tensors)
 and put against the copy's bandwidth. A row far under the copy is bound by its arithmetic.
+The add-norm rows run at the ViT-L residual stream of that step (19,200 x 1,024, bf16): the
+forward reads x and y and writes s and h (4 tensors), the backward reads s and the cotangents of
+s and h and writes s's gradient (4 tensors), with the scale's and bias's gradients on top.
 """
 from fsjax import _platform  # noqa: F401
 
@@ -14,11 +18,13 @@ import jax.numpy as jnp
 from absl import app, flags
 
 from experiments import bench_common as bc
-from fsjax.models import lean
+from fsjax.models import fused_norm, lean
 
 _N = flags.DEFINE_integer("n", 8192, "Matmul size (n x n x n).")
 _COPY_MB = flags.DEFINE_integer("copy_mb", 2048, "Bytes copied per call, MiB.")
 _GELU_SHAPE = flags.DEFINE_list("gelu_shape", ["19200", "4096"], "The GELU rows' (tokens, width).")
+_NORM_SHAPE = flags.DEFINE_list("norm_shape", ["19200", "1024"],
+                                "The add-norm rows' (tokens, width).")
 
 
 @jax.custom_vjp
@@ -67,6 +73,36 @@ def gelu_rows(shape, copy_gbs: float) -> list:
   return rows
 
 
+def _xla_add_norm(x, y, scale, bias):
+  """The model's default (model.add_norm_impl='xla'): lean.residual_add, then lean's LayerNorm."""
+  s = lean.residual_add(x, y)
+  return s, lean.layer_norm(s, scale, bias, 1e-6, jnp.bfloat16)
+
+
+ADD_NORM_FORMS = {
+    "residual_add + lean.layer_norm (XLA's fusions)": _xla_add_norm,
+    "fused_norm.add_layer_norm (Pallas)": lambda x, y, scale, bias: fused_norm.add_layer_norm(
+        x, y, scale, bias, epsilon=1e-6, dtype=jnp.bfloat16, impl="pallas"),
+}
+
+
+def add_norm_rows(shape, copy_gbs: float) -> list:
+  """[form, direction, ms, GB/s, fraction of the copy's] for each add-norm form."""
+  keys = jax.random.split(jax.random.PRNGKey(2), 4)
+  x, y, g_s, g_h = (jax.random.normal(k, shape, jnp.bfloat16) for k in keys)
+  scale, bias = jnp.ones(shape[-1]), jnp.zeros(shape[-1])
+  rows = []
+  for name, form in ADD_NORM_FORMS.items():
+    forward = jax.jit(form)
+    _, vjp = jax.vjp(form, x, y, scale, bias)
+    backward = jax.jit(lambda vjp, g_s, g_h: vjp((g_s, g_h)))
+    for direction, sec in (("forward", _timed(forward, x, y, scale, bias)),
+                           ("backward", _timed(backward, vjp, g_s, g_h))):
+      gbs = 4 * x.nbytes / sec / 1e9
+      rows.append([name, direction, f"{sec * 1e3:.3f}", f"{gbs:.0f}", f"{gbs / copy_gbs:.2f}"])
+  return rows
+
+
 def main(argv):
   del argv
   n = _N.value
@@ -83,6 +119,10 @@ def main(argv):
   shape = tuple(int(v) for v in _GELU_SHAPE.value)
   print(f"\nThe exact GELU's kernels at {shape[0]} x {shape[1]} bf16")
   print(bc.markdown_table(["form", "pass", "ms", "GB/s moved", "x copy"], gelu_rows(shape, gbs)))
+  shape = tuple(int(v) for v in _NORM_SHAPE.value)
+  print(f"\nA residual add and its LayerNorm at {shape[0]} x {shape[1]} bf16")
+  print(bc.markdown_table(["form", "pass", "ms", "GB/s moved", "x copy"],
+                          add_norm_rows(shape, gbs)))
 
 
 if __name__ == "__main__":

@@ -40,6 +40,9 @@ _POS_GRAD = flags.DEFINE_list("pos_grad_matmul", ["true"], "model.pos_grad_matmu
 _RESIDUAL = flags.DEFINE_list("residual_barrier", ["true"], "model.residual_barrier values "
                               "(true: residual adds not folded into the gemms in training, which "
                               "spares a copy of the residual stream; false: folded).")
+_ADD_NORM = flags.DEFINE_list("add_norm_impl", ["xla"], "model.add_norm_impl values (xla; "
+                              "pallas: each residual add and its LayerNorm as one Triton op, "
+                              "fsjax.models.fused_norm).")
 _CROSS = flags.DEFINE_list("cross_attention", [], "model.cross_attention_impl values (xla, "
                            "cudnn: the text cross-attention as cuDNN's fused kernel); none: the "
                            "config's.")
@@ -191,21 +194,22 @@ def main(argv):
   pos_grads = [bc.parse_bool(v, "pos_grad_matmul") for v in _POS_GRAD.value]
   residuals = [bc.parse_bool(v, "residual_barrier") for v in _RESIDUAL.value]
   crosses = _CROSS.value or [base.model.get("cross_attention_impl", "xla")]
-  variants = [(d, a, conv, None, lean_, pos, cross, res) for d in _DTYPES.value
+  variants = [(d, a, conv, None, lean_, pos, cross, res, add) for d in _DTYPES.value
               for a in _ATTENTION.value for conv in _CONVS.value for lean_ in leans
-              for pos in pos_grads for cross in crosses for res in residuals]
+              for pos in pos_grads for cross in crosses for res in residuals
+              for add in _ADD_NORM.value]
   if _REMAT.value:
-    variants += [(d, a, conv, policy, lean_, pos, cross, res)
-                 for d, a, conv, _, lean_, pos, cross, res in variants
+    variants += [(d, a, conv, policy, lean_, pos, cross, res, add)
+                 for d, a, conv, _, lean_, pos, cross, res, add in variants
                  for policy in _REMAT_POLICIES.value]
   for num_devices in map(int, _DEVICES.value):
-    for dtype, attention, conv, policy, lean_backward, pos_grad, cross, residual in variants:
+    for dtype, attention, conv, policy, lean_backward, pos_grad, cross, residual, add in variants:
       for b in map(int, _BATCHES.value):
         config = copy.deepcopy(base)
         config.model.dtype, config.model.attention_impl = dtype, attention
         config.model.conv_impl, config.model.lean_backward = conv, lean_backward
         config.model.pos_grad_matmul, config.model.cross_attention_impl = pos_grad, cross
-        config.model.residual_barrier = residual
+        config.model.residual_barrier, config.model.add_norm_impl = residual, add
         remat = policy is not None
         config.model.scan_blocks = remat or _SCAN.value
         config.model.remat = remat

@@ -222,6 +222,8 @@ def _define_flags():
                     "position embedding's gradient as XLA's reduce).")
   flags.DEFINE_list("residual_barrier", ["true"], "model.residual_barrier values (false: the "
                     "residual adds folded into the gemms, with a copy of the stream each).")
+  flags.DEFINE_list("add_norm_impl", ["xla"], "model.add_norm_impl values (pallas: each "
+                    "residual add and its LayerNorm as one Triton op).")
   flags.DEFINE_enum("target", "H100", list(TARGETS), "The GPU compiled for.")
   flags.DEFINE_float("bandwidth", None, "Memory bandwidth, B/s (default: the target's; the "
                      "H200's 4.8e12 prices the same program on it).")
@@ -247,23 +249,24 @@ def main(argv):
   answer_cudnn_checks(target)
   base = copy.deepcopy(bc.load_config(opts.config))
   variants = [(a, c, bc.parse_bool(s, "scan_blocks"), bc.parse_bool(lb, "lean_backward"),
-               bc.parse_bool(p, "pos_grad_matmul"), x, bc.parse_bool(r, "residual_barrier"))
+               bc.parse_bool(p, "pos_grad_matmul"), x, bc.parse_bool(r, "residual_barrier"), n)
               for a in opts.attention for c in opts.conv_impl for s in opts.scan_blocks
               for lb in opts.lean_backward for p in opts.pos_grad_matmul
-              for x in opts.cross_attention for r in opts.residual_barrier]
+              for x in opts.cross_attention for r in opts.residual_barrier
+              for n in opts.add_norm_impl]
   m = base.model
   print(f"{opts.target} deviceless, config={opts.config} ({m.variant}, {m.image_size}px, "
         f"{opts.dtype}); roofline per kernel at {bandwidth:.3g} B/s and {rate:.3g} FLOP/s",
         flush=True)
   rows = []
-  for attention, conv, scan, lean, pos_grad, cross, residual in variants:
+  for attention, conv, scan, lean, pos_grad, cross, residual, add_norm in variants:
     for batch in map(int, opts.batches):
       config = copy.deepcopy(base)
       config.model.dtype, config.model.attention_impl = opts.dtype, attention
       config.model.conv_impl, config.model.scan_blocks = conv, scan
       config.model.lean_backward, config.model.remat = lean, False
       config.model.pos_grad_matmul, config.model.cross_attention_impl = pos_grad, cross
-      config.model.residual_barrier = residual
+      config.model.residual_barrier, config.model.add_norm_impl = residual, add_norm
       label = variant_label(config.model)
       start = time.perf_counter()
       hlo, temp = compile_step(config, batch, target)

@@ -41,6 +41,9 @@
 # times the residual adds kept out of the gemms in training (model.residual_barrier, as now)
 # against their folding into the gemms with a copy of the stream each (as before 2026-12-23
 # evening); its first row alone is run 22 (one compile), for a call with little time left.
+# Run 27 times and traces the step with each residual add and its LayerNorm as one Pallas
+# (Triton) op (model.add_norm_impl=pallas; run 22 is the same step without); run 28 times it
+# at batch 256 (run 17's second row is the same step without).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -77,6 +80,8 @@ runs=(
   "150 roofline_gelu python3 -m experiments.bench_roofline"
   "420 train_cublas_only env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --notorch --steps=5 --warmup=1 --profile_batches=96"
   "560 train_residual python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --residual_barrier=true,false --notorch --steps=5 --warmup=1"
+  "400 train_add_norm python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --add_norm_impl=pallas --notorch --steps=5 --warmup=1 --profile_batches=96"
+  "420 train_add_norm_256 env XLA_PYTHON_CLIENT_PREALLOCATE=true XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 python3 -m experiments.bench_train --batches=256 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --add_norm_impl=pallas --notorch --steps=5 --warmup=1"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"

@@ -46,6 +46,7 @@ def base_config() -> ml_collections.ConfigDict:
   m.pad_token_stream = True        # cuDNN attention: pad the ViT's tokens once, not in each block
   m.cross_attention_impl = "xla"   # or 'cudnn': the text cross-attention as cuDNN's fused kernel
   m.residual_barrier = True        # training: residual adds not folded into gemms (lean.residual_add)
+  m.add_norm_impl = "xla"          # or 'pallas': each residual add and its LayerNorm as one Triton op
   m.pretrained_npz = ""            # AugReg .npz path; '' = random init ("w/o pre-training")
 
   c.text = t = ml_collections.ConfigDict()

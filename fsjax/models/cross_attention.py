@@ -46,9 +46,13 @@ class CrossAttention(nn.Module):
   lean_backward: bool = True  # fsjax.models.lean's LayerNorm and softmax
   impl: str = "xla"  # or "cudnn": `fused_attention` (model.cross_attention_impl)
   residual_barrier: bool = True  # lean.residual_add (model.residual_barrier)
+  add_norm_impl: str = "xla"  # lean.add_norm (model.add_norm_impl)
+  # Take the stream as (x, pending), its last residual branch not yet added, and return it so
+  # (the attention's output as pending), for the LayerNorms to add (lean.add_norm).
+  defer_residual: bool = False
 
   @nn.compact
-  def __call__(self, x, context, context_mask: Optional[jax.Array] = None):
+  def __call__(self, x, context, context_mask: Optional[jax.Array] = None, pending=None):
     b, _, width = x.shape
     if context.ndim != 3 or context.shape[0] != b:
       raise ValueError(f"context must be (B={b}, L, C), got {context.shape}")
@@ -60,7 +64,8 @@ class CrossAttention(nn.Module):
       raise ValueError(f"model.cross_attention_impl must be one of {IMPLS}, got {self.impl!r}")
 
     norm = lean.norm_layer(self.lean_backward)
-    h = norm(epsilon=LN_EPS, dtype=self.dtype, name="norm")(x)
+    x, h = lean.add_norm(norm(epsilon=LN_EPS, dtype=self.dtype, name="norm"), x, pending,
+                         self.add_norm_impl, self.residual_barrier)
     ctx = norm(epsilon=LN_EPS, dtype=self.dtype, name="context_norm")(context)
     q = nn.DenseGeneral((self.num_heads, self.head_dim), use_bias=False, dtype=self.dtype,
                         name="to_q")(h)                                   # (B, T, H, d)
@@ -85,6 +90,8 @@ class CrossAttention(nn.Module):
       weights = lean.softmax_fn(self.lean_backward)(logits, v.dtype)
       out = jnp.einsum("bqhk,bkd->bqhd", weights, v)
     out = nn.DenseGeneral(width, axis=(-2, -1), use_bias=False, dtype=self.dtype, name="to_out")(out)
+    if self.defer_residual:
+      return x, out.astype(x.dtype)
     return lean.residual_add_fn(self.residual_barrier)(x, out.astype(x.dtype))
 
 

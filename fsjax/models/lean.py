@@ -23,6 +23,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from fsjax.models import fused_norm
+
 
 @partial(jax.custom_vjp, nondiff_argnums=(3, 4))
 def layer_norm(x, scale, bias, epsilon: float, dtype: Any):
@@ -65,11 +67,16 @@ class LayerNorm(nn.Module):
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, x):
+  def __call__(self, x, residual=None):
+    """LayerNorm(x); with `residual`, `(x + residual, LayerNorm(x + residual))` as one op
+    (`fused_norm.add_layer_norm`'s Pallas kernels: `add_norm`)."""
     features = x.shape[-1]
     scale = self.param("scale", nn.initializers.ones_init(), (features,), jnp.float32)
     bias = self.param("bias", nn.initializers.zeros_init(), (features,), jnp.float32)
-    return layer_norm(x, scale, bias, self.epsilon, self.dtype)
+    if residual is None:
+      return layer_norm(x, scale, bias, self.epsilon, self.dtype)
+    return fused_norm.add_layer_norm(x, residual, scale, bias, epsilon=self.epsilon,
+                                     dtype=self.dtype, impl="pallas")
 
 
 def plain_softmax(logits, dtype: Any):
@@ -220,3 +227,26 @@ def residual_add_fn(barrier: bool):
 def softmax_fn(lean: bool):
   """(logits, dtype) -> probabilities in dtype: this module's softmax or `plain_softmax`."""
   return softmax if lean else plain_softmax
+
+
+ADD_NORM_IMPLS = fused_norm.IMPLS
+
+
+def add_norm(norm: nn.Module, x, pending, impl: str, barrier: bool):
+  """`(s, norm(s))` for the residual stream `s = x + pending` (just x for `pending=None`).
+
+  A ViT's residual adds are each deferred to the LayerNorm that follows them, so that with
+  `impl="pallas"` (`model.add_norm_impl`; this module's LayerNorm only) the pair is one op whose
+  backward owns the cotangent sum at s (`fused_norm`). With `impl="xla"` it is the add
+  (`residual_add_fn(barrier)`) and then the norm, as they were before deferral: the same program.
+  """
+  if impl not in ADD_NORM_IMPLS:
+    raise ValueError(f"model.add_norm_impl must be one of {ADD_NORM_IMPLS}, got {impl!r}")
+  if pending is None:
+    return x, norm(x)
+  if impl == "pallas":
+    if not isinstance(norm, LayerNorm):
+      raise ValueError("model.add_norm_impl='pallas' needs model.lean_backward (its LayerNorm)")
+    return norm(x, pending)
+  s = residual_add_fn(barrier)(x, pending)
+  return s, norm(s)

@@ -184,7 +184,9 @@ class MlpBlock(nn.Module):
 class Encoder1DBlock(nn.Module):
   """Pre-LN transformer block, then (optionally) text cross-attention.
 
-  Returns `(x, None)` so that the same class serves as an `nn.scan` body.
+  Returns `(x, None)` so that the same class serves as an `nn.scan` body. With
+  `defer_residual`, it takes and returns `(x, pending)` instead: the stream without the last
+  residual branch, which the next LayerNorm adds (`lean.add_norm`); `pending=None` for none.
   """
   mlp_dim: int
   num_heads: int
@@ -196,26 +198,32 @@ class Encoder1DBlock(nn.Module):
   valid_tokens: Optional[int] = None  # a padded token stream's real tokens (Encoder)
   cross_attn_impl: str = "xla"  # CrossAttention.impl (model.cross_attention_impl)
   residual_barrier: bool = True  # lean.residual_add for the residual adds (model.residual_barrier)
+  add_norm_impl: str = "xla"  # lean.add_norm (model.add_norm_impl)
+  defer_residual: bool = False
 
   @nn.compact
-  def __call__(self, x, context=None, context_mask=None):
+  def __call__(self, x, context=None, context_mask=None, pending=None):
     norm = lean.norm_layer(self.lean_backward)
-    y = norm(epsilon=LN_EPS, dtype=self.dtype, name="LayerNorm_0")(x)
+
+    def add_norm(name, x, pending):
+      return lean.add_norm(norm(epsilon=LN_EPS, dtype=self.dtype, name=name), x, pending,
+                           self.add_norm_impl, self.residual_barrier)
+
+    x, y = add_norm("LayerNorm_0", x, pending)
     y = MultiHeadDotProductAttention(self.num_heads, self.dtype, self.attention_impl,
                                      self.lean_backward, self.valid_tokens,
                                      name="MultiHeadDotProductAttention_0")(y)
-    add = lean.residual_add_fn(self.residual_barrier)
-    x = add(x, y)
-    y = norm(epsilon=LN_EPS, dtype=self.dtype, name="LayerNorm_2")(x)
-    x = add(x, MlpBlock(self.mlp_dim, self.dtype, self.lean_backward, name="MlpBlock_0")(y))
+    x, y = add_norm("LayerNorm_2", x, y)
+    pending = MlpBlock(self.mlp_dim, self.dtype, self.lean_backward, name="MlpBlock_0")(y)
     if self.cross_attn_heads and context is not None:
-      x = cross_attention.CrossAttention(self.cross_attn_heads, self.cross_attn_head_dim,
-                                         dtype=self.dtype, lean_backward=self.lean_backward,
-                                         impl=self.cross_attn_impl,
-                                         residual_barrier=self.residual_barrier,
-                                         name="CrossAttention_0")(
-                                             x, context, context_mask)
-    return x, None
+      x, pending = cross_attention.CrossAttention(
+          self.cross_attn_heads, self.cross_attn_head_dim, dtype=self.dtype,
+          lean_backward=self.lean_backward, impl=self.cross_attn_impl,
+          residual_barrier=self.residual_barrier, add_norm_impl=self.add_norm_impl,
+          defer_residual=True, name="CrossAttention_0")(x, context, context_mask, pending)
+    if self.defer_residual:
+      return x, pending
+    return lean.residual_add_fn(self.residual_barrier)(x, pending), None
 
 
 class PatchEmbedding(nn.Module):
@@ -269,6 +277,7 @@ class Encoder(nn.Module):
   token_multiple: int = 0
   cross_attn_impl: str = "xla"
   residual_barrier: bool = True
+  add_norm_impl: str = "xla"
 
   @nn.compact
   def __call__(self, x, context=None, context_mask=None):
@@ -282,7 +291,7 @@ class Encoder(nn.Module):
                         cross_attn_head_dim=self.cross_attn_head_dim,
                         lean_backward=self.lean_backward, valid_tokens=tokens if pad else None,
                         cross_attn_impl=self.cross_attn_impl,
-                        residual_barrier=self.residual_barrier)
+                        residual_barrier=self.residual_barrier, add_norm_impl=self.add_norm_impl)
     block = Encoder1DBlock
     if self.remat:
       # Inside scan the loop already stops CSE from undoing the rematerialisation.
@@ -292,8 +301,13 @@ class Encoder(nn.Module):
                         in_axes=(nn.broadcast, nn.broadcast), length=self.depth)
       x, _ = scanned(name="encoderblock", **block_kwargs)(x, context, context_mask)
     else:
+      # Each block leaves its last residual branch to the next block's first LayerNorm.
+      pending = None
       for i in range(self.depth):
-        x, _ = block(name=f"encoderblock_{i}", **block_kwargs)(x, context, context_mask)
+        x, pending = block(name=f"encoderblock_{i}", defer_residual=True, **block_kwargs)(
+            x, context, context_mask, pending)
+      if pending is not None:
+        x = lean.residual_add_fn(self.residual_barrier)(x, pending)
     x = x[:, :tokens]
     return lean.norm_layer(self.lean_backward)(epsilon=LN_EPS, dtype=self.dtype,
                                                name="encoder_norm")(x)
@@ -319,6 +333,7 @@ class ViT(nn.Module):
   token_multiple: int = 0  # Encoder.token_multiple (cuDNN attention and model.pad_token_stream)
   cross_attn_impl: str = "xla"  # CrossAttention.impl (model.cross_attention_impl)
   residual_barrier: bool = True  # Encoder1DBlock.residual_barrier (model.residual_barrier)
+  add_norm_impl: str = "xla"  # lean.add_norm (model.add_norm_impl)
 
   @nn.compact
   def __call__(self, image, context=None, context_mask=None):
@@ -341,7 +356,7 @@ class ViT(nn.Module):
                    self.cross_attn_heads, self.cross_attn_head_dim, self.scan, self.remat,
                    self.remat_policy, self.lean_backward, self.pos_grad_matmul,
                    self.token_multiple, self.cross_attn_impl, self.residual_barrier,
-                   name="Transformer")(
+                   self.add_norm_impl, name="Transformer")(
                        x, context, context_mask)
 
 
@@ -375,7 +390,8 @@ def vit_from_config(model_config, cross_attention_enabled: Optional[bool] = None
                 token_multiple=CUDNN_TOKEN_MULTIPLE if (m.attention_impl == "cudnn" and m.get(
                     "pad_token_stream", True)) else 0,
                 cross_attn_impl=m.get("cross_attention_impl", "xla"),
-                residual_barrier=m.get("residual_barrier", True))
+                residual_barrier=m.get("residual_barrier", True),
+                add_norm_impl=m.get("add_norm_impl", "xla"))
   if m.attention_impl not in ATTENTION_IMPLS:
     raise ValueError(f"model.attention_impl must be one of {ATTENTION_IMPLS}, got {m.attention_impl!r}")
   kwargs.update(overrides)

@@ -1,0 +1,225 @@
+"""The residual add and the LayerNorm after it as one op, `s = x + y; h = LayerNorm(s)`, with
+Pallas (Triton) kernels for a GPU.
+
+In a pre-LN ViT every residual add is followed by a LayerNorm of the sum. XLA compiles the pair
+into kernels that each read the residual stream again: on the forward a statistics kernel (that
+also writes s) and a normalising one; on the backward a row kernel for the input's gradient (the
+LayerNorm's, plus the cotangent that reaches s along the residual path) and, since XLA cannot
+put a column reduction into a row fusion, column-reduction kernels for the scale's and the
+bias's gradients that read the input and the cotangent a second time (experiments/PERF.md,
+training). Here the whole pair is one custom VJP, so the backward owns that cotangent sum:
+- forward, one kernel: reads x and y, writes s, h and the per-row mean and reciprocal deviation;
+- backward, one kernel: reads s, the two cotangents (of h and of s), writes the gradient of s
+  (which is both x's and y's) and per-program partial sums of the scale's, the bias's and (for
+  `y_bias`, the bias of the layer that made y, added here instead of in its gemm) y_bias's
+  gradients, which a small XLA reduction finishes.
+
+`impl="xla"` is the same op in plain jax (what `lean.layer_norm` after `x + y` computes), and
+is the reference the Pallas kernels are tested against (tests/test_fused_norm.py). On a backend
+other than a GPU the Pallas kernels run in Pallas's interpreter: same code, slowly.
+The Triton lowering needs power-of-two tile sizes, so `impl="pallas"` needs a power-of-two
+feature width (ViT-L's 1024); it refuses others rather than pad the residual stream.
+"""
+from functools import partial
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pl_triton
+
+IMPLS = ("xla", "pallas")
+# Rows per tile (a power of two dividing the row count; the largest that does is used) and the
+# backward's programs (each loops over its share of the tiles, so that its partial column sums
+# are a few hundred rows, not one per tile: about four per SM of an H100).
+MAX_TILE_ROWS = 8
+BACKWARD_PROGRAMS = 528
+# Triton's warps per program (the compiler params also pick Pallas's Triton backend on a GPU).
+FORWARD_WARPS = 4
+BACKWARD_WARPS = 8
+
+
+def check_impl(impl: str, features: int):
+  if impl not in IMPLS:
+    raise ValueError(f"unknown add-norm impl {impl!r}; expected one of {IMPLS}")
+  if impl == "pallas" and features & (features - 1):
+    raise ValueError(f"the Pallas add-norm needs a power-of-two feature width, got {features} "
+                     "(the Triton lowering's tiles are powers of two); use impl='xla'")
+
+
+def _tile_rows(rows: int) -> int:
+  tile = MAX_TILE_ROWS
+  while rows % tile:
+    tile //= 2
+  return tile
+
+
+def _on_any_platform(kernel_call):
+  """`kernel_call(interpret)` compiled for a GPU as Triton kernels, and for any other platform
+  (the CPU) in Pallas's interpreter; chosen when lowering, so that a GPU program compiled on a
+  host without one (experiments/gpu_cost.py) gets the kernels."""
+  def call(*args):
+    return jax.lax.platform_dependent(
+        *args, cuda=lambda *a: kernel_call(False)(*a), default=lambda *a: kernel_call(True)(*a))
+  return call
+
+
+def _statistics(s32, epsilon):
+  """lean.layer_norm's statistics: fp32, Flax's fast variance."""
+  mean = s32.mean(-1, keepdims=True)
+  var = jnp.maximum(0.0, (s32 * s32).mean(-1, keepdims=True) - mean * mean)
+  return mean, jax.lax.rsqrt(var + epsilon)
+
+
+def _forward_kernel(x_ref, y_ref, y_bias_ref, scale_ref, bias_ref,
+                    s_ref, h_ref, mean_ref, rstd_ref, *, epsilon):
+  y = y_ref[...]
+  if y_bias_ref is not None:
+    y = y + y_bias_ref[...][None, :].astype(y.dtype)
+  s = x_ref[...] + y
+  s_ref[...] = s
+  s32 = s.astype(jnp.float32)
+  mean, rstd = _statistics(s32, epsilon)
+  h = (s32 - mean) * (rstd * scale_ref[...][None, :]) + bias_ref[...][None, :]
+  h_ref[...] = h.astype(h_ref.dtype)
+  mean_ref[...] = mean[:, 0]
+  rstd_ref[...] = rstd[:, 0]
+
+
+def _backward_kernel(s_ref, mean_ref, rstd_ref, scale_ref, g_h_ref, g_s_ref,
+                     d_s_ref, partial_ref, *, tile, tiles, programs):
+  program = pl.program_id(0)
+  first = program * tiles // programs
+  last = (program + 1) * tiles // programs
+  scale = scale_ref[...][None, :]
+  features = scale.shape[-1]
+
+  def body(t, sums):
+    rows = pl.ds(pl.multiple_of(t * tile, tile), tile)
+    s32 = s_ref[rows, :].astype(jnp.float32)
+    normed = (s32 - mean_ref[rows][:, None]) * rstd_ref[rows][:, None]
+    g_h = g_h_ref[rows, :].astype(jnp.float32)
+    g = g_h * scale
+    inner = rstd_ref[rows][:, None] * (
+        g - g.mean(-1, keepdims=True) - normed * (g * normed).mean(-1, keepdims=True))
+    d_s = (inner + g_s_ref[rows, :].astype(jnp.float32)).astype(d_s_ref.dtype)
+    d_s_ref[rows, :] = d_s
+    d_scale, d_bias, d_y_bias = sums
+    return (d_scale + (g_h * normed).sum(0), d_bias + g_h.sum(0),
+            d_y_bias + d_s.astype(jnp.float32).sum(0))
+
+  zeros = jnp.zeros((features,), jnp.float32)
+  d_scale, d_bias, d_y_bias = jax.lax.fori_loop(first, last, body, (zeros, zeros, zeros))
+  partial_ref[0, 0, :] = d_scale
+  partial_ref[0, 1, :] = d_bias
+  partial_ref[0, 2, :] = d_y_bias
+
+
+def _pallas_forward(x, y, y_bias, scale, bias, epsilon, dtype):
+  rows, features = x.shape
+  tile = _tile_rows(rows)
+  row_block = pl.BlockSpec((tile, features), lambda i: (i, 0))
+  vector = pl.BlockSpec((features,), lambda i: (0,))
+  stat_block = pl.BlockSpec((tile,), lambda i: (i,))
+  args = (x, y) + ((y_bias,) if y_bias is not None else ()) + (scale, bias)
+  in_specs = [row_block, row_block] + ([vector] if y_bias is not None else []) + [vector, vector]
+
+  def kernel(*refs):
+    if y_bias is None:
+      refs = refs[:2] + (None,) + refs[2:]
+    _forward_kernel(*refs, epsilon=epsilon)
+
+  return _on_any_platform(lambda interpret: pl.pallas_call(
+      kernel, grid=(rows // tile,), in_specs=in_specs,
+      out_specs=[row_block, row_block, stat_block, stat_block],
+      out_shape=[jax.ShapeDtypeStruct((rows, features), x.dtype),
+                 jax.ShapeDtypeStruct((rows, features), dtype),
+                 jax.ShapeDtypeStruct((rows,), jnp.float32),
+                 jax.ShapeDtypeStruct((rows,), jnp.float32)],
+      compiler_params=pl_triton.CompilerParams(num_warps=FORWARD_WARPS),
+      interpret=interpret, name="fused_add_norm_fwd"))(*args)
+
+
+def _pallas_backward(s, mean, rstd, scale, g_h, g_s):
+  rows, features = s.shape
+  tile = _tile_rows(rows)
+  tiles = rows // tile
+  programs = min(BACKWARD_PROGRAMS, tiles)
+  kernel = partial(_backward_kernel, tile=tile, tiles=tiles, programs=programs)
+  # Whole arrays: each program loops over its own tiles (the partial sums stay in registers).
+  full = lambda shape: pl.BlockSpec(shape, lambda i: (0,) * len(shape))
+  d_s, partials = _on_any_platform(lambda interpret: pl.pallas_call(
+      kernel, grid=(programs,),
+      in_specs=[full((rows, features)), full((rows,)), full((rows,)), full((features,)),
+                full((rows, features)), full((rows, features))],
+      out_specs=[full((rows, features)), pl.BlockSpec((1, 3, features), lambda i: (i, 0, 0))],
+      out_shape=[jax.ShapeDtypeStruct((rows, features), s.dtype),
+                 jax.ShapeDtypeStruct((programs, 3, features), jnp.float32)],
+      compiler_params=pl_triton.CompilerParams(num_warps=BACKWARD_WARPS),
+      interpret=interpret, name="fused_add_norm_bwd"))(s, mean, rstd, scale, g_h, g_s)
+  d_scale, d_bias, d_y_bias = partials.sum(0)
+  return d_s, d_scale, d_bias, d_y_bias
+
+
+def _xla_forward(x, y, y_bias, scale, bias, epsilon, dtype):
+  if y_bias is not None:
+    y = y + y_bias.astype(y.dtype)
+  s = x + y
+  s32 = s.astype(jnp.float32)
+  mean, rstd = _statistics(s32, epsilon)
+  h = (s32 - mean) * (rstd * scale) + bias
+  return s, h.astype(dtype), mean[..., 0], rstd[..., 0]
+
+
+def _xla_backward(s, mean, rstd, scale, g_h, g_s):
+  normed = (s.astype(jnp.float32) - mean[:, None]) * rstd[:, None]
+  g_h = g_h.astype(jnp.float32)
+  g = g_h * scale
+  inner = rstd[:, None] * (g - g.mean(-1, keepdims=True)
+                           - normed * (g * normed).mean(-1, keepdims=True))
+  d_s = (inner + g_s.astype(jnp.float32)).astype(s.dtype)
+  return d_s, (g_h * normed).sum(0), g_h.sum(0), d_s.astype(jnp.float32).sum(0)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7))
+def _add_norm_2d(x, y, y_bias, scale, bias, epsilon, dtype, impl):
+  return _add_norm_fwd(x, y, y_bias, scale, bias, epsilon, dtype, impl)[0]
+
+
+def _add_norm_fwd(x, y, y_bias, scale, bias, epsilon, dtype, impl):
+  forward = _pallas_forward if impl == "pallas" else _xla_forward
+  s, h, mean, rstd = forward(x, y, y_bias, scale, bias, epsilon, dtype)
+  return (s, h), (s, mean, rstd, scale, y_bias)
+
+
+def _add_norm_bwd(epsilon, dtype, impl, saved, grads):
+  del epsilon, dtype
+  s, mean, rstd, scale, y_bias = saved
+  g_s, g_h = grads
+  backward = _pallas_backward if impl == "pallas" else _xla_backward
+  d_s, d_scale, d_bias, d_y_bias = backward(s, mean, rstd, scale, g_h, g_s)
+  d_y_bias = None if y_bias is None else d_y_bias.astype(y_bias.dtype)
+  return (d_s, d_s, d_y_bias, d_scale.astype(scale.dtype),
+          d_bias.astype(scale.dtype))
+
+
+_add_norm_2d.defvjp(_add_norm_fwd, _add_norm_bwd)
+
+
+def add_layer_norm(x, y, scale, bias, *, epsilon: float, dtype: Any, impl: str = "xla",
+                   y_bias: Optional[jax.Array] = None):
+  """`s = x + (y + y_bias)` in x's dtype and `h = LayerNorm(s)` (fp32 statistics, as
+  `lean.layer_norm`, in `dtype`), over the last axis; returns `(s, h)`."""
+  if x.shape != y.shape:
+    raise ValueError(f"add_layer_norm adds arrays of one shape, got {x.shape} and {y.shape}")
+  features = x.shape[-1]
+  check_impl(impl, features)
+  if scale.shape != (features,) or bias.shape != (features,):
+    raise ValueError(f"scale and bias must be ({features},), got {scale.shape}, {bias.shape}")
+  if y_bias is not None and y_bias.shape != (features,):
+    raise ValueError(f"y_bias must be ({features},), got {y_bias.shape}")
+  flat = lambda a: a.reshape(-1, features)
+  # y in x's dtype outside the custom VJP, so that its cotangent is cast back by autodiff.
+  s, h = _add_norm_2d(flat(x), flat(y.astype(x.dtype)), y_bias, scale, bias, epsilon,
+                      jnp.dtype(dtype), impl)
+  return s.reshape(x.shape), h.reshape(x.shape)

@@ -1,0 +1,138 @@
+"""fused_norm.add_layer_norm: the Pallas kernels (in Pallas's interpreter on the CPU) against the
+same op in plain jax and against the residual add and lean.layer_norm it replaces; and the ViT
+with `add_norm_impl="pallas"` against the default."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fsjax.models import fused_norm, lean, vit
+
+EPS = 1e-6
+
+
+def _inputs(shape, dtype, seed=0):
+  keys = jax.random.split(jax.random.PRNGKey(seed), 5)
+  width = shape[-1]
+  x = jax.random.normal(keys[0], shape).astype(dtype)
+  y = jax.random.normal(keys[1], shape).astype(dtype)
+  y_bias = 0.5 * jax.random.normal(keys[2], (width,))
+  scale = 1 + 0.1 * jax.random.normal(keys[3], (width,))
+  bias = 0.1 * jax.random.normal(keys[4], (width,))
+  return x, y, y_bias, scale, bias
+
+
+def _replaced(x, y, y_bias, scale, bias, dtype):
+  """What the model computed before: the bias, the residual add, then lean's LayerNorm."""
+  s = x + (y + y_bias.astype(y.dtype))
+  return s, lean.layer_norm(s, scale, bias, EPS, dtype)
+
+
+def _fused(impl, dtype):
+  return lambda x, y, y_bias, scale, bias: fused_norm.add_layer_norm(
+      x, y, scale, bias, epsilon=EPS, dtype=dtype, impl=impl, y_bias=y_bias)
+
+
+def _values_and_grads(fn, args):
+  width = args[0].shape[-1]
+  weights = jnp.linspace(-1.0, 1.0, width)
+
+  def loss(*a):  # both outputs reach the loss, as in a block (s goes on down the stream)
+    s, h = fn(*a)
+    return jnp.sum(jnp.sin(s.astype(jnp.float32))) + jnp.sum(h.astype(jnp.float32) * weights)
+
+  return fn(*args), jax.grad(loss, argnums=tuple(range(5)))(*args)
+
+
+def _assert_close(got, want, rtol, atol):
+  for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+    assert g.shape == w.shape and g.dtype == w.dtype
+    assert np.all(np.isfinite(np.asarray(g, np.float32)))
+    np.testing.assert_allclose(np.asarray(g, np.float32), np.asarray(w, np.float32),
+                               rtol=rtol, atol=atol)
+
+
+@pytest.mark.parametrize("shape", [(2, 12, 128), (3, 5, 64)])  # 24 rows (tiles of 8), 15 (of 1)
+def test_pallas_and_xla_match_the_replaced_ops_fp32(shape):
+  args = _inputs(shape, jnp.float32)
+  want = _values_and_grads(lambda *a: _replaced(*a, jnp.float32), args)
+  for impl in fused_norm.IMPLS:
+    _assert_close(_values_and_grads(_fused(impl, jnp.float32), args), want, 2e-5, 2e-5)
+
+
+def test_pallas_matches_xla_in_bf16():
+  """bf16 stream and output, fp32 statistics and params: the two impls differ by the order of
+  their fp32 sums only, so by a bf16 rounding step at most."""
+  args = _inputs((2, 16, 128), jnp.bfloat16, seed=1)
+  pallas = _values_and_grads(_fused("pallas", jnp.bfloat16), args)
+  xla = _values_and_grads(_fused("xla", jnp.bfloat16), args)
+  _assert_close(pallas, xla, 1e-2, 2e-2)
+  # and the replaced ops, whose bias gradient autodiff sums in bf16
+  _assert_close(pallas, _values_and_grads(lambda *a: _replaced(*a, jnp.bfloat16), args), 2e-2, 0.5)
+
+
+def test_backward_programs_loop_over_uneven_shares(monkeypatch):
+  """Fewer programs than tiles: each loops over its share (10 tiles among 3: 3, 3, 4)."""
+  monkeypatch.setattr(fused_norm, "BACKWARD_PROGRAMS", 3)
+  args = _inputs((4, 20, 64), jnp.float32, seed=2)
+  want = _values_and_grads(_fused("xla", jnp.float32), args)
+  _assert_close(_values_and_grads(_fused("pallas", jnp.float32), args), want, 2e-5, 2e-5)
+
+
+def test_without_y_bias():
+  x, y, _, scale, bias = _inputs((2, 8, 64), jnp.float32, seed=3)
+  s, h = fused_norm.add_layer_norm(x, y, scale, bias, epsilon=EPS, dtype=jnp.float32,
+                                   impl="pallas")
+  np.testing.assert_allclose(s, x + y, rtol=1e-6)
+  np.testing.assert_allclose(h, lean.layer_norm(x + y, scale, bias, EPS, jnp.float32),
+                             rtol=1e-5, atol=1e-5)
+
+
+def test_bad_inputs_are_refused():
+  x, y, y_bias, scale, bias = _inputs((2, 8, 96), jnp.float32)
+  kwargs = dict(epsilon=EPS, dtype=jnp.float32)
+  with pytest.raises(ValueError, match="power-of-two"):
+    fused_norm.add_layer_norm(x, y, scale, bias, impl="pallas", **kwargs)
+  with pytest.raises(ValueError, match="unknown add-norm impl"):
+    fused_norm.add_layer_norm(x, y, scale, bias, impl="triton", **kwargs)
+  with pytest.raises(ValueError, match="one shape"):
+    fused_norm.add_layer_norm(x, y[:, :4], scale, bias, impl="xla", **kwargs)
+  with pytest.raises(ValueError, match="y_bias"):
+    fused_norm.add_layer_norm(x, y, scale, bias, impl="xla", y_bias=y_bias[:8], **kwargs)
+  with pytest.raises(ValueError, match="scale and bias"):
+    fused_norm.add_layer_norm(x, y, scale[:8], bias, impl="xla", **kwargs)
+
+
+def _vit(impl, **kw):
+  return vit.ViT(width=64, depth=2, mlp_dim=128, num_heads=4, patch_size=8, cross_attn_heads=2,
+                 cross_attn_head_dim=16, add_norm_impl=impl, **kw)
+
+
+def test_vit_with_pallas_add_norm_is_the_same_model():
+  """Every residual add but the last goes into the next LayerNorm's op: the same params, outputs
+  and gradients as the default, and one fused op per deferred add (5 for 2 blocks)."""
+  image = jax.random.normal(jax.random.PRNGKey(0), (2, 32, 32, 4))
+  context = jax.random.normal(jax.random.PRNGKey(1), (2, 5, 24))
+  mask = jnp.array([[1, 1, 1, 0, 0], [1, 1, 1, 1, 1]], bool)
+  params = _vit("xla").init(jax.random.PRNGKey(2), image, context, mask)
+  assert (jax.tree.structure(_vit("pallas").init(jax.random.PRNGKey(2), image, context, mask))
+          == jax.tree.structure(params))
+
+  def value_and_grad(impl):
+    model = _vit(impl)
+    loss = lambda p: jnp.sum(jnp.sin(model.apply(p, image, context, mask)))
+    return model.apply(params, image, context, mask), jax.grad(loss)(params)
+
+  default, fused = value_and_grad("xla"), value_and_grad("pallas")
+  _assert_close(fused, default, 1e-5, 1e-5)
+  jaxpr = str(jax.make_jaxpr(lambda p: _vit("pallas").apply(p, image, context, mask))(params))
+  # each op is traced twice, as Triton kernels and interpreted (chosen when lowering)
+  assert jaxpr.count("name=fused_add_norm_fwd\n") == 2 * 5
+
+
+def test_pallas_add_norm_needs_lean_norms_and_a_known_impl():
+  image, context = jnp.zeros((1, 16, 16, 4)), jnp.zeros((1, 3, 8))
+  with pytest.raises(ValueError, match="lean_backward"):
+    _vit("pallas", lean_backward=False).init(jax.random.PRNGKey(0), image, context)
+  with pytest.raises(ValueError, match="add_norm_impl"):
+    _vit("cuda").init(jax.random.PRNGKey(0), image, context)
