@@ -34,8 +34,9 @@
 # first row alone (one compile), for a call with under 10 minutes of device time left. Run 23
 # times the text cross-attention as cuDNN's fused kernel (model.cross_attention_impl) against
 # XLA's einsums. Run 24 measures the card's ceilings and the exact GELU's kernels in each form
-# (erfc against erf: bound by arithmetic, not memory; PERF.md, training, 2026-12-23); with run 22
-# (the step with the erf GELU) it fits one call: `24,22`. Run 25 traces the step with every gemm
+# (erfc against erf: bound by arithmetic, not memory; PERF.md, training, 2026-12-23), and a
+# residual add with its LayerNorm as XLA fuses them and as one Pallas op; with run 22 (the step
+# as now) it fits one call: `24,22`. Run 25 traces the step with every gemm
 # left to cuBLAS (XLA's Triton gemms off): on the card each MLP block's forward had a second
 # MLP-wide kernel that the deviceless compile (no autotuning, no Triton) does not have. Run 26
 # times the residual adds kept out of the gemms in training (model.residual_barrier, as now)
