@@ -136,3 +136,17 @@ def test_pallas_add_norm_needs_lean_norms_and_a_known_impl():
     _vit("pallas", lean_backward=False).init(jax.random.PRNGKey(0), image, context)
   with pytest.raises(ValueError, match="add_norm_impl"):
     _vit("cuda").init(jax.random.PRNGKey(0), image, context)
+
+
+def test_pallas_add_norm_is_refused_over_several_devices():
+  from fsjax import train_lib
+  import ml_collections
+
+  model = ml_collections.ConfigDict({"add_norm_impl": "pallas"})
+  one = jax.sharding.Mesh(np.array(jax.devices()[:1]), (train_lib.DATA_AXIS,))
+  train_lib.check_model_on_mesh(model, one)
+  several = jax.sharding.AbstractMesh((2,), (train_lib.DATA_AXIS,))
+  with pytest.raises(ValueError, match="one device"):
+    train_lib.check_model_on_mesh(model, several)
+  model.add_norm_impl = "xla"
+  train_lib.check_model_on_mesh(model, several)
