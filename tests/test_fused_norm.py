@@ -109,14 +109,17 @@ def _vit(impl, **kw):
 
 
 def test_vit_with_pallas_add_norm_is_the_same_model():
-  """Every residual add but the last goes into the next LayerNorm's op: the same params, outputs
-  and gradients as the default, and one fused op per deferred add (5 for 2 blocks)."""
+  """Every residual add but the last goes into the next LayerNorm's op, with the attention's and
+  the MLP's output biases: the same params (init values too), outputs and gradients as the
+  default, and one fused op per deferred add (5 for 2 blocks)."""
   image = jax.random.normal(jax.random.PRNGKey(0), (2, 32, 32, 4))
   context = jax.random.normal(jax.random.PRNGKey(1), (2, 5, 24))
   mask = jnp.array([[1, 1, 1, 0, 0], [1, 1, 1, 1, 1]], bool)
   params = _vit("xla").init(jax.random.PRNGKey(2), image, context, mask)
-  assert (jax.tree.structure(_vit("pallas").init(jax.random.PRNGKey(2), image, context, mask))
-          == jax.tree.structure(params))
+  _assert_close(_vit("pallas").init(jax.random.PRNGKey(2), image, context, mask), params, 0, 0)
+  # biases away from their zero init, so that their gradients' paths are checked too
+  params = jax.tree_util.tree_map_with_path(
+      lambda path, p: p + 0.1 if jax.tree_util.keystr(path).endswith("['bias']") else p, params)
 
   def value_and_grad(impl):
     model = _vit(impl)

@@ -67,16 +67,16 @@ class LayerNorm(nn.Module):
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, x, residual=None):
-    """LayerNorm(x); with `residual`, `(x + residual, LayerNorm(x + residual))` as one op
-    (`fused_norm.add_layer_norm`'s Pallas kernels: `add_norm`)."""
+  def __call__(self, x, residual=None, residual_bias=None):
+    """LayerNorm(x); with `residual`, `(s, LayerNorm(s))` for `s = x + residual (+
+    residual_bias)` as one op (`fused_norm.add_layer_norm`'s Pallas kernels: `add_norm`)."""
     features = x.shape[-1]
     scale = self.param("scale", nn.initializers.ones_init(), (features,), jnp.float32)
     bias = self.param("bias", nn.initializers.zeros_init(), (features,), jnp.float32)
     if residual is None:
       return layer_norm(x, scale, bias, self.epsilon, self.dtype)
     return fused_norm.add_layer_norm(x, residual, scale, bias, epsilon=self.epsilon,
-                                     dtype=self.dtype, impl="pallas")
+                                     dtype=self.dtype, impl="pallas", y_bias=residual_bias)
 
 
 def plain_softmax(logits, dtype: Any):
@@ -237,8 +237,10 @@ def add_norm(norm: nn.Module, x, pending, impl: str, barrier: bool):
 
   A ViT's residual adds are each deferred to the LayerNorm that follows them, so that with
   `impl="pallas"` (`model.add_norm_impl`; this module's LayerNorm only) the pair is one op whose
-  backward owns the cotangent sum at s (`fused_norm`). With `impl="xla"` it is the add
-  (`residual_add_fn(barrier)`) and then the norm, as they were before deferral: the same program.
+  backward owns the cotangent sum at s (`fused_norm`). There `pending` may be `(y, bias)`, the
+  output of a layer whose bias the op adds, so that the bias's gradient comes out of the same
+  kernel. With `impl="xla"` it is the add (`residual_add_fn(barrier)`) and then the norm, as they
+  were before deferral: the same program.
   """
   if impl not in ADD_NORM_IMPLS:
     raise ValueError(f"model.add_norm_impl must be one of {ADD_NORM_IMPLS}, got {impl!r}")
@@ -247,6 +249,15 @@ def add_norm(norm: nn.Module, x, pending, impl: str, barrier: bool):
   if impl == "pallas":
     if not isinstance(norm, LayerNorm):
       raise ValueError("model.add_norm_impl='pallas' needs model.lean_backward (its LayerNorm)")
-    return norm(x, pending)
+    y, bias = pending if isinstance(pending, tuple) else (pending, None)
+    return norm(x, y, bias)
   s = residual_add_fn(barrier)(x, pending)
   return s, norm(s)
+
+
+def settle(pending):
+  """A pending residual branch as one array: `y + bias` for `(y, bias)` (as a Dense adds it)."""
+  if isinstance(pending, tuple):
+    y, bias = pending
+    return y + bias.astype(y.dtype)
+  return pending

@@ -148,6 +148,31 @@ class HeadsDense(nn.Module):
     return (y.reshape(x.shape[:-1] + (flat,)) + bias.reshape(flat)).reshape(y.shape)
 
 
+class BiasLaterDense(nn.Module):
+  """`nn.DenseGeneral(features, axis=(-contract, ..., -1))` (`nn.Dense` for `contract=1`): the same
+  params (`kernel` (*contracted, features), `bias` (features,)), init and values, but it returns
+  `(x @ kernel, bias)` for a fused residual add and LayerNorm to add the bias (`lean.add_norm`),
+  whose backward kernel then sums the bias's gradient with its own instead of XLA in a column
+  reduction of its own."""
+  features: int
+  contract: int = 1
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    contracted = x.shape[x.ndim - self.contract:]
+
+    def kernel_init(key, shape, dtype):  # as DenseGeneral: drawn flat, so the same values
+      flat = (math.prod(contracted), self.features)
+      return nn.initializers.lecun_normal()(key, flat, dtype).reshape(shape)
+
+    kernel = self.param("kernel", kernel_init, contracted + (self.features,), jnp.float32)
+    bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+    x, kernel = nn.dtypes.promote_dtype(x, kernel, dtype=self.dtype)
+    axes = (tuple(range(x.ndim - self.contract, x.ndim)), tuple(range(self.contract)))
+    return jax.lax.dot_general(x, kernel, (axes, ((), ()))), bias
+
+
 class MultiHeadDotProductAttention(nn.Module):
   """Self-attention with biased q/k/v/out projections, laid out as (D, heads, head_dim)."""
   num_heads: int
@@ -155,6 +180,7 @@ class MultiHeadDotProductAttention(nn.Module):
   attention_impl: str = "xla"
   lean_backward: bool = True  # fsjax.models.lean's softmax
   valid_tokens: Optional[int] = None  # a padded token stream's real tokens (dot_product_attention)
+  bias_later: bool = False  # return (y, out's bias) for the next add-norm (BiasLaterDense)
 
   @nn.compact
   def __call__(self, x):
@@ -165,6 +191,8 @@ class MultiHeadDotProductAttention(nn.Module):
     q, k, v = dense("query")(x), dense("key")(x), dense("value")(x)
     out = dot_product_attention(q, k, v, self.attention_impl, self.lean_backward,
                                 self.valid_tokens)
+    if self.bias_later:
+      return BiasLaterDense(width, 2, self.dtype, name="out")(out)
     return nn.DenseGeneral(width, axis=(-2, -1), dtype=self.dtype, name="out")(out)
 
 
@@ -172,12 +200,15 @@ class MlpBlock(nn.Module):
   mlp_dim: int
   dtype: Any = jnp.float32
   lean_backward: bool = True  # fsjax.models.lean's GELU
+  bias_later: bool = False  # return (y, Dense_1's bias) for the next add-norm (BiasLaterDense)
 
   @nn.compact
   def __call__(self, x):
     width = x.shape[-1]
     x = nn.Dense(self.mlp_dim, dtype=self.dtype, name="Dense_0")(x)
     x = lean.gelu_fn(self.lean_backward)(x)  # exact erf GELU, as timm / PyTorch nn.GELU
+    if self.bias_later:
+      return BiasLaterDense(width, 1, self.dtype, name="Dense_1")(x)
     return nn.Dense(width, dtype=self.dtype, name="Dense_1")(x)
 
 
@@ -209,12 +240,14 @@ class Encoder1DBlock(nn.Module):
       return lean.add_norm(norm(epsilon=LN_EPS, dtype=self.dtype, name=name), x, pending,
                            self.add_norm_impl, self.residual_barrier)
 
+    bias_later = self.add_norm_impl == "pallas"  # each add-norm op adds the bias before it
     x, y = add_norm("LayerNorm_0", x, pending)
     y = MultiHeadDotProductAttention(self.num_heads, self.dtype, self.attention_impl,
-                                     self.lean_backward, self.valid_tokens,
+                                     self.lean_backward, self.valid_tokens, bias_later,
                                      name="MultiHeadDotProductAttention_0")(y)
     x, y = add_norm("LayerNorm_2", x, y)
-    pending = MlpBlock(self.mlp_dim, self.dtype, self.lean_backward, name="MlpBlock_0")(y)
+    pending = MlpBlock(self.mlp_dim, self.dtype, self.lean_backward, bias_later,
+                       name="MlpBlock_0")(y)
     if self.cross_attn_heads and context is not None:
       x, pending = cross_attention.CrossAttention(
           self.cross_attn_heads, self.cross_attn_head_dim, dtype=self.dtype,
@@ -223,7 +256,7 @@ class Encoder1DBlock(nn.Module):
           defer_residual=True, name="CrossAttention_0")(x, context, context_mask, pending)
     if self.defer_residual:
       return x, pending
-    return lean.residual_add_fn(self.residual_barrier)(x, pending), None
+    return lean.residual_add_fn(self.residual_barrier)(x, lean.settle(pending)), None
 
 
 class PatchEmbedding(nn.Module):
@@ -307,7 +340,7 @@ class Encoder(nn.Module):
         x, pending = block(name=f"encoderblock_{i}", defer_residual=True, **block_kwargs)(
             x, context, context_mask, pending)
       if pending is not None:
-        x = lean.residual_add_fn(self.residual_barrier)(x, pending)
+        x = lean.residual_add_fn(self.residual_barrier)(x, lean.settle(pending))
     x = x[:, :tokens]
     return lean.norm_layer(self.lean_backward)(epsilon=LN_EPS, dtype=self.dtype,
                                                name="encoder_norm")(x)
