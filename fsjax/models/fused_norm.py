@@ -12,7 +12,7 @@ training). Here the whole pair is one custom VJP, so the backward owns that cota
 - backward, one kernel: reads s, the two cotangents (of h and of s), writes the gradient of s
   (which is both x's and y's) and per-program partial sums of the scale's, the bias's and (for
   `y_bias`, the bias of the layer that made y, added here instead of in its gemm) y_bias's
-  gradients, which a small XLA reduction finishes.
+  gradients, which small XLA reductions finish.
 
 `impl="xla"` is the same op in plain jax (what `lean.layer_norm` after `x + y` computes), and
 is the reference the Pallas kernels are tested against (tests/test_fused_norm.py). On a backend
@@ -87,7 +87,7 @@ def _forward_kernel(x_ref, y_ref, y_bias_ref, scale_ref, bias_ref,
 
 
 def _backward_kernel(s_ref, mean_ref, rstd_ref, scale_ref, g_h_ref, g_s_ref,
-                     d_s_ref, partial_ref, *, tile, tiles, programs):
+                     d_s_ref, d_scale_ref, d_bias_ref, d_y_bias_ref, *, tile, tiles, programs):
   program = pl.program_id(0)
   first = program * tiles // programs
   last = (program + 1) * tiles // programs
@@ -110,9 +110,9 @@ def _backward_kernel(s_ref, mean_ref, rstd_ref, scale_ref, g_h_ref, g_s_ref,
 
   zeros = jnp.zeros((features,), jnp.float32)
   d_scale, d_bias, d_y_bias = jax.lax.fori_loop(first, last, body, (zeros, zeros, zeros))
-  partial_ref[0, 0, :] = d_scale
-  partial_ref[0, 1, :] = d_bias
-  partial_ref[0, 2, :] = d_y_bias
+  d_scale_ref[0, :] = d_scale
+  d_bias_ref[0, :] = d_bias
+  d_y_bias_ref[0, :] = d_y_bias
 
 
 def _pallas_forward(x, y, y_bias, scale, bias, epsilon, dtype):
@@ -148,16 +148,19 @@ def _pallas_backward(s, mean, rstd, scale, g_h, g_s):
   kernel = partial(_backward_kernel, tile=tile, tiles=tiles, programs=programs)
   # Whole arrays: each program loops over its own tiles (the partial sums stay in registers).
   full = lambda shape: pl.BlockSpec(shape, lambda i: (0,) * len(shape))
-  d_s, partials = _on_any_platform(lambda interpret: pl.pallas_call(
+  # Three partial-sum arrays, not one (programs, 3, features): unpacking that took three slice
+  # kernels an op (a few microseconds each on a GPU, 357 launches a ViT-L step).
+  partial_sums = pl.BlockSpec((1, features), lambda i: (i, 0))
+  d_s, *partials = _on_any_platform(lambda interpret: pl.pallas_call(
       kernel, grid=(programs,),
       in_specs=[full((rows, features)), full((rows,)), full((rows,)), full((features,)),
                 full((rows, features)), full((rows, features))],
-      out_specs=[full((rows, features)), pl.BlockSpec((1, 3, features), lambda i: (i, 0, 0))],
-      out_shape=[jax.ShapeDtypeStruct((rows, features), s.dtype),
-                 jax.ShapeDtypeStruct((programs, 3, features), jnp.float32)],
+      out_specs=[full((rows, features)), partial_sums, partial_sums, partial_sums],
+      out_shape=[jax.ShapeDtypeStruct((rows, features), s.dtype)]
+                + [jax.ShapeDtypeStruct((programs, features), jnp.float32)] * 3,
       compiler_params=pl_triton.CompilerParams(num_warps=BACKWARD_WARPS),
       interpret=interpret, name="fused_add_norm_bwd"))(s, mean, rstd, scale, g_h, g_s)
-  d_scale, d_bias, d_y_bias = partials.sum(0)
+  d_scale, d_bias, d_y_bias = (p.sum(0) for p in partials)
   return d_s, d_scale, d_bias, d_y_bias
 
 
