@@ -10,6 +10,7 @@ and put against the copy's bandwidth. A row far under the copy is bound by its a
 The add-norm rows run at the ViT-L residual stream of that step (19,200 x 1,024, bf16): the
 forward reads x and y and writes s and h (4 tensors), the backward reads s and the cotangents of
 s and h and writes s's gradient (4 tensors), with the scale's and bias's gradients on top.
+`--add_norm_sweep` (GPU, about 3 minutes) also times the Pallas op's kernels over launch shapes.
 """
 from fsjax import _platform  # noqa: F401
 
@@ -25,6 +26,8 @@ _COPY_MB = flags.DEFINE_integer("copy_mb", 2048, "Bytes copied per call, MiB.")
 _GELU_SHAPE = flags.DEFINE_list("gelu_shape", ["19200", "4096"], "The GELU rows' (tokens, width).")
 _NORM_SHAPE = flags.DEFINE_list("norm_shape", ["19200", "1024"],
                                 "The add-norm rows' (tokens, width).")
+_SWEEP = flags.DEFINE_bool("add_norm_sweep", False, "Also time the Pallas add-norm's kernels "
+                           "over launch shapes (fused_norm.Kernels), the fastest first.")
 
 
 @jax.custom_vjp
@@ -103,6 +106,48 @@ def add_norm_rows(shape, copy_gbs: float) -> list:
   return rows
 
 
+def add_norm_sweep_rows(shape, copy_gbs: float, top: int = 12) -> list:
+  """[pass, launch shape, ms, x copy] for the Pallas add-norm's forward and backward kernels over
+  a grid of `fused_norm.Kernels`, the `top` fastest of each pass and the default."""
+  keys = jax.random.split(jax.random.PRNGKey(3), 4)
+  x, y, g_s, g_h = (jax.random.normal(k, shape, jnp.bfloat16) for k in keys)
+  scale, bias = jnp.ones(shape[-1]), jnp.zeros(shape[-1])
+  form = ADD_NORM_FORMS["fused_norm.add_layer_norm (Pallas)"]
+  default, rows = fused_norm.KERNELS, []
+  forward_shapes = [default._replace(forward_tile_rows=t, forward_warps=w)
+                    for t in (2, 4, 8, 16, 32) for w in (2, 4, 8, 16)]
+  backward_shapes = [default._replace(backward_tile_rows=t, backward_programs=p,
+                                      backward_warps=w, backward_stages=s)
+                     for t in (4, 8, 16, 32) for p in (264, 528, 1056) for w in (4, 8, 16)
+                     for s in (None, 2, 3)]
+  try:
+    for direction, shapes in (("forward", forward_shapes), ("backward", backward_shapes)):
+      timed = []
+      for kernels in shapes:
+        fused_norm.KERNELS = kernels
+        try:
+          if direction == "forward":
+            sec = _timed(jax.jit(lambda *a: form(*a)), x, y, scale, bias)  # traced anew
+          else:
+            _, vjp = jax.vjp(form, x, y, scale, bias)
+            sec = _timed(jax.jit(lambda vjp, g_s, g_h: vjp((g_s, g_h))), vjp, g_s, g_h)
+        except Exception as e:  # a shape Triton cannot compile (registers, shared memory)
+          print(f"{direction} {kernels}: {type(e).__name__}", flush=True)
+          continue
+        timed.append((sec, kernels))
+      timed.sort(key=lambda r: r[0])
+      shown = timed[:top] + [r for r in timed[top:] if r[1] == default]
+      for sec, kernels in shown:
+        fields = kernels._asdict()
+        label = ", ".join(f"{k}={v}" for k, v in fields.items() if k.startswith(direction))
+        label += " (default)" if kernels == default else ""
+        gbs = 4 * x.nbytes / sec / 1e9
+        rows.append([direction, label, f"{sec * 1e3:.3f}", f"{gbs / copy_gbs:.2f}"])
+  finally:
+    fused_norm.KERNELS = default
+  return rows
+
+
 def main(argv):
   del argv
   n = _N.value
@@ -123,6 +168,10 @@ def main(argv):
   print(f"\nA residual add and its LayerNorm at {shape[0]} x {shape[1]} bf16")
   print(bc.markdown_table(["form", "pass", "ms", "GB/s moved", "x copy"],
                           add_norm_rows(shape, gbs)))
+  if _SWEEP.value:
+    print(f"\nThe Pallas add-norm's launch shapes at {shape[0]} x {shape[1]} bf16")
+    print(bc.markdown_table(["pass", "launch shape (fused_norm.Kernels)", "ms", "x copy"],
+                            add_norm_sweep_rows(shape, gbs)))
 
 
 if __name__ == "__main__":

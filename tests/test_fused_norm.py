@@ -73,7 +73,7 @@ def test_pallas_matches_xla_in_bf16():
 
 def test_backward_programs_loop_over_uneven_shares(monkeypatch):
   """Fewer programs than tiles: each loops over its share (10 tiles among 3: 3, 3, 4)."""
-  monkeypatch.setattr(fused_norm, "BACKWARD_PROGRAMS", 3)
+  monkeypatch.setattr(fused_norm, "KERNELS", fused_norm.Kernels(backward_programs=3))
   args = _inputs((4, 20, 64), jnp.float32, seed=2)
   want = _values_and_grads(_fused("xla", jnp.float32), args)
   _assert_close(_values_and_grads(_fused("pallas", jnp.float32), args), want, 2e-5, 2e-5)

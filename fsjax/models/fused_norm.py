@@ -21,7 +21,7 @@ The Triton lowering needs power-of-two tile sizes, so `impl="pallas"` needs a po
 feature width (ViT-L's 1024); it refuses others rather than pad the residual stream.
 """
 from functools import partial
-from typing import Any, Optional
+from typing import Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -29,14 +29,24 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pl_triton
 
 IMPLS = ("xla", "pallas")
-# Rows per tile (a power of two dividing the row count; the largest that does is used) and the
-# backward's programs (each loops over its share of the tiles, so that its partial column sums
-# are a few hundred rows, not one per tile: about four per SM of an H100).
-MAX_TILE_ROWS = 8
-BACKWARD_PROGRAMS = 528
-# Triton's warps per program (the compiler params also pick Pallas's Triton backend on a GPU).
-FORWARD_WARPS = 4
-BACKWARD_WARPS = 8
+
+
+class Kernels(NamedTuple):
+  """The Triton kernels' launch shapes. Tile rows: the most rows a program holds at a time (the
+  largest power of two up to this that divides the row count is used). The backward's programs
+  each loop over their share of the tiles, so that the partial column sums are a few hundred
+  rows, not one per tile (528: four per SM of an H100). Warps and pipeline stages go to Triton
+  (its compiler params also pick Pallas's Triton backend on a GPU; stages None: Triton's
+  default). `experiments/bench_roofline.py --add_norm_sweep` times other shapes on a card."""
+  forward_tile_rows: int = 8
+  forward_warps: int = 4
+  backward_tile_rows: int = 8
+  backward_programs: int = 528
+  backward_warps: int = 8
+  backward_stages: Optional[int] = None
+
+
+KERNELS = Kernels()  # read when an op is traced
 
 
 def check_impl(impl: str, features: int):
@@ -47,8 +57,8 @@ def check_impl(impl: str, features: int):
                      "(the Triton lowering's tiles are powers of two); use impl='xla'")
 
 
-def _tile_rows(rows: int) -> int:
-  tile = MAX_TILE_ROWS
+def _tile_rows(rows: int, most: int) -> int:
+  tile = most
   while rows % tile:
     tile //= 2
   return tile
@@ -117,7 +127,7 @@ def _backward_kernel(s_ref, mean_ref, rstd_ref, scale_ref, g_h_ref, g_s_ref,
 
 def _pallas_forward(x, y, y_bias, scale, bias, epsilon, dtype):
   rows, features = x.shape
-  tile = _tile_rows(rows)
+  tile = _tile_rows(rows, KERNELS.forward_tile_rows)
   row_block = pl.BlockSpec((tile, features), lambda i: (i, 0))
   vector = pl.BlockSpec((features,), lambda i: (0,))
   stat_block = pl.BlockSpec((tile,), lambda i: (i,))
@@ -136,15 +146,15 @@ def _pallas_forward(x, y, y_bias, scale, bias, epsilon, dtype):
                  jax.ShapeDtypeStruct((rows, features), dtype),
                  jax.ShapeDtypeStruct((rows,), jnp.float32),
                  jax.ShapeDtypeStruct((rows,), jnp.float32)],
-      compiler_params=pl_triton.CompilerParams(num_warps=FORWARD_WARPS),
+      compiler_params=pl_triton.CompilerParams(num_warps=KERNELS.forward_warps),
       interpret=interpret, name="fused_add_norm_fwd"))(*args)
 
 
 def _pallas_backward(s, mean, rstd, scale, g_h, g_s):
   rows, features = s.shape
-  tile = _tile_rows(rows)
+  tile = _tile_rows(rows, KERNELS.backward_tile_rows)
   tiles = rows // tile
-  programs = min(BACKWARD_PROGRAMS, tiles)
+  programs = min(KERNELS.backward_programs, tiles)
   kernel = partial(_backward_kernel, tile=tile, tiles=tiles, programs=programs)
   # Whole arrays: each program loops over its own tiles (the partial sums stay in registers).
   full = lambda shape: pl.BlockSpec(shape, lambda i: (0,) * len(shape))
@@ -158,7 +168,8 @@ def _pallas_backward(s, mean, rstd, scale, g_h, g_s):
       out_specs=[full((rows, features)), partial_sums, partial_sums, partial_sums],
       out_shape=[jax.ShapeDtypeStruct((rows, features), s.dtype)]
                 + [jax.ShapeDtypeStruct((programs, features), jnp.float32)] * 3,
-      compiler_params=pl_triton.CompilerParams(num_warps=BACKWARD_WARPS),
+      compiler_params=pl_triton.CompilerParams(num_warps=KERNELS.backward_warps,
+                                               num_stages=KERNELS.backward_stages),
       interpret=interpret, name="fused_add_norm_bwd"))(s, mean, rstd, scale, g_h, g_s)
   d_scale, d_bias, d_y_bias = (p.sum(0) for p in partials)
   return d_s, d_scale, d_bias, d_y_bias
