@@ -37,7 +37,7 @@ _LEAN = flags.DEFINE_list("lean_backward", ["true"], "model.lean_backward values
 _POS_GRAD = flags.DEFINE_list("pos_grad_matmul", ["true"], "model.pos_grad_matmul values "
                               "(true: the position embedding's gradient as a matmul, which keeps "
                               "the residual stream batch-major; false: XLA's reduce).")
-_RESIDUAL = flags.DEFINE_list("residual_barrier", ["true"], "model.residual_barrier values "
+_RESIDUAL = flags.DEFINE_list("residual_barrier", ["false"], "model.residual_barrier values "
                               "(true: residual adds not folded into the gemms in training, which "
                               "spares a copy of the residual stream; false: folded).")
 _ADD_NORM = flags.DEFINE_list("add_norm_impl", ["xla"], "model.add_norm_impl values (xla; "

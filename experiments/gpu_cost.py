@@ -220,7 +220,7 @@ def _define_flags():
   flags.DEFINE_list("cross_attention", ["xla"], "model.cross_attention_impl values (xla, cudnn).")
   flags.DEFINE_list("pos_grad_matmul", ["true"], "model.pos_grad_matmul values (false: the "
                     "position embedding's gradient as XLA's reduce).")
-  flags.DEFINE_list("residual_barrier", ["true"], "model.residual_barrier values (false: the "
+  flags.DEFINE_list("residual_barrier", ["false"], "model.residual_barrier values (false: the "
                     "residual adds folded into the gemms, with a copy of the stream each).")
   flags.DEFINE_list("add_norm_impl", ["xla"], "model.add_norm_impl values (pallas: each "
                     "residual add and its LayerNorm as one Triton op).")

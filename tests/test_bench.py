@@ -60,3 +60,11 @@ def test_gelu_rows_time_every_form_both_ways():
   np.testing.assert_allclose(jax.grad(lambda v: gelu(v).sum())(x),
                              jax.grad(lambda v: jax.nn.gelu(v, approximate=False).sum())(x),
                              rtol=1e-5, atol=1e-6)
+
+
+def test_add_norm_rows_time_both_forms_both_ways():
+  from experiments import bench_roofline
+  rows = bench_roofline.add_norm_rows((16, 64), copy_gbs=100.0)
+  assert [(r[0], r[1]) for r in rows] == [(name, direction) for name in bench_roofline.ADD_NORM_FORMS
+                                          for direction in ("forward", "backward")]
+  assert all(float(r[2]) > 0 and np.isfinite(float(r[4])) for r in rows)

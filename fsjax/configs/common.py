@@ -45,7 +45,8 @@ def base_config() -> ml_collections.ConfigDict:
   m.pos_grad_matmul = True         # position-embedding gradient as a matmul: no transposes on GPU
   m.pad_token_stream = True        # cuDNN attention: pad the ViT's tokens once, not in each block
   m.cross_attention_impl = "xla"   # or 'cudnn': the text cross-attention as cuDNN's fused kernel
-  m.residual_barrier = True        # training: residual adds not folded into gemms (lean.residual_add)
+  m.residual_barrier = False       # True: residual adds kept out of the gemms in training (measured
+                                   # 0.9% slower on an H100, PERF.md; lean.residual_add)
   m.add_norm_impl = "xla"          # or 'pallas': each residual add and its LayerNorm as one Triton op
   m.pretrained_npz = ""            # AugReg .npz path; '' = random init ("w/o pre-training")
 

@@ -45,7 +45,7 @@ class CrossAttention(nn.Module):
   dtype: Any = jnp.float32
   lean_backward: bool = True  # fsjax.models.lean's LayerNorm and softmax
   impl: str = "xla"  # or "cudnn": `fused_attention` (model.cross_attention_impl)
-  residual_barrier: bool = True  # lean.residual_add (model.residual_barrier)
+  residual_barrier: bool = False  # lean.residual_add (model.residual_barrier)
   add_norm_impl: str = "xla"  # lean.add_norm (model.add_norm_impl)
   # Take the stream as (x, pending), its last residual branch not yet added, and return it so
   # (the attention's output as pending), for the LayerNorms to add (lean.add_norm).

@@ -186,7 +186,8 @@ def residual_add(x, y):
   the stream: one more write and read of it per residual add, three per ViT block. Unfolded, the
   add joins the next LayerNorm's statistics kernel, which reads x anyway (experiments/PERF.md,
   training, 2026-12-23 evening). Without differentiation (inference) nothing keeps x, so the
-  add stays folded and free."""
+  add stays folded and free. On an H100 the step measured 0.9% slower with it than folded
+  (PERF.md, training, 2026-12-23 night), so `model.residual_barrier` is off by default."""
   _check_residual(x, y)
   return x + y
 

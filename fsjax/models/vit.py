@@ -228,7 +228,7 @@ class Encoder1DBlock(nn.Module):
   lean_backward: bool = True  # fsjax.models.lean's LayerNorm, softmax and GELU
   valid_tokens: Optional[int] = None  # a padded token stream's real tokens (Encoder)
   cross_attn_impl: str = "xla"  # CrossAttention.impl (model.cross_attention_impl)
-  residual_barrier: bool = True  # lean.residual_add for the residual adds (model.residual_barrier)
+  residual_barrier: bool = False  # lean.residual_add for the residual adds (model.residual_barrier)
   add_norm_impl: str = "xla"  # lean.add_norm (model.add_norm_impl)
   defer_residual: bool = False
 
@@ -309,7 +309,7 @@ class Encoder(nn.Module):
   # output (four copies of the stream per block forward, four more backward).
   token_multiple: int = 0
   cross_attn_impl: str = "xla"
-  residual_barrier: bool = True
+  residual_barrier: bool = False
   add_norm_impl: str = "xla"
 
   @nn.compact
@@ -365,7 +365,7 @@ class ViT(nn.Module):
   pos_grad_matmul: bool = True  # AddPositionEmbs.grad_as_matmul (model.pos_grad_matmul)
   token_multiple: int = 0  # Encoder.token_multiple (cuDNN attention and model.pad_token_stream)
   cross_attn_impl: str = "xla"  # CrossAttention.impl (model.cross_attention_impl)
-  residual_barrier: bool = True  # Encoder1DBlock.residual_barrier (model.residual_barrier)
+  residual_barrier: bool = False  # Encoder1DBlock.residual_barrier (model.residual_barrier)
   add_norm_impl: str = "xla"  # lean.add_norm (model.add_norm_impl)
 
   @nn.compact
@@ -423,7 +423,7 @@ def vit_from_config(model_config, cross_attention_enabled: Optional[bool] = None
                 token_multiple=CUDNN_TOKEN_MULTIPLE if (m.attention_impl == "cudnn" and m.get(
                     "pad_token_stream", True)) else 0,
                 cross_attn_impl=m.get("cross_attention_impl", "xla"),
-                residual_barrier=m.get("residual_barrier", True),
+                residual_barrier=m.get("residual_barrier", False),
                 add_norm_impl=m.get("add_norm_impl", "xla"))
   if m.attention_impl not in ATTENTION_IMPLS:
     raise ValueError(f"model.attention_impl must be one of {ATTENTION_IMPLS}, got {m.attention_impl!r}")
