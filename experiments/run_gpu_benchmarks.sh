@@ -82,7 +82,7 @@ runs=(
   "150 roofline_gelu python3 -m experiments.bench_roofline"
   "420 train_cublas_only env XLA_FLAGS=--xla_gpu_enable_triton_gemm=false python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --notorch --steps=5 --warmup=1 --profile_batches=96"
   "560 train_residual python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --residual_barrier=true,false --notorch --steps=5 --warmup=1"
-  "400 train_add_norm python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --add_norm_impl=pallas --notorch --steps=5 --warmup=1 --profile_batches=96"
+  "560 train_add_norm python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --add_norm_impl=pallas --notorch --steps=5 --warmup=1 --profile_batches=96"
   "420 train_add_norm_256 env XLA_PYTHON_CLIENT_PREALLOCATE=true XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 python3 -m experiments.bench_train --batches=256 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --add_norm_impl=pallas --notorch --steps=5 --warmup=1"
   "300 add_norm_sweep python3 -m experiments.bench_roofline --add_norm_sweep"
 )
