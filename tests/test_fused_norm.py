@@ -1,6 +1,8 @@
 """fused_norm.add_layer_norm: the Pallas kernels (in Pallas's interpreter on the CPU) against the
 same op in plain jax and against the residual add and lean.layer_norm it replaces; and the ViT
 with `add_norm_impl="pallas"` against the default."""
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -103,18 +105,21 @@ def test_bad_inputs_are_refused():
     fused_norm.add_layer_norm(x, y, scale[:8], bias, impl="xla", **kwargs)
 
 
-def _vit(impl, **kw):
+def _vit_of(impl, **kw):
   return vit.ViT(width=64, depth=2, mlp_dim=128, num_heads=4, patch_size=8, cross_attn_heads=2,
                  cross_attn_head_dim=16, add_norm_impl=impl, **kw)
 
 
-def test_vit_with_pallas_add_norm_is_the_same_model():
+@pytest.mark.parametrize("scan", [False, True])
+def test_vit_with_pallas_add_norm_is_the_same_model(scan):
   """Every residual add but the last goes into the next LayerNorm's op, with the attention's and
   the MLP's output biases: the same params (init values too), outputs and gradients as the
-  default, and one fused op per deferred add (5 for 2 blocks)."""
+  default, and one fused op per deferred add (5 for 2 blocks). Scanned, each block keeps its
+  last add (the scan's carry), and the other two are fused."""
   image = jax.random.normal(jax.random.PRNGKey(0), (2, 32, 32, 4))
   context = jax.random.normal(jax.random.PRNGKey(1), (2, 5, 24))
   mask = jnp.array([[1, 1, 1, 0, 0], [1, 1, 1, 1, 1]], bool)
+  _vit = partial(_vit_of, scan=scan)
   params = _vit("xla").init(jax.random.PRNGKey(2), image, context, mask)
   _assert_close(_vit("pallas").init(jax.random.PRNGKey(2), image, context, mask), params, 0, 0)
   # biases away from their zero init, so that their gradients' paths are checked too
@@ -130,15 +135,15 @@ def test_vit_with_pallas_add_norm_is_the_same_model():
   _assert_close(fused, default, 1e-5, 1e-5)
   jaxpr = str(jax.make_jaxpr(lambda p: _vit("pallas").apply(p, image, context, mask))(params))
   # each op is traced twice, as Triton kernels and interpreted (chosen when lowering)
-  assert jaxpr.count("name=fused_add_norm_fwd\n") == 2 * 5
+  assert jaxpr.count("name=fused_add_norm_fwd\n") == 2 * (2 if scan else 5)
 
 
 def test_pallas_add_norm_needs_lean_norms_and_a_known_impl():
   image, context = jnp.zeros((1, 16, 16, 4)), jnp.zeros((1, 3, 8))
   with pytest.raises(ValueError, match="lean_backward"):
-    _vit("pallas", lean_backward=False).init(jax.random.PRNGKey(0), image, context)
+    _vit_of("pallas", lean_backward=False).init(jax.random.PRNGKey(0), image, context)
   with pytest.raises(ValueError, match="add_norm_impl"):
-    _vit("cuda").init(jax.random.PRNGKey(0), image, context)
+    _vit_of("cuda").init(jax.random.PRNGKey(0), image, context)
 
 
 def test_pallas_add_norm_is_refused_over_several_devices():
