@@ -74,11 +74,23 @@ def _on_any_platform(kernel_call):
   return call
 
 
-def _statistics(s32, epsilon):
-  """lean.layer_norm's statistics: fp32, Flax's fast variance."""
-  mean = s32.mean(-1, keepdims=True)
-  var = jnp.maximum(0.0, (s32 * s32).mean(-1, keepdims=True) - mean * mean)
+# The LayerNorm's arithmetic, shared by lean.layer_norm, this op in plain jax and its kernels.
+def statistics(x32, epsilon):
+  """fp32 per-row mean and reciprocal deviation (keeping the last axis), by Flax's fast
+  variance E[x^2] - mean^2."""
+  mean = x32.mean(-1, keepdims=True)
+  var = jnp.maximum(0.0, (x32 * x32).mean(-1, keepdims=True) - mean * mean)
   return mean, jax.lax.rsqrt(var + epsilon)
+
+
+def normalize(x32, mean, rstd, scale, bias):
+  return (x32 - mean) * (rstd * scale) + bias  # Flax's order of operations, so the same bits
+
+
+def input_grad(normed, grad32, scale, rstd):
+  """The LayerNorm's input gradient from the normalised input and the output's fp32 cotangent."""
+  g = grad32 * scale
+  return rstd * (g - g.mean(-1, keepdims=True) - normed * (g * normed).mean(-1, keepdims=True))
 
 
 def _forward_kernel(x_ref, y_ref, y_bias_ref, scale_ref, bias_ref,
@@ -89,8 +101,8 @@ def _forward_kernel(x_ref, y_ref, y_bias_ref, scale_ref, bias_ref,
   s = x_ref[...] + y
   s_ref[...] = s
   s32 = s.astype(jnp.float32)
-  mean, rstd = _statistics(s32, epsilon)
-  h = (s32 - mean) * (rstd * scale_ref[...][None, :]) + bias_ref[...][None, :]
+  mean, rstd = statistics(s32, epsilon)
+  h = normalize(s32, mean, rstd, scale_ref[...][None, :], bias_ref[...][None, :])
   h_ref[...] = h.astype(h_ref.dtype)
   mean_ref[...] = mean[:, 0]
   rstd_ref[...] = rstd[:, 0]
@@ -109,9 +121,7 @@ def _backward_kernel(s_ref, mean_ref, rstd_ref, scale_ref, g_h_ref, g_s_ref,
     s32 = s_ref[rows, :].astype(jnp.float32)
     normed = (s32 - mean_ref[rows][:, None]) * rstd_ref[rows][:, None]
     g_h = g_h_ref[rows, :].astype(jnp.float32)
-    g = g_h * scale
-    inner = rstd_ref[rows][:, None] * (
-        g - g.mean(-1, keepdims=True) - normed * (g * normed).mean(-1, keepdims=True))
+    inner = input_grad(normed, g_h, scale, rstd_ref[rows][:, None])
     d_s = (inner + g_s_ref[rows, :].astype(jnp.float32)).astype(d_s_ref.dtype)
     d_s_ref[rows, :] = d_s
     d_scale, d_bias, d_y_bias = sums
@@ -180,17 +190,15 @@ def _xla_forward(x, y, y_bias, scale, bias, epsilon, dtype):
     y = y + y_bias.astype(y.dtype)
   s = x + y
   s32 = s.astype(jnp.float32)
-  mean, rstd = _statistics(s32, epsilon)
-  h = (s32 - mean) * (rstd * scale) + bias
+  mean, rstd = statistics(s32, epsilon)
+  h = normalize(s32, mean, rstd, scale, bias)
   return s, h.astype(dtype), mean[..., 0], rstd[..., 0]
 
 
 def _xla_backward(s, mean, rstd, scale, g_h, g_s):
   normed = (s.astype(jnp.float32) - mean[:, None]) * rstd[:, None]
   g_h = g_h.astype(jnp.float32)
-  g = g_h * scale
-  inner = rstd[:, None] * (g - g.mean(-1, keepdims=True)
-                           - normed * (g * normed).mean(-1, keepdims=True))
+  inner = input_grad(normed, g_h, scale, rstd[:, None])
   d_s = (inner + g_s.astype(jnp.float32)).astype(s.dtype)
   return d_s, (g_h * normed).sum(0), g_h.sum(0), d_s.astype(jnp.float32).sum(0)
 

@@ -32,16 +32,10 @@ def layer_norm(x, scale, bias, epsilon: float, dtype: Any):
   return _layer_norm_fwd(x, scale, bias, epsilon, dtype)[0]
 
 
-def _statistics(x, epsilon):
-  x32 = x.astype(jnp.float32)
-  mean = x32.mean(-1, keepdims=True)
-  var = jnp.maximum(0.0, (x32 * x32).mean(-1, keepdims=True) - mean * mean)  # Flax's fast variance
-  return x32, mean, jax.lax.rsqrt(var + epsilon)
-
-
 def _layer_norm_fwd(x, scale, bias, epsilon, dtype):
-  x32, mean, rstd = _statistics(x, epsilon)
-  y = (x32 - mean) * (rstd * scale) + bias  # Flax's order of operations, so the same bits
+  x32 = x.astype(jnp.float32)
+  mean, rstd = fused_norm.statistics(x32, epsilon)
+  y = fused_norm.normalize(x32, mean, rstd, scale, bias)
   return y.astype(dtype), (x, mean, rstd, scale)
 
 
@@ -52,8 +46,7 @@ def _layer_norm_bwd(epsilon, dtype, saved, grad):
   grad = grad.astype(jnp.float32)
   outer = tuple(range(grad.ndim - 1))
   d_scale, d_bias = (grad * normed).sum(outer), grad.sum(outer)
-  g = grad * scale
-  d_x = rstd * (g - g.mean(-1, keepdims=True) - normed * (g * normed).mean(-1, keepdims=True))
+  d_x = fused_norm.input_grad(normed, grad, scale, rstd)
   return d_x.astype(x.dtype), d_scale.astype(scale.dtype), d_bias.astype(scale.dtype)
 
 
