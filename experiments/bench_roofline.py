@@ -77,7 +77,9 @@ def gelu_rows(shape, copy_gbs: float) -> list:
 
 
 def _xla_add_norm(x, y, scale, bias):
-  """The model's default (model.add_norm_impl='xla'): lean.residual_add, then lean's LayerNorm."""
+  """model.add_norm_impl='xla': the residual add, then lean's LayerNorm. (lean.residual_add is a
+  plain add when not differentiated, and its backward passes the cotangent on, so the kernels
+  timed are those of the default, model.residual_barrier off.)"""
   s = lean.residual_add(x, y)
   return s, lean.layer_norm(s, scale, bias, 1e-6, jnp.bfloat16)
 
