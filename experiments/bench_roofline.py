@@ -91,19 +91,29 @@ ADD_NORM_FORMS = {
 }
 
 
+def _add_norm_inputs(shape):
+  """x, y and the cotangents of s and h (bf16), scale and bias, at (tokens, width)."""
+  x, y, g_s, g_h = (jax.random.normal(k, shape, jnp.bfloat16)
+                    for k in jax.random.split(jax.random.PRNGKey(2), 4))
+  return x, y, g_s, g_h, jnp.ones(shape[-1]), jnp.zeros(shape[-1])
+
+
+def _add_norm_seconds(form, inputs, direction: str) -> float:
+  """One pass of an add-norm form, traced anew (fused_norm.KERNELS is read when tracing)."""
+  x, y, g_s, g_h, scale, bias = inputs
+  if direction == "forward":
+    return _timed(jax.jit(lambda *a: form(*a)), x, y, scale, bias)
+  _, vjp = jax.vjp(form, x, y, scale, bias)  # its residuals are device arrays
+  return _timed(jax.jit(lambda vjp, g_s, g_h: vjp((g_s, g_h))), vjp, g_s, g_h)
+
+
 def add_norm_rows(shape, copy_gbs: float) -> list:
   """[form, direction, ms, GB/s, fraction of the copy's] for each add-norm form."""
-  keys = jax.random.split(jax.random.PRNGKey(2), 4)
-  x, y, g_s, g_h = (jax.random.normal(k, shape, jnp.bfloat16) for k in keys)
-  scale, bias = jnp.ones(shape[-1]), jnp.zeros(shape[-1])
-  rows = []
+  inputs, rows = _add_norm_inputs(shape), []
   for name, form in ADD_NORM_FORMS.items():
-    forward = jax.jit(form)
-    _, vjp = jax.vjp(form, x, y, scale, bias)
-    backward = jax.jit(lambda vjp, g_s, g_h: vjp((g_s, g_h)))
-    for direction, sec in (("forward", _timed(forward, x, y, scale, bias)),
-                           ("backward", _timed(backward, vjp, g_s, g_h))):
-      gbs = 4 * x.nbytes / sec / 1e9
+    for direction in ("forward", "backward"):
+      sec = _add_norm_seconds(form, inputs, direction)
+      gbs = 4 * inputs[0].nbytes / sec / 1e9
       rows.append([name, direction, f"{sec * 1e3:.3f}", f"{gbs:.0f}", f"{gbs / copy_gbs:.2f}"])
   return rows
 
@@ -111,9 +121,7 @@ def add_norm_rows(shape, copy_gbs: float) -> list:
 def add_norm_sweep_rows(shape, copy_gbs: float, top: int = 12) -> list:
   """[pass, launch shape, ms, x copy] for the Pallas add-norm's forward and backward kernels over
   a grid of `fused_norm.Kernels`, the `top` fastest of each pass and the default."""
-  keys = jax.random.split(jax.random.PRNGKey(3), 4)
-  x, y, g_s, g_h = (jax.random.normal(k, shape, jnp.bfloat16) for k in keys)
-  scale, bias = jnp.ones(shape[-1]), jnp.zeros(shape[-1])
+  inputs = _add_norm_inputs(shape)
   form = ADD_NORM_FORMS["fused_norm.add_layer_norm (Pallas)"]
   default, rows = fused_norm.KERNELS, []
   forward_shapes = [default._replace(forward_tile_rows=t, forward_warps=w)
@@ -128,11 +136,7 @@ def add_norm_sweep_rows(shape, copy_gbs: float, top: int = 12) -> list:
       for kernels in shapes:
         fused_norm.KERNELS = kernels
         try:
-          if direction == "forward":
-            sec = _timed(jax.jit(lambda *a: form(*a)), x, y, scale, bias)  # traced anew
-          else:
-            _, vjp = jax.vjp(form, x, y, scale, bias)
-            sec = _timed(jax.jit(lambda vjp, g_s, g_h: vjp((g_s, g_h))), vjp, g_s, g_h)
+          sec = _add_norm_seconds(form, inputs, direction)
         except Exception as e:  # a shape Triton cannot compile (registers, shared memory)
           print(f"{direction} {kernels}: {type(e).__name__}", flush=True)
           continue
@@ -143,7 +147,7 @@ def add_norm_sweep_rows(shape, copy_gbs: float, top: int = 12) -> list:
         fields = kernels._asdict()
         label = ", ".join(f"{k}={v}" for k, v in fields.items() if k.startswith(direction))
         label += " (default)" if kernels == default else ""
-        gbs = 4 * x.nbytes / sec / 1e9
+        gbs = 4 * inputs[0].nbytes / sec / 1e9
         rows.append([direction, label, f"{sec * 1e3:.3f}", f"{gbs / copy_gbs:.2f}"])
   finally:
     fused_norm.KERNELS = default

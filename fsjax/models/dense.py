@@ -8,6 +8,14 @@ import jax
 import jax.numpy as jnp
 
 
+def _drawn_flat(fan_in: int, fan_out: int):
+  """DenseGeneral's kernel init: lecun_normal drawn as (fan_in, fan_out), reshaped to the
+  kernel's shape, so that the values match Flax's."""
+  def init(key, shape, dtype):
+    return nn.initializers.lecun_normal()(key, (fan_in, fan_out), dtype).reshape(shape)
+  return init
+
+
 class HeadsDense(nn.Module):
   """`nn.DenseGeneral((heads, head_dim))`: the same params (`kernel` (D, heads, head_dim), `bias`
   (heads, head_dim)), init and values, with the bias added as a 1-D vector to the output
@@ -25,11 +33,8 @@ class HeadsDense(nn.Module):
   @nn.compact
   def __call__(self, x):
     width, flat = x.shape[-1], math.prod(self.features)
-
-    def kernel_init(key, shape, dtype):  # as DenseGeneral: drawn flat, so the same values
-      return nn.initializers.lecun_normal()(key, (width, flat), dtype).reshape(shape)
-
-    kernel = self.param("kernel", kernel_init, (width,) + tuple(self.features), jnp.float32)
+    kernel = self.param("kernel", _drawn_flat(width, flat), (width,) + tuple(self.features),
+                        jnp.float32)
     bias = self.param("bias", nn.initializers.zeros_init(), tuple(self.features), jnp.float32)
     x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
     y = jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())))
@@ -49,12 +54,8 @@ class BiasLaterDense(nn.Module):
   @nn.compact
   def __call__(self, x):
     contracted = x.shape[x.ndim - self.contract:]
-
-    def kernel_init(key, shape, dtype):  # as DenseGeneral: drawn flat, so the same values
-      flat = (math.prod(contracted), self.features)
-      return nn.initializers.lecun_normal()(key, flat, dtype).reshape(shape)
-
-    kernel = self.param("kernel", kernel_init, contracted + (self.features,), jnp.float32)
+    kernel = self.param("kernel", _drawn_flat(math.prod(contracted), self.features),
+                        contracted + (self.features,), jnp.float32)
     bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
     x, kernel = nn.dtypes.promote_dtype(x, kernel, dtype=self.dtype)
     axes = (tuple(range(x.ndim - self.contract, x.ndim)), tuple(range(self.contract)))

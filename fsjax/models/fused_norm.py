@@ -51,7 +51,8 @@ KERNELS = Kernels()  # read when an op is traced
 
 def check_impl(impl: str, features: int):
   if impl not in IMPLS:
-    raise ValueError(f"unknown add-norm impl {impl!r}; expected one of {IMPLS}")
+    raise ValueError(f"unknown add-norm impl {impl!r} (model.add_norm_impl); expected one of "
+                     f"{IMPLS}")
   if impl == "pallas" and features & (features - 1):
     raise ValueError(f"the Pallas add-norm needs a power-of-two feature width, got {features} "
                      "(the Triton lowering's tiles are powers of two); use impl='xla'")
@@ -93,19 +94,32 @@ def input_grad(normed, grad32, scale, rstd):
   return rstd * (g - g.mean(-1, keepdims=True) - normed * (g * normed).mean(-1, keepdims=True))
 
 
-def _forward_kernel(x_ref, y_ref, y_bias_ref, scale_ref, bias_ref,
-                    s_ref, h_ref, mean_ref, rstd_ref, *, epsilon):
-  y = y_ref[...]
-  if y_bias_ref is not None:
-    y = y + y_bias_ref[...][None, :].astype(y.dtype)
-  s = x_ref[...] + y
-  s_ref[...] = s
+# The op on (rows, features): in plain jax (impl="xla") over all rows, and in the kernels over
+# each tile of rows.
+def _forward_rows(x, y, y_bias, scale, bias, epsilon, dtype):
+  if y_bias is not None:
+    y = y + y_bias.astype(y.dtype)
+  s = x + y
   s32 = s.astype(jnp.float32)
   mean, rstd = statistics(s32, epsilon)
-  h = normalize(s32, mean, rstd, scale_ref[...][None, :], bias_ref[...][None, :])
-  h_ref[...] = h.astype(h_ref.dtype)
-  mean_ref[...] = mean[:, 0]
-  rstd_ref[...] = rstd[:, 0]
+  h = normalize(s32, mean, rstd, scale, bias)
+  return s, h.astype(dtype), mean[:, 0], rstd[:, 0]
+
+
+def _backward_rows(s, mean, rstd, scale, g_h, g_s):
+  """s's gradient (in s's dtype) and the column sums of the scale's, the bias's and y_bias's."""
+  normed = (s.astype(jnp.float32) - mean[:, None]) * rstd[:, None]
+  g_h = g_h.astype(jnp.float32)
+  inner = input_grad(normed, g_h, scale, rstd[:, None])
+  d_s = (inner + g_s.astype(jnp.float32)).astype(s.dtype)
+  return d_s, (g_h * normed).sum(0), g_h.sum(0), d_s.astype(jnp.float32).sum(0)
+
+
+def _forward_kernel(x_ref, y_ref, y_bias_ref, scale_ref, bias_ref,
+                    s_ref, h_ref, mean_ref, rstd_ref, *, epsilon):
+  y_bias = None if y_bias_ref is None else y_bias_ref[...]
+  s_ref[...], h_ref[...], mean_ref[...], rstd_ref[...] = _forward_rows(
+      x_ref[...], y_ref[...], y_bias, scale_ref[...], bias_ref[...], epsilon, h_ref.dtype)
 
 
 def _backward_kernel(s_ref, mean_ref, rstd_ref, scale_ref, g_h_ref, g_s_ref,
@@ -113,20 +127,15 @@ def _backward_kernel(s_ref, mean_ref, rstd_ref, scale_ref, g_h_ref, g_s_ref,
   program = pl.program_id(0)
   first = program * tiles // programs
   last = (program + 1) * tiles // programs
-  scale = scale_ref[...][None, :]
+  scale = scale_ref[...]
   features = scale.shape[-1]
 
   def body(t, sums):
     rows = pl.ds(pl.multiple_of(t * tile, tile), tile)
-    s32 = s_ref[rows, :].astype(jnp.float32)
-    normed = (s32 - mean_ref[rows][:, None]) * rstd_ref[rows][:, None]
-    g_h = g_h_ref[rows, :].astype(jnp.float32)
-    inner = input_grad(normed, g_h, scale, rstd_ref[rows][:, None])
-    d_s = (inner + g_s_ref[rows, :].astype(jnp.float32)).astype(d_s_ref.dtype)
+    d_s, *tile_sums = _backward_rows(s_ref[rows, :], mean_ref[rows], rstd_ref[rows], scale,
+                                     g_h_ref[rows, :], g_s_ref[rows, :])
     d_s_ref[rows, :] = d_s
-    d_scale, d_bias, d_y_bias = sums
-    return (d_scale + (g_h * normed).sum(0), d_bias + g_h.sum(0),
-            d_y_bias + d_s.astype(jnp.float32).sum(0))
+    return tuple(total + part for total, part in zip(sums, tile_sums))
 
   zeros = jnp.zeros((features,), jnp.float32)
   d_scale, d_bias, d_y_bias = jax.lax.fori_loop(first, last, body, (zeros, zeros, zeros))
@@ -185,31 +194,13 @@ def _pallas_backward(s, mean, rstd, scale, g_h, g_s):
   return d_s, d_scale, d_bias, d_y_bias
 
 
-def _xla_forward(x, y, y_bias, scale, bias, epsilon, dtype):
-  if y_bias is not None:
-    y = y + y_bias.astype(y.dtype)
-  s = x + y
-  s32 = s.astype(jnp.float32)
-  mean, rstd = statistics(s32, epsilon)
-  h = normalize(s32, mean, rstd, scale, bias)
-  return s, h.astype(dtype), mean[..., 0], rstd[..., 0]
-
-
-def _xla_backward(s, mean, rstd, scale, g_h, g_s):
-  normed = (s.astype(jnp.float32) - mean[:, None]) * rstd[:, None]
-  g_h = g_h.astype(jnp.float32)
-  inner = input_grad(normed, g_h, scale, rstd[:, None])
-  d_s = (inner + g_s.astype(jnp.float32)).astype(s.dtype)
-  return d_s, (g_h * normed).sum(0), g_h.sum(0), d_s.astype(jnp.float32).sum(0)
-
-
 @partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7))
 def _add_norm_2d(x, y, y_bias, scale, bias, epsilon, dtype, impl):
   return _add_norm_fwd(x, y, y_bias, scale, bias, epsilon, dtype, impl)[0]
 
 
 def _add_norm_fwd(x, y, y_bias, scale, bias, epsilon, dtype, impl):
-  forward = _pallas_forward if impl == "pallas" else _xla_forward
+  forward = _pallas_forward if impl == "pallas" else _forward_rows
   s, h, mean, rstd = forward(x, y, y_bias, scale, bias, epsilon, dtype)
   return (s, h), (s, mean, rstd, scale, y_bias)
 
@@ -218,7 +209,7 @@ def _add_norm_bwd(epsilon, dtype, impl, saved, grads):
   del epsilon, dtype
   s, mean, rstd, scale, y_bias = saved
   g_s, g_h = grads
-  backward = _pallas_backward if impl == "pallas" else _xla_backward
+  backward = _pallas_backward if impl == "pallas" else _backward_rows
   d_s, d_scale, d_bias, d_y_bias = backward(s, mean, rstd, scale, g_h, g_s)
   d_y_bias = None if y_bias is None else d_y_bias.astype(y_bias.dtype)
   return (d_s, d_s, d_y_bias, d_scale.astype(scale.dtype),

@@ -223,9 +223,6 @@ def softmax_fn(lean: bool):
   return softmax if lean else plain_softmax
 
 
-ADD_NORM_IMPLS = fused_norm.IMPLS
-
-
 def add_norm(norm: nn.Module, x, pending, impl: str, barrier: bool):
   """`(s, norm(s))` for the residual stream `s = x + pending` (just x for `pending=None`).
 
@@ -236,8 +233,7 @@ def add_norm(norm: nn.Module, x, pending, impl: str, barrier: bool):
   kernel. With `impl="xla"` it is the add (`residual_add_fn(barrier)`) and then the norm, as they
   were before deferral: the same program.
   """
-  if impl not in ADD_NORM_IMPLS:
-    raise ValueError(f"model.add_norm_impl must be one of {ADD_NORM_IMPLS}, got {impl!r}")
+  fused_norm.check_impl(impl, x.shape[-1])
   if pending is None:
     return x, norm(x)
   if impl == "pallas":
