@@ -35,15 +35,17 @@ class Kernels(NamedTuple):
   """The Triton kernels' launch shapes. Tile rows: the most rows a program holds at a time (the
   largest power of two up to this that divides the row count is used). The backward's programs
   each loop over their share of the tiles, so that the partial column sums are a few hundred
-  rows, not one per tile (528: four per SM of an H100). Warps and pipeline stages go to Triton
+  rows, not one per tile (264: two per SM of an H100). Warps and pipeline stages go to Triton
   (its compiler params also pick Pallas's Triton backend on a GPU; stages None: Triton's
-  default). `experiments/bench_roofline.py --add_norm_sweep` times other shapes on a card."""
+  default). `experiments/bench_roofline.py --add_norm_sweep` times other shapes on a card; these
+  are the fastest of its sweep on an H100 (PERF.md, training, 2026-12-23 late night): forward
+  0.065 ms, backward 0.114 ms at (19,200, 1,024) bf16, against 0.071 and 0.140 before."""
   forward_tile_rows: int = 8
-  forward_warps: int = 4
+  forward_warps: int = 8
   backward_tile_rows: int = 8
-  backward_programs: int = 528
-  backward_warps: int = 8
-  backward_stages: Optional[int] = None
+  backward_programs: int = 264
+  backward_warps: int = 4
+  backward_stages: Optional[int] = 3
 
 
 KERNELS = Kernels()  # read when an op is traced
