@@ -90,6 +90,45 @@ def test_without_y_bias():
                              rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("impl", fused_norm.IMPLS)
+def test_two_uses_sum_their_cotangents_in_the_op(impl):
+  """`uses=2` returns h twice, each copy with its own consumer; the backward sums their two
+  cotangents itself and gives what one use whose consumer takes both parts gives."""
+  args = _inputs((2, 12, 64), jnp.float32, seed=4)
+  width = args[0].shape[-1]
+  w_query, w_key = jnp.linspace(-1.0, 1.0, width), jnp.cos(jnp.arange(width, dtype=jnp.float32))
+  kwargs = dict(epsilon=EPS, dtype=jnp.float32, impl=impl)
+
+  def two_uses(x, y, y_bias, scale, bias):
+    s, (h_query, h_key) = fused_norm.add_layer_norm(x, y, scale, bias, y_bias=y_bias, uses=2,
+                                                    **kwargs)
+    return jnp.sum(jnp.sin(s)) + jnp.sum(h_query * w_query) + jnp.sum(jnp.tanh(h_key) * w_key)
+
+  def one_use(x, y, y_bias, scale, bias):
+    s, h = fused_norm.add_layer_norm(x, y, scale, bias, y_bias=y_bias, **kwargs)
+    return jnp.sum(jnp.sin(s)) + jnp.sum(h * w_query) + jnp.sum(jnp.tanh(h) * w_key)
+
+  grads = lambda f: jax.grad(f, argnums=tuple(range(5)))(*args)
+  _assert_close(jax.value_and_grad(two_uses)(*args), jax.value_and_grad(one_use)(*args),
+                1e-5, 1e-5)
+  _assert_close(grads(two_uses), grads(one_use), 1e-5, 1e-5)
+  if impl == "pallas":  # the kernel takes both: s, mean, rstd, scale, g_s and g_h twice
+    calls = _pallas_calls(jax.make_jaxpr(lambda *a: grads(two_uses))(*args).jaxpr)
+    backward = [len(e.invars) for e in calls if e.params["name"] == "fused_add_norm_bwd"]
+    assert backward == [7, 7]  # traced twice: as Triton kernels and interpreted
+
+
+def _pallas_calls(jaxpr):
+  for eqn in jaxpr.eqns:
+    if eqn.primitive.name == "pallas_call":
+      yield eqn
+    for param in eqn.params.values():
+      for sub in param if isinstance(param, (tuple, list)) else [param]:
+        sub = getattr(sub, "jaxpr", sub)
+        if hasattr(sub, "eqns"):
+          yield from _pallas_calls(sub)
+
+
 def test_bad_inputs_are_refused():
   x, y, y_bias, scale, bias = _inputs((2, 8, 96), jnp.float32)
   kwargs = dict(epsilon=EPS, dtype=jnp.float32)
@@ -103,6 +142,8 @@ def test_bad_inputs_are_refused():
     fused_norm.add_layer_norm(x, y, scale, bias, impl="xla", y_bias=y_bias[:8], **kwargs)
   with pytest.raises(ValueError, match="scale and bias"):
     fused_norm.add_layer_norm(x, y, scale[:8], bias, impl="xla", **kwargs)
+  with pytest.raises(ValueError, match="uses"):
+    fused_norm.add_layer_norm(x, y, scale, bias, impl="xla", uses=0, **kwargs)
 
 
 def _vit_of(impl, **kw):

@@ -9,10 +9,13 @@ put a column reduction into a row fusion, column-reduction kernels for the scale
 bias's gradients that read the input and the cotangent a second time (experiments/PERF.md,
 training). Here the whole pair is one custom VJP, so the backward owns that cotangent sum:
 - forward, one kernel: reads x and y, writes s, h and the per-row mean and reciprocal deviation;
-- backward, one kernel: reads s, the two cotangents (of h and of s), writes the gradient of s
+- backward, one kernel: reads s, the cotangents (of h and of s), writes the gradient of s
   (which is both x's and y's) and per-program partial sums of the scale's, the bias's and (for
   `y_bias`, the bias of the layer that made y, added here instead of in its gemm) y_bias's
   gradients, which small XLA reductions finish.
+With `uses=2` the op returns h twice, for two consumers (a self-attention's query projection, and
+its key and value ones), so that their input gradients reach the backward kernel as two
+cotangents, which it sums; otherwise XLA sums them in a kernel of its own first.
 
 `impl="xla"` is the same op in plain jax (what `lean.layer_norm` after `x + y` computes), and
 is the reference the Pallas kernels are tested against (tests/test_fused_norm.py). On a backend
@@ -108,10 +111,11 @@ def _forward_rows(x, y, y_bias, scale, bias, epsilon, dtype):
   return s, h.astype(dtype), mean[:, 0], rstd[:, 0]
 
 
-def _backward_rows(s, mean, rstd, scale, g_h, g_s):
-  """s's gradient (in s's dtype) and the column sums of the scale's, the bias's and y_bias's."""
+def _backward_rows(s, mean, rstd, scale, g_hs, g_s):
+  """s's gradient (in s's dtype) and the column sums of the scale's, the bias's and y_bias's,
+  for `g_hs` the cotangents of h's uses."""
   normed = (s.astype(jnp.float32) - mean[:, None]) * rstd[:, None]
-  g_h = g_h.astype(jnp.float32)
+  g_h = sum(g.astype(jnp.float32) for g in g_hs)
   inner = input_grad(normed, g_h, scale, rstd[:, None])
   d_s = (inner + g_s.astype(jnp.float32)).astype(s.dtype)
   return d_s, (g_h * normed).sum(0), g_h.sum(0), d_s.astype(jnp.float32).sum(0)
@@ -124,8 +128,9 @@ def _forward_kernel(x_ref, y_ref, y_bias_ref, scale_ref, bias_ref,
       x_ref[...], y_ref[...], y_bias, scale_ref[...], bias_ref[...], epsilon, h_ref.dtype)
 
 
-def _backward_kernel(s_ref, mean_ref, rstd_ref, scale_ref, g_h_ref, g_s_ref,
-                     d_s_ref, d_scale_ref, d_bias_ref, d_y_bias_ref, *, tile, tiles, programs):
+def _backward_kernel(s_ref, mean_ref, rstd_ref, scale_ref, g_s_ref, *refs, tile, tiles,
+                     programs):
+  *g_h_refs, d_s_ref, d_scale_ref, d_bias_ref, d_y_bias_ref = refs
   program = pl.program_id(0)
   first = program * tiles // programs
   last = (program + 1) * tiles // programs
@@ -135,7 +140,7 @@ def _backward_kernel(s_ref, mean_ref, rstd_ref, scale_ref, g_h_ref, g_s_ref,
   def body(t, sums):
     rows = pl.ds(pl.multiple_of(t * tile, tile), tile)
     d_s, *tile_sums = _backward_rows(s_ref[rows, :], mean_ref[rows], rstd_ref[rows], scale,
-                                     g_h_ref[rows, :], g_s_ref[rows, :])
+                                     [g[rows, :] for g in g_h_refs], g_s_ref[rows, :])
     d_s_ref[rows, :] = d_s
     return tuple(total + part for total, part in zip(sums, tile_sums))
 
@@ -171,7 +176,7 @@ def _pallas_forward(x, y, y_bias, scale, bias, epsilon, dtype):
       interpret=interpret, name="fused_add_norm_fwd"))(*args)
 
 
-def _pallas_backward(s, mean, rstd, scale, g_h, g_s):
+def _pallas_backward(s, mean, rstd, scale, g_hs, g_s):
   rows, features = s.shape
   tile = _tile_rows(rows, KERNELS.backward_tile_rows)
   tiles = rows // tile
@@ -184,35 +189,35 @@ def _pallas_backward(s, mean, rstd, scale, g_h, g_s):
   partial_sums = pl.BlockSpec((1, features), lambda i: (i, 0))
   d_s, *partials = _on_any_platform(lambda interpret: pl.pallas_call(
       kernel, grid=(programs,),
-      in_specs=[full((rows, features)), full((rows,)), full((rows,)), full((features,)),
-                full((rows, features)), full((rows, features))],
+      in_specs=[full((rows, features)), full((rows,)), full((rows,)), full((features,))]
+               + [full((rows, features))] * (1 + len(g_hs)),
       out_specs=[full((rows, features)), partial_sums, partial_sums, partial_sums],
       out_shape=[jax.ShapeDtypeStruct((rows, features), s.dtype)]
                 + [jax.ShapeDtypeStruct((programs, features), jnp.float32)] * 3,
       compiler_params=pl_triton.CompilerParams(num_warps=KERNELS.backward_warps,
                                                num_stages=KERNELS.backward_stages),
-      interpret=interpret, name="fused_add_norm_bwd"))(s, mean, rstd, scale, g_h, g_s)
+      interpret=interpret, name="fused_add_norm_bwd"))(s, mean, rstd, scale, g_s, *g_hs)
   d_scale, d_bias, d_y_bias = (p.sum(0) for p in partials)
   return d_s, d_scale, d_bias, d_y_bias
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7))
-def _add_norm_2d(x, y, y_bias, scale, bias, epsilon, dtype, impl):
-  return _add_norm_fwd(x, y, y_bias, scale, bias, epsilon, dtype, impl)[0]
+@partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7, 8))
+def _add_norm_2d(x, y, y_bias, scale, bias, epsilon, dtype, impl, uses):
+  return _add_norm_fwd(x, y, y_bias, scale, bias, epsilon, dtype, impl, uses)[0]
 
 
-def _add_norm_fwd(x, y, y_bias, scale, bias, epsilon, dtype, impl):
+def _add_norm_fwd(x, y, y_bias, scale, bias, epsilon, dtype, impl, uses):
   forward = _pallas_forward if impl == "pallas" else _forward_rows
   s, h, mean, rstd = forward(x, y, y_bias, scale, bias, epsilon, dtype)
-  return (s, h), (s, mean, rstd, scale, y_bias)
+  return (s,) + (h,) * uses, (s, mean, rstd, scale, y_bias)
 
 
-def _add_norm_bwd(epsilon, dtype, impl, saved, grads):
-  del epsilon, dtype
+def _add_norm_bwd(epsilon, dtype, impl, uses, saved, grads):
+  del epsilon, dtype, uses
   s, mean, rstd, scale, y_bias = saved
-  g_s, g_h = grads
+  g_s, *g_hs = grads
   backward = _pallas_backward if impl == "pallas" else _backward_rows
-  d_s, d_scale, d_bias, d_y_bias = backward(s, mean, rstd, scale, g_h, g_s)
+  d_s, d_scale, d_bias, d_y_bias = backward(s, mean, rstd, scale, g_hs, g_s)
   d_y_bias = None if y_bias is None else d_y_bias.astype(y_bias.dtype)
   return (d_s, d_s, d_y_bias, d_scale.astype(scale.dtype),
           d_bias.astype(scale.dtype))
@@ -222,9 +227,10 @@ _add_norm_2d.defvjp(_add_norm_fwd, _add_norm_bwd)
 
 
 def add_layer_norm(x, y, scale, bias, *, epsilon: float, dtype: Any, impl: str = "xla",
-                   y_bias: Optional[jax.Array] = None):
+                   y_bias: Optional[jax.Array] = None, uses: int = 1):
   """`s = x + (y + y_bias)` in x's dtype and `h = LayerNorm(s)` (fp32 statistics, as
-  `lean.layer_norm`, in `dtype`), over the last axis; returns `(s, h)`."""
+  `lean.layer_norm`, in `dtype`), over the last axis; returns `(s, h)`, or with `uses` > 1
+  `(s, (h, ...))`, h once for each of its consumers (module docstring)."""
   if x.shape != y.shape:
     raise ValueError(f"add_layer_norm adds arrays of one shape, got {x.shape} and {y.shape}")
   features = x.shape[-1]
@@ -233,8 +239,11 @@ def add_layer_norm(x, y, scale, bias, *, epsilon: float, dtype: Any, impl: str =
     raise ValueError(f"scale and bias must be ({features},), got {scale.shape}, {bias.shape}")
   if y_bias is not None and y_bias.shape != (features,):
     raise ValueError(f"y_bias must be ({features},), got {y_bias.shape}")
+  if not isinstance(uses, int) or uses < 1:
+    raise ValueError(f"uses must be a positive int, got {uses!r}")
   flat = lambda a: a.reshape(-1, features)
   # y in x's dtype outside the custom VJP, so that its cotangent is cast back by autodiff.
-  s, h = _add_norm_2d(flat(x), flat(y.astype(x.dtype)), y_bias, scale, bias, epsilon,
-                      jnp.dtype(dtype), impl)
-  return s.reshape(x.shape), h.reshape(x.shape)
+  s, *hs = _add_norm_2d(flat(x), flat(y.astype(x.dtype)), y_bias, scale, bias, epsilon,
+                        jnp.dtype(dtype), impl, uses)
+  hs = tuple(h.reshape(x.shape) for h in hs)
+  return s.reshape(x.shape), hs[0] if uses == 1 else hs

@@ -60,16 +60,18 @@ class LayerNorm(nn.Module):
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, x, residual=None, residual_bias=None):
+  def __call__(self, x, residual=None, residual_bias=None, uses: int = 1):
     """LayerNorm(x); with `residual`, `(s, LayerNorm(s))` for `s = x + residual (+
-    residual_bias)` as one op (`fused_norm.add_layer_norm`'s Pallas kernels: `add_norm`)."""
+    residual_bias)` as one op (`fused_norm.add_layer_norm`'s Pallas kernels, once for each of
+    `uses` consumers: `add_norm`)."""
     features = x.shape[-1]
     scale = self.param("scale", nn.initializers.ones_init(), (features,), jnp.float32)
     bias = self.param("bias", nn.initializers.zeros_init(), (features,), jnp.float32)
     if residual is None:
       return layer_norm(x, scale, bias, self.epsilon, self.dtype)
     return fused_norm.add_layer_norm(x, residual, scale, bias, epsilon=self.epsilon,
-                                     dtype=self.dtype, impl="pallas", y_bias=residual_bias)
+                                     dtype=self.dtype, impl="pallas", y_bias=residual_bias,
+                                     uses=uses)
 
 
 def plain_softmax(logits, dtype: Any):
@@ -223,26 +225,29 @@ def softmax_fn(lean: bool):
   return softmax if lean else plain_softmax
 
 
-def add_norm(norm: nn.Module, x, pending, impl: str, barrier: bool):
-  """`(s, norm(s))` for the residual stream `s = x + pending` (just x for `pending=None`).
+def add_norm(norm: nn.Module, x, pending, impl: str, barrier: bool, uses: int = 1):
+  """`(s, norm(s))` for the residual stream `s = x + pending` (just x for `pending=None`); with
+  `uses` > 1, `(s, (norm(s),) * uses)`, one for each consumer.
 
   A ViT's residual adds are each deferred to the LayerNorm that follows them, so that with
   `impl="pallas"` (`model.add_norm_impl`; this module's LayerNorm only) the pair is one op whose
   backward owns the cotangent sum at s (`fused_norm`). There `pending` may be `(y, bias)`, the
   output of a layer whose bias the op adds, so that the bias's gradient comes out of the same
   kernel. With `impl="xla"` it is the add (`residual_add_fn(barrier)`) and then the norm, as they
-  were before deferral: the same program.
+  were before deferral: the same program. Several uses matter to the Pallas op only: its
+  backward then takes each consumer's cotangent and sums them itself (`fused_norm`).
   """
   fused_norm.check_impl(impl, x.shape[-1])
+  copies = lambda h: h if uses == 1 else (h,) * uses
   if pending is None:
-    return x, norm(x)
+    return x, copies(norm(x))
   if impl == "pallas":
     if not isinstance(norm, LayerNorm):
       raise ValueError("model.add_norm_impl='pallas' needs model.lean_backward (its LayerNorm)")
     y, bias = pending if isinstance(pending, tuple) else (pending, None)
-    return norm(x, y, bias)
+    return norm(x, y, bias, uses)
   s = residual_add_fn(barrier)(x, pending)
-  return s, norm(s)
+  return s, copies(norm(s))
 
 
 def settle(pending):

@@ -131,11 +131,14 @@ class MultiHeadDotProductAttention(nn.Module):
 
   @nn.compact
   def __call__(self, x):
-    width = x.shape[-1]
+    """x: the tokens, or a pair of the same tokens, one for the query projection and one for the
+    key and value ones (`lean.add_norm`'s uses)."""
+    x_query, x_key_value = x if isinstance(x, tuple) else (x, x)
+    width = x_query.shape[-1]
     if width % self.num_heads:
       raise ValueError(f"width {width} is not divisible by {self.num_heads} heads")
     dense = lambda name: HeadsDense((self.num_heads, width // self.num_heads), self.dtype, name=name)
-    q, k, v = dense("query")(x), dense("key")(x), dense("value")(x)
+    q, k, v = dense("query")(x_query), dense("key")(x_key_value), dense("value")(x_key_value)
     out = dot_product_attention(q, k, v, self.attention_impl, self.lean_backward,
                                 self.valid_tokens)
     if self.bias_later:
@@ -183,12 +186,13 @@ class Encoder1DBlock(nn.Module):
   def __call__(self, x, context=None, context_mask=None, pending=None):
     norm = lean.norm_layer(self.lean_backward)
 
-    def add_norm(name, x, pending):
+    def add_norm(name, x, pending, uses=1):
       return lean.add_norm(norm(epsilon=LN_EPS, dtype=self.dtype, name=name), x, pending,
-                           self.add_norm_impl, self.residual_barrier)
+                           self.add_norm_impl, self.residual_barrier, uses)
 
     bias_later = self.add_norm_impl == "pallas"  # each add-norm op adds the bias before it
-    x, y = add_norm("LayerNorm_0", x, pending)
+    # Two uses: the query's input gradient and the key's and value's reach the Pallas op apart.
+    x, y = add_norm("LayerNorm_0", x, pending, uses=2 if bias_later else 1)
     y = MultiHeadDotProductAttention(self.num_heads, self.dtype, self.attention_impl,
                                      self.lean_backward, self.valid_tokens, bias_later,
                                      name="MultiHeadDotProductAttention_0")(y)
