@@ -87,7 +87,6 @@ def train_and_evaluate(config, workdir: str) -> dict:
   # ----------------------------------------------------------------------------- devices / mesh
   mesh = train_lib.make_mesh()
   train_lib.check_batch_size(config.data.batch_size, mesh)
-  train_lib.check_model_on_mesh(config.model, mesh)
   data_sharding = train_lib.batch_sharding(mesh)
   repl = train_lib.replicated(mesh)
   print(f"Devices: {jax.local_device_count()} x {jax.devices()[0].platform}")

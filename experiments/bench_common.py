@@ -270,7 +270,6 @@ def jitted_train_step(config, mesh) -> TrainStep:
   from fsjax import train_lib
   from fsjax.models import forcesight
 
-  train_lib.check_model_on_mesh(config.model, mesh)
   repl = NamedSharding(mesh, PartitionSpec())
   data_sharding = NamedSharding(mesh, PartitionSpec(train_lib.DATA_AXIS))
   tokens, mask = random_text_table(NUM_PROMPTS, config.text.max_length,

@@ -92,7 +92,6 @@ def evaluate_checkpoint(workdir: str, split: str = "test", data_dir: str = "",
 
   config, params, step = checkpoints.load_trained(workdir, requested_config, data_dir, which)
   mesh = train_lib.make_mesh()
-  train_lib.check_model_on_mesh(config.model, mesh)
   repl, data_sharding = train_lib.replicated(mesh), train_lib.batch_sharding(mesh)
   dataset, info = pipeline.load_split(config, split, train=False)
   table = text.PromptTable(text.build_text_encoder(config.text), info.prompts)

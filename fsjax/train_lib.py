@@ -113,15 +113,6 @@ def check_batch_size(batch_size: int, mesh) -> None:
                      f"devices ({devices})")
 
 
-def check_model_on_mesh(model_config, mesh) -> None:
-  """Refuses what a model config cannot run well over `mesh`: the Pallas add-norm is one opaque
-  kernel to XLA's partitioner, which would gather the whole batch's activations onto every
-  device for it (fsjax.models.fused_norm)."""
-  if model_config.get("add_norm_impl", "xla") == "pallas" and mesh.size > 1:
-    raise ValueError(f"model.add_norm_impl='pallas' runs on one device; this mesh has "
-                     f"{mesh.size}: use model.add_norm_impl='xla'")
-
-
 def device_batch(batch: Mapping[str, np.ndarray], sharding: NamedSharding) -> Dict[str, jax.Array]:
   """The numeric fields of a host batch, placed with the batch axis split over the mesh."""
   numeric = {k: v for k, v in batch.items()

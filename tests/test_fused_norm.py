@@ -187,15 +187,53 @@ def test_pallas_add_norm_needs_lean_norms_and_a_known_impl():
     _vit_of("cuda").init(jax.random.PRNGKey(0), image, context)
 
 
-def test_pallas_add_norm_is_refused_over_several_devices():
-  from fsjax import train_lib
-  import ml_collections
+# Run in a process of its own: the device count is fixed when jax starts.
+_TWO_DEVICES = """
+import jax, jax.numpy as jnp, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from fsjax.models import fused_norm
+assert jax.device_count() == 2
+mesh = Mesh(np.array(jax.devices()), ("data",))
+keys = jax.random.split(jax.random.PRNGKey(0), 5)
+x, y = (jax.random.normal(k, (4, 12, 64)) for k in keys[:2])
+y_bias, scale, bias = (0.1 * jax.random.normal(k, (64,)) for k in keys[2:])
 
-  model = ml_collections.ConfigDict({"add_norm_impl": "pallas"})
-  one = jax.sharding.Mesh(np.array(jax.devices()[:1]), (train_lib.DATA_AXIS,))
-  train_lib.check_model_on_mesh(model, one)
-  several = jax.sharding.AbstractMesh((2,), (train_lib.DATA_AXIS,))
-  with pytest.raises(ValueError, match="one device"):
-    train_lib.check_model_on_mesh(model, several)
-  model.add_norm_impl = "xla"
-  train_lib.check_model_on_mesh(model, several)
+def loss(impl, x, y, y_bias, scale, bias):
+  s, (h_query, h_key) = fused_norm.add_layer_norm(x, y, scale, bias, epsilon=1e-6,
+      dtype=jnp.float32, impl=impl, y_bias=y_bias, uses=2)
+  return (jnp.sum(jnp.sin(s)) + jnp.sum(h_query * jnp.linspace(-1, 1, 64))
+          + jnp.sum(jnp.tanh(h_key)))
+
+rows, whole = NamedSharding(mesh, P("data")), NamedSharding(mesh, P())
+args = (jax.device_put(x, rows), jax.device_put(y, rows), y_bias, scale, bias)
+results = {}
+for impl in ("pallas", "xla"):
+  step = jax.jit(jax.value_and_grad(lambda *a: loss(impl, *a), argnums=tuple(range(5))),
+                 in_shardings=(rows, rows, whole, whole, whole))
+  results[impl] = step(*args)
+  program = step.lower(*args).compile().as_text()
+  assert "all-gather" not in program, impl  # each device ran the kernels on its own rows
+  assert [g.sharding.spec for g in results[impl][1][:2]] == [P("data"), P("data")]
+one_device = jax.value_and_grad(lambda *a: loss("xla", *a), argnums=tuple(range(5)))(
+    x, y, y_bias, scale, bias)
+for want in (results["xla"], one_device):
+  for got, w in zip(jax.tree.leaves(results["pallas"]), jax.tree.leaves(want)):
+    np.testing.assert_allclose(np.asarray(got), np.asarray(w), rtol=1e-5, atol=1e-5)
+print("same on two devices")
+"""
+
+
+def test_pallas_add_norm_runs_each_device_on_its_own_rows():
+  """Over a two-device data mesh the Pallas op is partitioned by rows (no all-gather of the
+  stream); its values and all five gradients match the plain-jax op's, over the mesh and on one
+  device, and the stream's gradients stay split by rows."""
+  import os
+  import subprocess
+  import sys
+
+  env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
+             + " --xla_force_host_platform_device_count=2")
+  proc = subprocess.run([sys.executable, "-c", _TWO_DEVICES], env=env, capture_output=True,
+                        text=True, timeout=600)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  assert "same on two devices" in proc.stdout

@@ -21,7 +21,9 @@ cotangents, which it sums; otherwise XLA sums them in a kernel of its own first.
 is the reference the Pallas kernels are tested against (tests/test_fused_norm.py). On a backend
 other than a GPU the Pallas kernels run in Pallas's interpreter: same code, slowly.
 The Triton lowering needs power-of-two tile sizes, so `impl="pallas"` needs a power-of-two
-feature width (ViT-L's 1024); it refuses others rather than pad the residual stream.
+feature width (ViT-L's 1024); it refuses others rather than pad the residual stream. Over a
+mesh that splits the rows (the batch), each device runs the kernels on its own rows and the
+column sums are summed over the devices (`row_partitioning`): no gather.
 """
 from functools import partial
 from typing import Any, NamedTuple, Optional
@@ -30,6 +32,8 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pl_triton
+
+from fsjax.models import row_partitioning
 
 IMPLS = ("xla", "pallas")
 
@@ -152,6 +156,14 @@ def _backward_kernel(s_ref, mean_ref, rstd_ref, scale_ref, g_s_ref, *refs, tile,
 
 
 def _pallas_forward(x, y, y_bias, scale, bias, epsilon, dtype):
+  """The forward kernel, each device over its own rows of a mesh (row_partitioning)."""
+  vectors = ((y_bias,) if y_bias is not None else ()) + (scale, bias)
+  return row_partitioning.over_rows(_pallas_forward_rows, "rr" + "v" * len(vectors), "rrrr",
+                                    epsilon=epsilon, dtype=dtype)(x, y, *vectors)
+
+
+def _pallas_forward_rows(x, y, *vectors, epsilon, dtype):
+  y_bias, scale, bias = vectors if len(vectors) == 3 else (None,) + vectors
   rows, features = x.shape
   tile = _tile_rows(rows, KERNELS.forward_tile_rows)
   row_block = pl.BlockSpec((tile, features), lambda i: (i, 0))
@@ -177,6 +189,13 @@ def _pallas_forward(x, y, y_bias, scale, bias, epsilon, dtype):
 
 
 def _pallas_backward(s, mean, rstd, scale, g_hs, g_s):
+  """The backward kernel, each device over its own rows of a mesh, its column sums summed over
+  the devices (row_partitioning)."""
+  return row_partitioning.over_rows(_pallas_backward_rows, "rrrvr" + "r" * len(g_hs), "rvvv")(
+      s, mean, rstd, scale, g_s, *g_hs)
+
+
+def _pallas_backward_rows(s, mean, rstd, scale, g_s, *g_hs):
   rows, features = s.shape
   tile = _tile_rows(rows, KERNELS.backward_tile_rows)
   tiles = rows // tile
