@@ -41,18 +41,18 @@ def _shardings(mesh, kinds, shapes, row_axes):
 @functools.lru_cache(maxsize=None)
 def _wrapped(fn, static: tuple, arg_kinds: str, out_kinds: str, arg_ndims: tuple,
              out_ndims: tuple):
-  kernel_fn, static = fn, dict(static)
+  keywords = dict(static)
 
-  def fn(*args):  # positional only: custom_partitioning cannot bind keywords
-    return kernel_fn(*args, **static)
+  def positional(*args):  # custom_partitioning binds positional arguments only
+    return fn(*args, **keywords)
 
-  op = custom_partitioning(fn)
+  op = custom_partitioning(positional)
 
   def partition(mesh, arg_shapes, result_shape):
     row_axes = _row_axes(arg_shapes)
 
     def per_shard(*args):
-      outs = fn(*args)
+      outs = positional(*args)
       if row_axes is None:
         return outs
       return tuple(jax.lax.psum(o, row_axes) if k == "v" else o for k, o in zip(out_kinds, outs))
