@@ -9,7 +9,9 @@ alone (from the forward's residuals), each counted at the bytes it must move (2 
 and put against the copy's bandwidth. A row far under the copy is bound by its arithmetic.
 The add-norm rows run at the ViT-L residual stream of that step (19,200 x 1,024, bf16): the
 forward reads x and y and writes s and h (4 tensors), the backward reads s and the cotangents of
-s and h and writes s's gradient (4 tensors), with the scale's and bias's gradients on top.
+s and h and writes s's gradient (4 tensors), with the scale's and bias's gradients on top. A
+last table times the backward of a block's first LayerNorm, whose cotangent comes in two pieces
+(the query's input gradient, and the key's and value's): 5 tensors.
 `--add_norm_sweep` (GPU, about 3 minutes) also times the Pallas op's kernels over launch shapes.
 """
 from fsjax import _platform  # noqa: F401
@@ -107,6 +109,35 @@ def _add_norm_seconds(form, inputs, direction: str) -> float:
   return _timed(jax.jit(lambda vjp, g_s, g_h: vjp((g_s, g_h))), vjp, g_s, g_h)
 
 
+def _pallas_add_norm(uses: int):
+  return lambda x, y, scale, bias: fused_norm.add_layer_norm(
+      x, y, scale, bias, epsilon=1e-6, dtype=jnp.bfloat16, impl="pallas", uses=uses)
+
+
+# (form, whether the two pieces reach it apart): LayerNorm_0's backward (module docstring).
+TWO_COTANGENT_FORMS = {
+    "XLA's fusions (the pieces' sum fused in)": (_xla_add_norm, False),
+    "Pallas, the pieces' sum first (one use)": (_pallas_add_norm(1), False),
+    "Pallas, both pieces into the kernel (uses=2, as now)": (_pallas_add_norm(2), True),
+}
+
+
+def two_cotangent_rows(shape, copy_gbs: float) -> list:
+  """[form, ms, GB/s, fraction of the copy's] of the backward with h's cotangent in two
+  pieces, for each of TWO_COTANGENT_FORMS."""
+  x, y, g_s, g_query, scale, bias = _add_norm_inputs(shape)
+  g_key_value = -0.5 * g_query
+  rows = []
+  for name, (form, apart) in TWO_COTANGENT_FORMS.items():
+    _, vjp = jax.vjp(form, x, y, scale, bias)
+    join = (lambda a, b: (a, b)) if apart else (lambda a, b: a + b)
+    backward = jax.jit(lambda vjp, g_s, a, b: vjp((g_s, join(a, b))))
+    sec = _timed(backward, vjp, g_s, g_query, g_key_value)
+    gbs = 5 * x.nbytes / sec / 1e9
+    rows.append([name, f"{sec * 1e3:.3f}", f"{gbs:.0f}", f"{gbs / copy_gbs:.2f}"])
+  return rows
+
+
 def add_norm_rows(shape, copy_gbs: float) -> list:
   """[form, direction, ms, GB/s, fraction of the copy's] for each add-norm form."""
   inputs, rows = _add_norm_inputs(shape), []
@@ -174,6 +205,9 @@ def main(argv):
   print(f"\nA residual add and its LayerNorm at {shape[0]} x {shape[1]} bf16")
   print(bc.markdown_table(["form", "pass", "ms", "GB/s moved", "x copy"],
                           add_norm_rows(shape, gbs)))
+  print(f"\nThe add-norm's backward with h's cotangent in two pieces, {shape[0]} x {shape[1]} bf16")
+  print(bc.markdown_table(["form", "ms", "GB/s moved", "x copy"],
+                          two_cotangent_rows(shape, gbs)))
   if _SWEEP.value:
     print(f"\nThe Pallas add-norm's launch shapes at {shape[0]} x {shape[1]} bf16")
     print(bc.markdown_table(["pass", "launch shape (fused_norm.Kernels)", "ms", "x copy"],

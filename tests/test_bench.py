@@ -62,6 +62,23 @@ def test_gelu_rows_time_every_form_both_ways():
                              rtol=1e-5, atol=1e-6)
 
 
+def test_two_cotangent_rows_time_each_form_and_the_forms_agree():
+  from experiments import bench_roofline
+  rows = bench_roofline.two_cotangent_rows((16, 64), copy_gbs=100.0)
+  assert [r[0] for r in rows] == list(bench_roofline.TWO_COTANGENT_FORMS)
+  assert all(float(r[1]) > 0 and np.isfinite(float(r[3])) for r in rows)
+  x, y, g_s, g_a, scale, bias = bench_roofline._add_norm_inputs((16, 64))
+  g_b = jax.numpy.flip(g_a, 0)
+  grads = []
+  for form, apart in bench_roofline.TWO_COTANGENT_FORMS.values():
+    _, vjp = jax.vjp(form, x, y, scale, bias)
+    grads.append(vjp((g_s, (g_a, g_b) if apart else g_a + g_b)))
+  for other in grads[1:]:  # bf16 stream: the forms differ by the order of their fp32 sums
+    for got, want in zip(other, grads[0]):
+      np.testing.assert_allclose(np.asarray(got, np.float32), np.asarray(want, np.float32),
+                                 rtol=2e-2, atol=0.1)
+
+
 def test_add_norm_rows_time_both_forms_both_ways():
   from experiments import bench_roofline
   rows = bench_roofline.add_norm_rows((16, 64), copy_gbs=100.0)
