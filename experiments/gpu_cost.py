@@ -26,7 +26,9 @@ above (46 s):
 Autotuning needs a device, so it is off and every dot goes to cuBLAS (Triton gemms without
 autotuned tile sizes fail to compile); a compile on the card may fuse a few dots into Triton
 kernels instead. `--target=H200` compiles for the H200 (the same sm_90 chip, its 4.8 TB/s HBM3e);
-`--bandwidth` prices the program at any other bandwidth.
+`--bandwidth` prices the program at any other bandwidth. `--devices=N` compiles the step for N
+GPUs of one host, data parallel (`--batches` per device), and also counts the program's
+collectives: an all-gather of activations there means an op XLA could not partition.
 """
 import copy
 import importlib.metadata
@@ -165,12 +167,21 @@ def answer_cudnn_checks(target: Target) -> None:
   fa.is_cuda_compute_capability_equal = lambda text: asked(text) == capability
 
 
-def target_mesh(target: Target, axis: str):
-  """A one-device mesh of the `target` GPU (no device needed), for jit's shardings."""
+def target_mesh(target: Target, axis: str, devices: int = 1):
+  """A mesh of `devices` `target` GPUs of one host (no device needed), for jit's shardings."""
   from jax.experimental import topologies
-  topology = topologies.get_topology_desc(platform="cuda", topology="1x1x1",
+  topology = topologies.get_topology_desc(platform="cuda", topology=f"1x1x{devices}",
                                           target_config=target.config)
-  return topologies.make_mesh(topology, (1,), (axis,))
+  return topologies.make_mesh(topology, (devices,), (axis,))
+
+
+COLLECTIVES = ("all-gather", "all-reduce", "reduce-scatter", "all-to-all", "collective-permute")
+
+
+def collective_counts(hlo_text: str) -> dict:
+  """How many of each collective the optimised HLO module runs (asynchronous ones counted once,
+  at their start)."""
+  return {op: len(re.findall(rf"= [^\n=]*? {op}(?:-start)?\(", hlo_text)) for op in COLLECTIVES}
 
 
 def placed(tree, shardings):
@@ -182,12 +193,13 @@ def placed(tree, shardings):
                       shardings)
 
 
-def compile_step(config, batch_size: int, target: Target):
-  """(the optimised HLO text, temp bytes) of the train step compiled for one `target` GPU."""
+def compile_step(config, batch_size: int, target: Target, devices: int = 1):
+  """(the optimised HLO text, temp bytes) of the train step compiled for `devices` `target`
+  GPUs (`batch_size` in all)."""
   import jax
 
   from fsjax import train_lib
-  program = bc.jitted_train_step(config, target_mesh(target, train_lib.DATA_AXIS))
+  program = bc.jitted_train_step(config, target_mesh(target, train_lib.DATA_AXIS, devices))
   batch = jax.eval_shape(
       lambda: train_lib.device_batch(bc.random_batch(config, batch_size, bc.NUM_PROMPTS), None))
   compiled = program.step.lower(placed(program.abstract_state, program.state_sharding),
@@ -225,6 +237,8 @@ def _define_flags():
   flags.DEFINE_list("add_norm_impl", ["xla"], "model.add_norm_impl values (pallas: each "
                     "residual add and its LayerNorm as one Triton op).")
   flags.DEFINE_enum("target", "H100", list(TARGETS), "The GPU compiled for.")
+  flags.DEFINE_integer("devices", 1, "GPUs of one host to compile for, data parallel (--batches "
+                       "is then per device); also prints the program's collectives.")
   flags.DEFINE_float("bandwidth", None, "Memory bandwidth, B/s (default: the target's; the "
                      "H200's 4.8e12 prices the same program on it).")
   flags.DEFINE_float("matmul_rate", None, "Matmul rate, FLOP/s (default: the target's).")
@@ -269,7 +283,7 @@ def main(argv):
       config.model.residual_barrier, config.model.add_norm_impl = residual, add_norm
       label = variant_label(config.model)
       start = time.perf_counter()
-      hlo, temp = compile_step(config, batch, target)
+      hlo, temp = compile_step(config, batch * opts.devices, target, opts.devices)
       if opts.hlo_dir:
         os.makedirs(opts.hlo_dir, exist_ok=True)
         name = f"{label.replace(' ', '_')}_b{batch}.hlo.txt"
@@ -282,6 +296,9 @@ def main(argv):
             f"{s['launches']} launches, {s['bytes'] / 1e9:.1f} GB, {s['flops'] / 1e12:.2f} TFLOP, "
             f"{s['seconds'] * 1e3:.1f} ms roofline, {s['with_overhead'] * 1e3:.1f} ms with "
             f"{opts.launch_us:g} us per launch", flush=True)
+      if opts.devices > 1:
+        print(f"on each of {opts.devices} GPUs (batch {batch} each); collectives: " + ", ".join(
+            f"{n} {op}" for op, n in collective_counts(hlo).items()), flush=True)
       print(bc.markdown_table(["category", "launches", "ms", "GB", "share"],
                               hlo_roofline.category_rows(kernels, bandwidth, rate)))
       if opts.top:

@@ -330,3 +330,16 @@ def test_model_config_sets_the_compute_options():
   m = config.model
   assert (m.image_size, m.dtype, m.conv_impl, m.attention_impl) == (64, "bfloat16", "matmul",
                                                                       "cudnn")
+
+
+def test_collective_counts_count_each_collective_once():
+  text = """
+  %all-reduce-start = bf16[12]{0} all-reduce-start(%x), channel_id=1, replica_groups={{0,1}}
+  %all-reduce-done = bf16[12]{0} all-reduce-done(%all-reduce-start)
+  %all-reduce.1 = (f32[4]{0}, f32[8]{0}) all-reduce(%a, %b), channel_id=2, to_apply=%sum
+  %all-gather = f32[4,8]{1,0} all-gather(%y), channel_id=3, dimensions={0}
+  %add = f32[4]{0} add(%a, %b)
+  """
+  assert gpu_cost.collective_counts(text) == {
+      "all-gather": 1, "all-reduce": 2, "reduce-scatter": 0, "all-to-all": 0,
+      "collective-permute": 0}
