@@ -27,6 +27,8 @@ _ATTENTION = flags.DEFINE_list("attention", ["xla"], "fsjax attention implementa
 _TORCH = flags.DEFINE_bool("torch", True, "Time the PyTorch reference too.")
 _WEIGHTS = flags.DEFINE_list("weights", ["float32"], "fsjax parameter storage dtypes; 'bfloat16' "
                              "casts the fp32 weights once (inference only; halves weight reads).")
+_ADD_NORM = flags.DEFINE_list("add_norm_impl", ["xla"], "model.add_norm_impl values (pallas: "
+                              "each residual add and its LayerNorm as one Triton op; ViT-L).")
 _SCAN = flags.DEFINE_bool("scan_blocks", False, "fsjax: nn.scan over the ViT blocks (one block "
                           "compiled instead of 24).")
 _NUM_PROMPTS = 16
@@ -123,15 +125,17 @@ def main(argv):
       torch_median[dtype] = float(np.median(lat))
       rows.append([f"torch {dtype}", f"{np.median(lat):.2f}", f"{np.percentile(lat, 90):.2f}", ""])
       print(rows[-1], flush=True)
-  variants = [(d, a, w) for d in _DTYPES.value for a in _ATTENTION.value for w in _WEIGHTS.value
+  variants = [(d, a, w, n) for d in _DTYPES.value for a in _ATTENTION.value
+              for w in _WEIGHTS.value for n in _ADD_NORM.value
               if not (d == "float32" and w != "float32")]
-  for dtype, attention, weights in variants:
+  for dtype, attention, weights, add_norm in variants:
     config = copy.deepcopy(base)
     config.model.dtype, config.model.attention_impl = dtype, attention
-    config.model.scan_blocks = _SCAN.value
+    config.model.scan_blocks, config.model.add_norm_impl = _SCAN.value, add_norm
     lat = fsjax_latencies(config, _CALLS.value, _WARMUP.value, weights) * 1e3
     ref = min(torch_median.values()) if torch_median else None
-    label = f"fsjax {dtype} {attention}, {weights} weights" + (", scan" if _SCAN.value else "")
+    label = (f"fsjax {dtype} {attention}, {weights} weights" + (", scan" if _SCAN.value else "")
+             + (", add-norm-pallas" if add_norm == "pallas" else ""))
     rows.append([label, f"{np.median(lat):.2f}",
                  f"{np.percentile(lat, 90):.2f}",
                  f"{np.median(lat) / ref:.2f}" if ref else ""])
