@@ -238,7 +238,8 @@ def _define_flags():
                     "residual add and its LayerNorm as one Triton op).")
   flags.DEFINE_enum("target", "H100", list(TARGETS), "The GPU compiled for.")
   flags.DEFINE_integer("devices", 1, "GPUs of one host to compile for, data parallel (--batches "
-                       "is then per device); also prints the program's collectives.")
+                       "is then per device); also prints the program's collectives.",
+                       lower_bound=1)
   flags.DEFINE_float("bandwidth", None, "Memory bandwidth, B/s (default: the target's; the "
                      "H200's 4.8e12 prices the same program on it).")
   flags.DEFINE_float("matmul_rate", None, "Matmul rate, FLOP/s (default: the target's).")
