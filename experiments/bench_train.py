@@ -43,6 +43,8 @@ _RESIDUAL = flags.DEFINE_list("residual_barrier", ["false"], "model.residual_bar
 _ADD_NORM = flags.DEFINE_list("add_norm_impl", ["xla"], "model.add_norm_impl values (xla; "
                               "pallas: each residual add and its LayerNorm as one Triton op, "
                               "fsjax.models.fused_norm).")
+_FLAT_OPT = flags.DEFINE_list("flat_optimizer", ["false"], "train.flat_optimizer values (true: "
+                              "Adam over one raveled vector, optax.flatten).")
 _CROSS = flags.DEFINE_list("cross_attention", [], "model.cross_attention_impl values (xla, "
                            "cudnn: the text cross-attention as cuDNN's fused kernel); none: the "
                            "config's.")
@@ -202,10 +204,12 @@ def main(argv):
     variants += [(d, a, conv, policy, lean_, pos, cross, res, add)
                  for d, a, conv, _, lean_, pos, cross, res, add in variants
                  for policy in _REMAT_POLICIES.value]
-  for num_devices in map(int, _DEVICES.value):
+  flats = [bc.parse_bool(v, "flat_optimizer") for v in _FLAT_OPT.value]
+  for num_devices, flat in ((n, f) for n in map(int, _DEVICES.value) for f in flats):
     for dtype, attention, conv, policy, lean_backward, pos_grad, cross, residual, add in variants:
       for b in map(int, _BATCHES.value):
         config = copy.deepcopy(base)
+        config.train.flat_optimizer = flat
         config.model.dtype, config.model.attention_impl = dtype, attention
         config.model.conv_impl, config.model.lean_backward = conv, lean_backward
         config.model.pos_grad_matmul, config.model.cross_attention_impl = pos_grad, cross
@@ -216,7 +220,7 @@ def main(argv):
         config.model.remat_policy = policy or "nothing"
         layout = f" remat({policy})" if remat else " scan" if _SCAN.value else ""
         label = (f"c: fsjax {dtype} {attention} {conv}{layout}"
-                 f"{bc.backward_flags_label(config.model)}")
+                 f"{bc.backward_flags_label(config.model)}{' flat-adam' if flat else ''}")
         try:
           sec, flops = fsjax_step(config, b, num_devices, _STEPS.value, _WARMUP.value,
                                   profile=str(b) in _PROFILE.value)

@@ -41,6 +41,12 @@ _NO_KERNEL = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", 
               "conditional", "call", "after-all", "add-dependency", "opt-barrier", "partition-id",
               "replica-id", "copy-done", "send-done", "recv-done"}
 _SLICES = ("dynamic-slice", "slice", "gather")
+# Elementwise ops: a loop fusion computes them only at the elements its outputs need, so a
+# parameter that reaches slices only through them is read at the sliced elements only (an
+# optimizer's flat update, sliced back into its leaves).
+_ELEMENTWISE = {"abs", "add", "clamp", "convert", "cosine", "divide", "exponential", "log",
+                "maximum", "minimum", "multiply", "negate", "power", "rsqrt", "select", "sine",
+                "sqrt", "subtract", "tanh"}
 _ZERO_INIT_OPS = {"broadcast", "constant", "tuple", "bitcast", "copy", "reshape", "transpose",
                   "convert"}
 _FUSION_KINDS = {"__triton_gemm": "triton gemm fusion", "__triton_nested_gemm_fusion":
@@ -275,13 +281,16 @@ def _fusion_bytes(computation):
     total, frontier, seen = 0, [param], set()
     while frontier:
       x = frontier.pop()
+      if x is not param and (x.root or not users[x.name]):  # an output: computed whole
+        return _nbytes(param.shape)
       for user in users[x.name]:
         if user.name in seen:
           continue
         seen.add(user.name)
         if user.opcode in _SLICES and user.operands[0] == x.name:
           total += _nbytes(user.shape)
-        elif user.opcode == "bitcast":
+        elif user.opcode == "bitcast" or (user.opcode in _ELEMENTWISE
+                                            and _dims(user.shape) == _dims(x.shape)):
           frontier.append(user)
         elif (user.opcode == "dynamic-update-slice" and user.operands[0] == x.name
               and param.name in in_place):

@@ -46,7 +46,8 @@
 # (Triton) op (model.add_norm_impl=pallas; run 22 is the same step without); run 28 times it
 # at batch 256 (run 17's second row is the same step without). Run 29 times the Pallas add-norm's
 # kernels alone over launch shapes (fused_norm.Kernels), to pick the fastest. Run 30 times batch-1
-# goal prediction with the Pallas add-norm against XLA's form.
+# goal prediction with the Pallas add-norm against XLA's form. Run 31 times the step with Adam over
+# one flat vector (train.flat_optimizer) against the tree.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -87,6 +88,7 @@ runs=(
   "420 train_add_norm_256 env XLA_PYTHON_CLIENT_PREALLOCATE=true XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 python3 -m experiments.bench_train --batches=256 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --add_norm_impl=pallas --notorch --steps=5 --warmup=1"
   "300 add_norm_sweep python3 -m experiments.bench_roofline --add_norm_sweep"
   "300 infer_add_norm python3 -m experiments.bench_infer --dtypes=bfloat16 --attention=cudnn --add_norm_impl=xla,pallas --calls=300 --torch=false"
+  "560 train_flat_adam python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --add_norm_impl=pallas --flat_optimizer=false,true --notorch --steps=5 --warmup=1"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
+from jax.flatten_util import ravel_pytree
 from jax.sharding import NamedSharding, PartitionSpec
 
 from fsjax import goals, losses, metrics
@@ -72,8 +73,13 @@ def learning_rate_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
 
 def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
   """Adam, no weight decay and no clipping, as the original; the rate follows
-  `learning_rate_schedule` (constant by default, as the original)."""
-  return optax.adam(learning_rate_schedule(config))
+  `learning_rate_schedule` (constant by default, as the original). With
+  `config.train.flat_optimizer`, the same Adam over all params raveled into one vector
+  (`optax.flatten`): XLA compiles a tree's update into a kernel or two per leaf (about 1,100 for
+  ViT-L on a GPU), a flat one into a few dozen, at the cost of raveling the gradient
+  (experiments/PERF.md, training)."""
+  adam = optax.adam(learning_rate_schedule(config))
+  return optax.flatten(adam) if config.train.get("flat_optimizer", False) else adam
 
 
 def create_state(config: ml_collections.ConfigDict,
@@ -87,6 +93,13 @@ def create_state(config: ml_collections.ConfigDict,
 
 def tree_norm(tree: PyTree) -> jax.Array:
   return optax.tree.norm(jax.tree.map(lambda x: x.astype(jnp.float32), tree))
+
+
+def raveled_norm(tree: PyTree) -> jax.Array:
+  """`tree_norm` over the tree raveled into one vector: one reduction, where `tree_norm` has one
+  a leaf; with `optax.flatten`'s optimizer XLA shares the gradient's raveling with it."""
+  flat, _ = ravel_pytree(jax.tree.map(lambda x: x.astype(jnp.float32), tree))
+  return jnp.sqrt(jnp.sum(flat * flat))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -168,8 +181,9 @@ def make_train_step(model, optimizer, config, text_tokens, text_mask) -> Callabl
     new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state, rng=rng)
     step_metrics = {f"train/{k}": v for k, v in parts.items()}
     step_metrics["train/loss"] = loss
-    step_metrics["train/grad_norm"] = tree_norm(grads)
-    step_metrics["train/param_norm"] = tree_norm(params)
+    norm = raveled_norm if config.train.get("flat_optimizer", False) else tree_norm
+    step_metrics["train/grad_norm"] = norm(grads)
+    step_metrics["train/param_norm"] = norm(params)
     return new_state, step_metrics
 
   return train_step

@@ -343,3 +343,44 @@ def test_collective_counts_count_each_collective_once():
   assert gpu_cost.collective_counts(text) == {
       "all-gather": 1, "all-reduce": 2, "reduce-scatter": 0, "all-to-all": 0,
       "collective-permute": 0}
+
+
+# A flat vector scaled, then sliced into two leaves (as an optimizer's flat update is applied),
+# and the same scaling written whole.
+_SLICED_MODULE = """HloModule jit_step, is_scheduled=true
+
+%fused_sliced (param_0.1: f32[1000], param_1.1: f32[10]) -> (f32[10], f32[10]) {
+  %param_0.1 = f32[1000]{0} parameter(0)
+  %constant.1 = f32[] constant(2)
+  %broadcast.1 = f32[1000]{0} broadcast(%constant.1), dimensions={}
+  %multiply.1 = f32[1000]{0} multiply(%param_0.1, %broadcast.1)
+  %slice.1 = f32[10]{0} slice(%multiply.1), slice={[0:10]}
+  %slice.2 = f32[10]{0} slice(%multiply.1), slice={[500:510]}
+  %param_1.1 = f32[10]{0} parameter(1)
+  %add.1 = f32[10]{0} add(%param_1.1, %slice.1)
+  %add.2 = f32[10]{0} add(%param_1.1, %slice.2)
+  ROOT %tuple.1 = (f32[10]{0}, f32[10]{0}) tuple(%add.1, %add.2)
+}
+
+%fused_whole (param_0.2: f32[1000]) -> f32[1000] {
+  %param_0.2 = f32[1000]{0} parameter(0)
+  %constant.2 = f32[] constant(2)
+  %broadcast.2 = f32[1000]{0} broadcast(%constant.2), dimensions={}
+  ROOT %multiply.2 = f32[1000]{0} multiply(%param_0.2, %broadcast.2)
+}
+
+ENTRY %main (p0: f32[1000], p1: f32[10]) -> ((f32[10], f32[10]), f32[1000]) {
+  %p0 = f32[1000]{0} parameter(0)
+  %p1 = f32[10]{0} parameter(1)
+  %sliced_fusion = (f32[10]{0}, f32[10]{0}) fusion(%p0, %p1), kind=kLoop, calls=%fused_sliced
+  %whole_fusion = f32[1000]{0} fusion(%p0), kind=kLoop, calls=%fused_whole
+  ROOT %tuple = ((f32[10]{0}, f32[10]{0}), f32[1000]{0}) tuple(%sliced_fusion, %whole_fusion)
+}
+"""
+
+
+def test_elementwise_then_sliced_reads_only_the_slices():
+  kernels = _by_name(hlo_roofline.kernels(_SLICED_MODULE))
+  # 20 of p0's elements, p1 whole, two 10-element outputs
+  assert kernels["sliced_fusion"].bytes == 4 * (20 + 10 + 20)
+  assert kernels["whole_fusion"].bytes == 4 * (1000 + 1000)  # the scaled vector is an output

@@ -325,6 +325,36 @@ def test_checkpoints_serve_any_implementation_of_their_model():
   assert "decoder_channels" in checkpoints.model_config_mismatch(saved, requested)
 
 
+def test_flat_optimizer_gives_the_tree_optimizers_updates_and_norms():
+  """train.flat_optimizer: optax.flatten's Adam over one raveled vector makes the same updates as
+  Adam over the tree (Adam is elementwise), step after step; the raveled norm is tree_norm."""
+  import jax
+  import jax.numpy as jnp
+  from fsjax import train_lib
+  from fsjax.configs import tiny
+  keys = jax.random.split(jax.random.PRNGKey(0), 6)
+  params = {"dense": {"kernel": jax.random.normal(keys[0], (5, 3)),
+                      "bias": jax.random.normal(keys[1], (3,))},
+            "norm": {"scale": jax.random.normal(keys[2], (7,))}}
+  config = tiny.get_config()
+  config.train.update(learning_rate=1e-2, schedule="constant")
+  results = {}
+  for flat in (False, True):
+    config.train.flat_optimizer = flat
+    optimizer = train_lib.make_optimizer(config)
+    state, current = optimizer.init(params), params
+    for key in keys[3:]:
+      grads = jax.tree.map(lambda p: jax.random.normal(key, p.shape), current)
+      updates, state = optimizer.update(grads, state, current)
+      current = jax.tree.map(jnp.add, current, updates)
+    results[flat] = current
+  for tree, flat in zip(jax.tree.leaves(results[False]), jax.tree.leaves(results[True])):
+    np.testing.assert_allclose(flat, tree, rtol=1e-6, atol=1e-7)
+  assert not np.allclose(results[True]["norm"]["scale"], params["norm"]["scale"])
+  np.testing.assert_allclose(train_lib.raveled_norm(params), train_lib.tree_norm(params),
+                             rtol=1e-6)
+
+
 def test_learning_rate_schedules():
   from fsjax import train_lib
   from fsjax.configs import tiny
