@@ -101,8 +101,8 @@ def base_config() -> ml_collections.ConfigDict:
   tr.eval_batches = 0              # 0 = the whole split (val_split in training, eval_split after)
   tr.max_to_keep = 1
   tr.flat_optimizer = False        # True: Adam over one flat vector (optax.flatten), the same
-                                   # updates in ~1,080 fewer GPU kernels for ViT-L; its state has
-                                   # another layout, so a run resumes only with the value it began
+                                   # updates in ~900 fewer GPU kernels a ViT-L step; its state has
+                                   # another layout: a run resumes only with the value it began with
 
   c.eval = ev = ml_collections.ConfigDict()
   ev.rollouts_per_task = 10
