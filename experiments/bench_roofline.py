@@ -86,10 +86,14 @@ def _xla_add_norm(x, y, scale, bias):
   return s, lean.layer_norm(s, scale, bias, 1e-6, jnp.bfloat16)
 
 
+def _pallas_add_norm(uses: int):
+  return lambda x, y, scale, bias: fused_norm.add_layer_norm(
+      x, y, scale, bias, epsilon=1e-6, dtype=jnp.bfloat16, impl="pallas", uses=uses)
+
+
 ADD_NORM_FORMS = {
     "residual_add + lean.layer_norm (XLA's fusions)": _xla_add_norm,
-    "fused_norm.add_layer_norm (Pallas)": lambda x, y, scale, bias: fused_norm.add_layer_norm(
-        x, y, scale, bias, epsilon=1e-6, dtype=jnp.bfloat16, impl="pallas"),
+    "fused_norm.add_layer_norm (Pallas)": _pallas_add_norm(1),
 }
 
 
@@ -107,11 +111,6 @@ def _add_norm_seconds(form, inputs, direction: str) -> float:
     return _timed(jax.jit(lambda *a: form(*a)), x, y, scale, bias)
   _, vjp = jax.vjp(form, x, y, scale, bias)  # its residuals are device arrays
   return _timed(jax.jit(lambda vjp, g_s, g_h: vjp((g_s, g_h))), vjp, g_s, g_h)
-
-
-def _pallas_add_norm(uses: int):
-  return lambda x, y, scale, bias: fused_norm.add_layer_norm(
-      x, y, scale, bias, epsilon=1e-6, dtype=jnp.bfloat16, impl="pallas", uses=uses)
 
 
 # (form, whether the two pieces reach it apart): LayerNorm_0's backward (module docstring).
