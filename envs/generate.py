@@ -119,16 +119,23 @@ class Generator:
     self._render = jax.jit(jax.vmap(render))
     self._jax, self._jp, self._episode_rngs = jax, jp, env_lib.episode_rngs
 
+  def start_states(self, split_id: int, episode_ids):
+    """(task ids, reset states) of episodes `episode_ids` of a split, as generation starts them:
+    a batch of `config.batch` ids runs the compiled reset program."""
+    ids = np.asarray(episode_ids)
+    task_ids = np.array([self.task_ids[i % len(self.task_ids)] for i in ids], np.int32)
+    state = self._reset(self._episode_rngs(self.config.seed, ids), self._jp.asarray(task_ids),
+                        self._jp.full(len(ids), split_id, self._jp.int32))
+    return task_ids, state
+
   def _episodes(self, split_id: int, count: int, offset: int):
     """Yields (episode_id, task_id, final state, records) as numpy, in batches."""
-    jax, jp, c = self._jax, self._jp, self.config
+    jax, c = self._jax, self.config
     for start in range(0, count, c.batch):
       ids = np.arange(start, min(start + c.batch, count)) + offset
       pad = c.batch - len(ids)  # keep one compiled shape
       run_ids = np.concatenate([ids, np.repeat(ids[-1:], pad)])
-      task_ids = np.array([self.task_ids[i % len(self.task_ids)] for i in run_ids], np.int32)
-      state = self._reset(self._episode_rngs(c.seed, run_ids), jp.asarray(task_ids),
-                          jp.full(len(run_ids), split_id, jp.int32))
+      task_ids, state = self.start_states(split_id, run_ids)
       chunks = []
       for _ in range(-(-self.num_steps // self.chunk)):
         state, records = self._chunk(state)

@@ -6,6 +6,7 @@ import pytest
 import tensorflow_datasets as tfds
 
 from envs import generate
+from envs import tasks
 from fsjax.data import schema
 
 TINY = generate.GenerateConfig(episodes=2, test_episodes=2, val_episodes=2,
@@ -43,8 +44,14 @@ def generator():
   return generate.Generator(TINY)
 
 
-def test_examples_are_deterministic(generator):
-  a = generator.examples(0, 2, 0)
+@pytest.fixture(scope="module")
+def train_examples(generator):
+  """The train split's two episodes, generated once for the tests that read them."""
+  return generator.examples(0, 2, 0)
+
+
+def test_examples_are_deterministic(generator, train_examples):
+  a = train_examples
   b = generator.examples(0, 2, 0)
   assert [k for k, _ in a] == [k for k, _ in b]
   for (_, x), (_, y) in zip(a, b):
@@ -93,26 +100,21 @@ def labeller(generator):
 
 @pytest.fixture(scope="module")
 def apple_reset(generator):
-  """Episode 0 (pick_apple) reset, a batch of one: the first start view of the dataset."""
-  import jax
-  import jax.numpy as jnp
-  from envs import env as env_lib
-  from envs import tasks
-  episode = dict(task_id=tasks.task_id("pick_apple"), episode_id=0)
-  state = jax.jit(jax.vmap(generator.env.reset))(
-      env_lib.episode_rngs(TINY.seed, [0]), jnp.asarray([episode["task_id"]]),
-      jnp.zeros(1, jnp.int32))
-  return episode, state
+  """Episodes 0 (pick_apple) and 1 of the train split reset as generation resets them (its
+  compiled program): episode 0's is the first start view of the dataset."""
+  task_ids, state = generator.start_states(0, [0, 1])
+  episodes = [dict(task_id=int(t), episode_id=i) for i, t in enumerate(task_ids)]
+  assert episodes[0]["task_id"] == tasks.task_id("pick_apple")
+  return episodes, state
 
 
-def test_dagger_label_of_a_reset_state_is_the_datasets_first_view(generator, labeller,
-                                                                   apple_reset):
+def test_dagger_label_of_a_reset_state_is_the_datasets_first_view(labeller, apple_reset,
+                                                                   train_examples):
   """A reset state is every episode's first start view, so its label is the generated one."""
-  episode, state = apple_reset
-  (key, label), = labeller.examples(state, [episode], step=0, seed=TINY.seed)
-  generated = dict(generator.examples(0, 1, 0))
-  reference = generated["0_0_0"]  # episode 0, primitive 0, frame 0
-  assert key == "dagger_0_0_0"
+  episodes, state = apple_reset
+  labels = dict(labeller.examples(state, episodes, step=0, seed=TINY.seed))
+  key, label = "dagger_0_0_0", labels["dagger_0_0_0"]
+  reference = dict(train_examples)["0_0_0"]  # episode 0, primitive 0, frame 0
   for field in ("goal_fingertips", "goal_applied_force", "goal_grip_force", "fingertips",
                 "applied_force", "grip_force", "intrinsics"):
     np.testing.assert_allclose(label[field], reference[field], atol=1e-4, err_msg=field)
@@ -126,11 +128,11 @@ def test_dagger_label_of_a_reset_state_is_the_datasets_first_view(generator, lab
 
 def test_dagger_gives_no_label_to_finished_or_diverged_states(labeller, apple_reset):
   import jax.numpy as jnp
-  episode, state = apple_reset
-  finished = state.replace(primitive_index=jnp.asarray([3], jnp.int32))  # pick: 3 primitives
-  diverged = state.replace(diverged=jnp.asarray([True]))
+  episodes, state = apple_reset
+  finished = state.replace(primitive_index=jnp.full(2, tasks.MAX_PRIMITIVES, jnp.int32))
+  diverged = state.replace(diverged=jnp.asarray([True, True]))
   for bad in (finished, diverged):
-    assert labeller.examples(bad, [episode], step=0, seed=TINY.seed) == []
+    assert labeller.examples(bad, episodes, step=0, seed=TINY.seed) == []
 
 
 def test_dagger_training_plan_revisits_the_train_scenes():
