@@ -12,8 +12,15 @@ forward reads x and y and writes s and h (4 tensors), the backward reads s and t
 s and h and writes s's gradient (4 tensors), with the scale's and bias's gradients on top. A
 last table times the backward of a block's first LayerNorm, whose cotangent comes in two pieces
 (the query's input gradient, and the key's and value's): 5 tensors.
-`--add_norm_sweep` (GPU, about 3 minutes) also times the Pallas op's kernels over launch shapes.
+A last table times ViT-L's self-attention at that step (96 x 200 tokens, 197 real, 16 heads of
+64) in each model.attention_impl, and the Pallas kernels at a few tile sizes: the forward alone
+and the forward with the backward, at 4·B·H·T²·D FLOPs forward and 3.5 times that for both
+(the backward's five T x T matmuls, one recomputing the scores), put against the matmul's rate.
+`--add_norm_sweep` (GPU, about 3 minutes) also times the Pallas op's kernels over launch shapes;
+`--tables` picks the tables after the first.
 """
+import dataclasses
+
 from fsjax import _platform  # noqa: F401
 
 import jax
@@ -21,13 +28,18 @@ import jax.numpy as jnp
 from absl import app, flags
 
 from experiments import bench_common as bc
-from fsjax.models import fused_norm, lean
+from fsjax.models import fused_norm, lean, pallas_attention, vit
 
 _N = flags.DEFINE_integer("n", 8192, "Matmul size (n x n x n).")
 _COPY_MB = flags.DEFINE_integer("copy_mb", 2048, "Bytes copied per call, MiB.")
 _GELU_SHAPE = flags.DEFINE_list("gelu_shape", ["19200", "4096"], "The GELU rows' (tokens, width).")
 _NORM_SHAPE = flags.DEFINE_list("norm_shape", ["19200", "1024"],
                                 "The add-norm rows' (tokens, width).")
+_ATTENTION_SHAPE = flags.DEFINE_list("attention_shape", ["96", "200", "197", "16", "64"],
+                                     "The attention rows' (batch, tokens, real tokens, heads, "
+                                     "head dim).")
+TABLES = ("gelu", "add_norm", "two_cotangent", "attention")
+_TABLES = flags.DEFINE_list("tables", list(TABLES), f"Which of {TABLES} to print.")
 _SWEEP = flags.DEFINE_bool("add_norm_sweep", False, "Also time the Pallas add-norm's kernels "
                            "over launch shapes (fused_norm.Kernels), the fastest first.")
 
@@ -184,6 +196,70 @@ def add_norm_sweep_rows(shape, copy_gbs: float, top: int = 12) -> list:
   return rows
 
 
+def _pallas_blocks(tokens: int, **tiles):
+  """(a row's name, pallas_attention.BLOCKS with `tiles` replaced)."""
+  blocks = dataclasses.replace(pallas_attention.BLOCKS, **tiles)
+  label = "/".join(str(b) for b in (blocks.block_q, blocks.block_k, blocks.block_q_dkv,
+                                    blocks.block_kv_dkv, blocks.block_q_dq, blocks.block_kv_dq))
+  padded = pallas_attention.padded_length(tokens, blocks)
+  return f"pallas_attention, tiles {label} (pads to {padded})", blocks
+
+
+def attention_forms(tokens: int, valid: int) -> dict:
+  """{name: f(q, k, v)} for each model.attention_impl, the Pallas one at several tile sizes."""
+  forms = {f"vit.dot_product_attention '{impl}'": (lambda impl: lambda q, k, v:
+           vit.dot_product_attention(q, k, v, impl, True, valid))(impl)
+           for impl in ("xla", "cudnn")}
+  # Measured on an H100 (PERF.md, training, 2026-12-24): 128/128 forward tiles no faster than
+  # 128/64. The 256-key tiles take all of a padded 200-token stream's keys in one step.
+  for tiles in ({}, dict(block_q=32, block_k=32, block_q_dkv=32, block_kv_dkv=32, block_q_dq=32,
+                         block_kv_dq=32),
+                dict(block_q=128, block_k=64), dict(block_q=64, block_k=256),
+                dict(block_q=128, block_k=256), dict(block_kv_dkv=128, block_q_dq=128),
+                dict(block_q_dkv=32, block_kv_dkv=128, block_q_dq=128, block_kv_dq=32)):
+    name, blocks = _pallas_blocks(tokens, **tiles)
+    forms[name] = (
+        lambda blocks: lambda q, k, v: pallas_attention.attention(q, k, v, valid, blocks))(blocks)
+  return forms
+
+
+def attention_rows(shape, matmul_tflops: float) -> list:
+  """[form, pass, ms, TFLOP/s, x matmul, max error / max value vs 'xla'] for attention_forms."""
+  batch, tokens, valid, heads, head_dim = shape
+  keys = jax.random.split(jax.random.PRNGKey(3), 4)
+  q, k, v, g = (jax.random.normal(key, (batch, tokens, heads, head_dim), jnp.bfloat16)
+                for key in keys)
+  g = g * (jnp.arange(tokens) < valid)[None, :, None, None].astype(g.dtype)  # the real rows' only
+  flops = 4 * batch * heads * tokens ** 2 * head_dim
+
+  def both(f):
+    return jax.jit(lambda q, k, v, g: jax.vjp(f, q, k, v)[1](g))
+
+  def error(a, b):
+    a, b = (x[:, :valid].astype(jnp.float32) for x in (a, b))
+    return float(jnp.abs(a - b).max() / (jnp.abs(b).max() + 1e-6))
+
+  forms, rows, reference = attention_forms(tokens, valid), [], {}
+  for name, f in forms.items():
+    for direction, fn, args, work in (("forward", jax.jit(f), (q, k, v), flops),
+                                      ("forward+backward", both(f), (q, k, v, g), 3.5 * flops)):
+      try:
+        out = fn(*args)
+        sec = _timed(fn, *args)
+      except Exception as e:  # a kernel this card or Triton cannot compile
+        rows.append([name, direction, type(e).__name__, "", "", ""])
+        continue
+      outs = out if isinstance(out, tuple) else (out,)
+      if name.endswith("'xla'"):
+        reference[direction] = outs
+      err = max(error(a, b) for a, b in zip(outs, reference.get(direction, outs)))
+      tflops = work / sec / 1e12
+      rows.append([name, direction, f"{sec * 1e3:.3f}", f"{tflops:.0f}",
+                   f"{tflops / matmul_tflops:.2f}", f"{err:.1e}"])
+      print(rows[-1], flush=True)
+  return rows
+
+
 def main(argv):
   del argv
   n = _N.value
@@ -197,16 +273,30 @@ def main(argv):
   gbs = 2 * x.nbytes / sec_copy / 1e9
   print(bc.markdown_table(["card", f"bf16 matmul {n}^3 TFLOP/s", "copy GB/s (read+write)"],
                           [[jax.devices()[0].device_kind, f"{tflops:.0f}", f"{gbs:.0f}"]]))
+  tables = set(_TABLES.value)
+  if tables - set(TABLES):
+    raise app.UsageError(f"--tables must be among {TABLES}, got {_TABLES.value}")
   shape = tuple(int(v) for v in _GELU_SHAPE.value)
-  print(f"\nThe exact GELU's kernels at {shape[0]} x {shape[1]} bf16")
-  print(bc.markdown_table(["form", "pass", "ms", "GB/s moved", "x copy"], gelu_rows(shape, gbs)))
+  if "gelu" in tables:
+    print(f"\nThe exact GELU's kernels at {shape[0]} x {shape[1]} bf16")
+    print(bc.markdown_table(["form", "pass", "ms", "GB/s moved", "x copy"],
+                            gelu_rows(shape, gbs)))
   shape = tuple(int(v) for v in _NORM_SHAPE.value)
-  print(f"\nA residual add and its LayerNorm at {shape[0]} x {shape[1]} bf16")
-  print(bc.markdown_table(["form", "pass", "ms", "GB/s moved", "x copy"],
-                          add_norm_rows(shape, gbs)))
-  print(f"\nThe add-norm's backward with h's cotangent in two pieces, {shape[0]} x {shape[1]} bf16")
-  print(bc.markdown_table(["form", "ms", "GB/s moved", "x copy"],
-                          two_cotangent_rows(shape, gbs)))
+  if "add_norm" in tables:
+    print(f"\nA residual add and its LayerNorm at {shape[0]} x {shape[1]} bf16")
+    print(bc.markdown_table(["form", "pass", "ms", "GB/s moved", "x copy"],
+                            add_norm_rows(shape, gbs)))
+  if "two_cotangent" in tables:
+    print(f"\nThe add-norm's backward with h's cotangent in two pieces, "
+          f"{shape[0]} x {shape[1]} bf16")
+    print(bc.markdown_table(["form", "ms", "GB/s moved", "x copy"],
+                            two_cotangent_rows(shape, gbs)))
+  if "attention" in tables:
+    attention_shape = tuple(int(v) for v in _ATTENTION_SHAPE.value)
+    print(f"\nSelf-attention at (batch, tokens, real tokens, heads, head dim) {attention_shape}, "
+          f"bf16")
+    print(bc.markdown_table(["form", "pass", "ms", "TFLOP/s", "x matmul", "error vs 'xla'"],
+                            attention_rows(attention_shape, tflops)))
   if _SWEEP.value:
     print(f"\nThe Pallas add-norm's launch shapes at {shape[0]} x {shape[1]} bf16")
     print(bc.markdown_table(["pass", "launch shape (fused_norm.Kernels)", "ms", "x copy"],

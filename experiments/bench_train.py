@@ -111,9 +111,11 @@ def fsjax_step(config, per_device_batch: int, num_devices: int, steps: int, warm
   return seconds, flops
 
 
-def check_cudnn_attention(batch: int = 8, tokens: int = 197, heads: int = 16, head_dim: int = 64):
-  """The cuDNN attention path against XLA's, forward and gradients, at ViT-L/16 224's shapes in
-  bf16; raises if they disagree beyond bf16 tolerance, so its timings are of the same function."""
+def check_fused_attention(impl: str, batch: int = 8, tokens: int = 197, heads: int = 16,
+                          head_dim: int = 64):
+  """A fused attention path ('cudnn' or 'pallas') against XLA's, forward and gradients, at
+  ViT-L/16 224's shapes in bf16; raises if they disagree beyond bf16 tolerance, so its timings
+  are of the same function."""
   import jax
   import jax.numpy as jnp
   import numpy as np
@@ -129,11 +131,11 @@ def check_cudnn_attention(batch: int = 8, tokens: int = 197, heads: int = 16, he
     return [np.asarray(x, np.float32) for x in (out, *vjp(cot))]
 
   errors = {name: float(np.abs(a - b).max() / (np.abs(b).max() + 1e-6)) for name, a, b in
-            zip(("out", "dq", "dk", "dv"), outputs("cudnn"), outputs("xla"))}
-  print("cuDNN vs XLA attention, max abs error / max abs value:",
+            zip(("out", "dq", "dk", "dv"), outputs(impl), outputs("xla"))}
+  print(f"{impl} vs XLA attention, max abs error / max abs value:",
         {n: f"{e:.2e}" for n, e in errors.items()}, flush=True)
   if max(errors.values()) > 0.02:
-    raise AssertionError(f"cuDNN attention disagrees with XLA's: {errors}")
+    raise AssertionError(f"{impl} attention disagrees with XLA's: {errors}")
 
 
 def torch_step(config, batch_size: int, best: bool, steps: int, warmup: int) -> float:
@@ -190,8 +192,9 @@ def main(argv):
       ref[name[0]] = b / sec
       rows.append([name, 1, b, f"{b / sec:.1f}", f"{sec * 1e3:.1f}", "", "", "", ""])
       print(rows[-1], flush=True)
-  if "cudnn" in _ATTENTION.value:
-    check_cudnn_attention()
+  for impl in ("cudnn", "pallas"):
+    if impl in _ATTENTION.value:
+      check_fused_attention(impl)
   leans = [bc.parse_bool(v, "lean_backward") for v in _LEAN.value]
   pos_grads = [bc.parse_bool(v, "pos_grad_matmul") for v in _POS_GRAD.value]
   residuals = [bc.parse_bool(v, "residual_barrier") for v in _RESIDUAL.value]

@@ -224,7 +224,7 @@ def _define_flags():
   flags.DEFINE_string("config", "forcesight", "Config name or file.")
   flags.DEFINE_list("batches", ["64"], "Batch sizes.")
   flags.DEFINE_string("dtype", "bfloat16", "Model compute dtype.")
-  flags.DEFINE_list("attention", ["xla"], "model.attention_impl values (xla, cudnn).")
+  flags.DEFINE_list("attention", ["xla"], "model.attention_impl values (xla, cudnn, pallas).")
   flags.DEFINE_list("scan_blocks", ["true"], "model.scan_blocks values (true, false).")
   flags.DEFINE_list("lean_backward", ["true"], "model.lean_backward values (true: "
                     "fsjax.models.lean's LayerNorm and softmax; false: Flax's).")

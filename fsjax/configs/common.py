@@ -36,7 +36,7 @@ def base_config() -> ml_collections.ConfigDict:
   m.depth_scale = 1.0              # network depth input = metres * depth_scale
   m.depth_output_scale = 1.0       # depth head output = ray distance in m * this (original: 1/6.5535)
   m.dtype = "float32"              # compute dtype: 'float32' or 'bfloat16' (params stay fp32)
-  m.attention_impl = "xla"         # 'xla' or 'cudnn' (jax.nn.dot_product_attention)
+  m.attention_impl = "xla"         # 'xla', 'cudnn' (jax.nn.dot_product_attention) or 'pallas'
   m.conv_impl = "lax"              # or 'matmul': patch embedding and decoders as matmuls, same params
   m.scan_blocks = False
   m.remat = False                  # recompute each block in the backward pass instead of keeping it

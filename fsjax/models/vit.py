@@ -18,10 +18,11 @@ import jax.numpy as jnp
 from fsjax.configs import common
 from fsjax.models import cross_attention
 from fsjax.models import lean
+from fsjax.models import pallas_attention
 from fsjax.models.dense import BiasLaterDense, HeadsDense
 
 LN_EPS = 1e-6
-ATTENTION_IMPLS = ("xla", "cudnn")
+ATTENTION_IMPLS = ("xla", "cudnn", "pallas")
 # model.remat_policy: what a rematerialised block keeps for its backward pass, by the name of its
 # `jax.checkpoint_policies.<name>_saveable`. "nothing" recomputes the whole block, matmuls
 # included (a third more FLOPs); "dots" keeps the matmul outputs and recomputes only the
@@ -101,7 +102,8 @@ def remat_policy(name: str):
 def dot_product_attention(q, k, v, impl: str = "xla", lean_backward: bool = True,
                           valid_tokens: Optional[int] = None):
   """Softmax attention over (B, T, H, D) tensors; 'xla' is a plain einsum with an fp32 softmax
-  (`lean_backward`: fsjax.models.lean's), 'cudnn' the fused kernel (bf16/fp16 only, on a GPU).
+  (`lean_backward`: fsjax.models.lean's), 'cudnn' the fused kernel (bf16/fp16 only, on a GPU),
+  'pallas' jax's Pallas flash-attention kernels (fsjax.models.pallas_attention).
 
   `valid_tokens`: the tokens are a padded stream whose first `valid_tokens` are real: the rest are
   masked as keys, and their rows of the output are finite values that nothing should read.
@@ -117,6 +119,8 @@ def dot_product_attention(q, k, v, impl: str = "xla", lean_backward: bool = True
     return jnp.einsum("bhqk,bkhd->bqhd", weights, v)
   if impl == "cudnn":
     return padded_dot_product_attention(q, k, v, valid_tokens=valid_tokens if padded else None)
+  if impl == "pallas":
+    return pallas_attention.attention(q, k, v, valid_tokens if padded else None)
   raise ValueError(f"model.attention_impl must be one of {ATTENTION_IMPLS}, got {impl!r}")
 
 
