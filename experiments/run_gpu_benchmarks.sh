@@ -47,7 +47,9 @@
 # at batch 256 (run 17's second row is the same step without). Run 29 times the Pallas add-norm's
 # kernels alone over launch shapes (fused_norm.Kernels), to pick the fastest. Run 30 times batch-1
 # goal prediction with the Pallas add-norm against XLA's form. Run 31 times the step with Adam over
-# one flat vector (train.flat_optimizer) against the tree.
+# one flat vector (train.flat_optimizer) against the tree. Run 32 times ViT-L's self-attention
+# alone in each model.attention_impl, the Pallas kernels at several tile sizes (a minute), and
+# run 33 the step with the Pallas attention against cuDNN's (measured on an H100 2026-12-24).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -89,6 +91,8 @@ runs=(
   "300 add_norm_sweep python3 -m experiments.bench_roofline --add_norm_sweep"
   "300 infer_add_norm python3 -m experiments.bench_infer --dtypes=bfloat16 --attention=cudnn --add_norm_impl=xla,pallas --calls=300 --torch=false"
   "560 train_flat_adam python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --add_norm_impl=pallas --flat_optimizer=false,true --notorch --steps=5 --warmup=1"
+  "120 roofline_attention python3 -m experiments.bench_roofline --tables=attention"
+  "560 train_attention_pallas python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=pallas,cudnn --conv_impls=matmul --add_norm_impl=pallas --notorch --steps=5 --warmup=1"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"

@@ -85,3 +85,17 @@ def test_add_norm_rows_time_both_forms_both_ways():
   assert [(r[0], r[1]) for r in rows] == [(name, direction) for name in bench_roofline.ADD_NORM_FORMS
                                           for direction in ("forward", "backward")]
   assert all(float(r[2]) > 0 and np.isfinite(float(r[4])) for r in rows)
+
+
+def test_attention_rows_time_each_impl_and_agree_with_xla():
+  from experiments import bench_roofline
+  rows = bench_roofline.attention_rows((1, 70, 67, 1, 16), matmul_tflops=1.0)
+  names = list(bench_roofline.attention_forms(70, 67))
+  assert [(r[0], r[1]) for r in rows] == [(name, direction) for name in names
+                                          for direction in ("forward", "forward+backward")]
+  for row in rows:
+    if "cudnn" in row[0] and jax.default_backend() == "cpu":  # cuDNN's kernel needs a GPU
+      assert row[2] == "RuntimeError" and row[3:] == ["", "", ""]
+      continue
+    assert float(row[2]) > 0 and np.isfinite(float(row[4]))
+    assert float(row[5]) < 0.02  # bf16, against XLA's einsums, the real rows only
