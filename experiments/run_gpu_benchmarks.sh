@@ -50,6 +50,8 @@
 # one flat vector (train.flat_optimizer) against the tree. Run 32 times ViT-L's self-attention
 # alone in each model.attention_impl, the Pallas kernels at several tile sizes (a minute), and
 # run 33 the step with the Pallas attention against cuDNN's (measured on an H100 2026-12-24).
+# Runs 34 and 35 time batch-1 goal prediction with XLA's attention against cuDNN's, unscanned
+# and scanned (on an H200 unscanned cuDNN took 5.77 ms against scanned XLA's 4.41).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -93,6 +95,8 @@ runs=(
   "560 train_flat_adam python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --add_norm_impl=pallas --flat_optimizer=false,true --notorch --steps=5 --warmup=1"
   "120 roofline_attention python3 -m experiments.bench_roofline --tables=attention"
   "560 train_attention_pallas python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=pallas,cudnn --conv_impls=matmul --add_norm_impl=pallas --notorch --steps=5 --warmup=1"
+  "330 infer_attention python3 -m experiments.bench_infer --dtypes=bfloat16 --attention=xla,cudnn --calls=300 --torch=false"
+  "200 infer_attention_scanned python3 -m experiments.bench_infer --dtypes=bfloat16 --attention=xla,cudnn --calls=300 --torch=false --scan_blocks"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"
