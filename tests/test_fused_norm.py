@@ -173,7 +173,9 @@ def test_vit_with_pallas_add_norm_is_the_same_model(scan):
     return model.apply(params, image, context, mask), jax.grad(loss)(params)
 
   default, fused = value_and_grad("xla"), value_and_grad("pallas")
-  _assert_close(fused, default, 1e-5, 1e-5)
+  # fp32 sums in another order, through two blocks to gradients of up to ~20: 1e-5 missed by
+  # one element in a thousand on an AMD EPYC host, where a wrong path would be off by O(1)
+  _assert_close(fused, default, 1e-4, 1e-4)
   jaxpr = str(jax.make_jaxpr(lambda p: _vit("pallas").apply(p, image, context, mask))(params))
   # each op is traced twice, as Triton kernels and interpreted (chosen when lowering)
   assert jaxpr.count("name=fused_add_norm_fwd\n") == 2 * (2 if scan else 5)

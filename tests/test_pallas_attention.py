@@ -63,3 +63,50 @@ def test_tiles_set_the_padded_length_and_bad_inputs_fail_clearly():
     pallas_attention.attention(q, q[:, :4], q)
   with pytest.raises(ValueError, match="valid_tokens"):
     pallas_attention.attention(q, q, q, valid_tokens=9)
+
+
+# Run in a process of its own: the device count is fixed when jax starts.
+_TWO_DEVICES = """
+import jax, jax.numpy as jnp, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from fsjax.models import vit
+assert jax.device_count() == 2
+mesh = Mesh(np.array(jax.devices()), ("data",))
+q, k, v = (jax.random.normal(key, (4, 10, 2, 16)) for key in jax.random.split(jax.random.PRNGKey(0), 3))
+
+def loss(impl, q, k, v):
+  out = vit.dot_product_attention(q, k, v, impl, valid_tokens=8)
+  return jnp.sum(jnp.sin(out[:, :8]))
+
+images = NamedSharding(mesh, P("data"))
+args = [jax.device_put(x, images) for x in (q, k, v)]
+results = {}
+for impl in ("pallas", "xla"):
+  step = jax.jit(jax.value_and_grad(lambda *a: loss(impl, *a), argnums=(0, 1, 2)),
+                 in_shardings=(images,) * 3)
+  results[impl] = step(*args)
+  program = step.lower(*args).compile().as_text()
+  assert "all-gather" not in program, impl  # each device ran the kernels on its own images
+  assert [g.sharding.spec for g in results[impl][1]] == [P("data")] * 3, impl
+one_device = jax.value_and_grad(lambda *a: loss("xla", *a), argnums=(0, 1, 2))(q, k, v)
+for want in (results["xla"], one_device):
+  for got, w in zip(jax.tree.leaves(results["pallas"]), jax.tree.leaves(want)):
+    np.testing.assert_allclose(np.asarray(got), np.asarray(w), rtol=1e-4, atol=1e-5)
+print("same on two devices")
+"""
+
+
+def test_pallas_attention_runs_each_device_on_its_own_images():
+  """Over a two-device data mesh the kernels are partitioned by image (no all-gather of q, k or
+  v); the loss and the three gradients match XLA's attention, over the mesh and on one device,
+  and the gradients stay split by image."""
+  import os
+  import subprocess
+  import sys
+
+  env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
+             + " --xla_force_host_platform_device_count=2")
+  proc = subprocess.run([sys.executable, "-c", _TWO_DEVICES], env=env, capture_output=True,
+                        text=True, timeout=600)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  assert "same on two devices" in proc.stdout

@@ -7,8 +7,9 @@ device runs `fn` on its own rows, with the (features,) vectors replicated; a vec
 sum over the rows, so each device's share is summed over the row axes (`psum`). On one device the
 wrapper is inlined: the same program as `fn`.
 
-Kinds, one letter an array: 'r' for rows first ((rows,) or (rows, features)), 'v' for a
-(features,) vector. The features are never split (a sharded feature axis is gathered first).
+Kinds, one letter an array: 'r' for rows first ((rows,), (rows, features), or any rank with the
+rows first), 'v' for a (features,) vector. Only the rows are split: a sharded feature axis (or
+any other axis after the rows) is gathered first.
 """
 import functools
 
@@ -17,10 +18,24 @@ from jax.experimental.custom_partitioning import custom_partitioning
 from jax.sharding import NamedSharding, PartitionSpec as P
 
 
-def _rule(arg_kinds, arg_ndims, out_kinds, out_ndims) -> str:
-  factor = lambda kind, ndim: "c" if kind == "v" else ("r c" if ndim == 2 else "r")
-  side = lambda kinds, ndims: ", ".join(factor(k, n) for k, n in zip(kinds, ndims))
-  return f"{side(arg_kinds, arg_ndims)} -> {side(out_kinds, out_ndims)}"
+def _rule(arg_kinds, arg_ndims, out_kinds, out_ndims):
+  """(the sharding rule, the factors to replicate). A (rows, features) array's features and a
+  vector are one factor, c; the axes after the rows of a higher-rank array are factors of its
+  own, named by its place (a1_2: the second axis after the rows of the second array)."""
+  replicated = []  # in their order in the rule, as the rule's verifier needs them
+
+  def factors(place, kind, ndim):
+    if kind == "v" or ndim == 2:
+      replicated.extend([] if "c" in replicated else ["c"])
+      return "c" if kind == "v" else "r c"
+    names = [f"a{place}_{axis}" for axis in range(1, ndim)]
+    replicated.extend(names)
+    return " ".join(["r", *names])
+
+  kinds, ndims = arg_kinds + out_kinds, arg_ndims + out_ndims
+  each = [factors(place, k, n) for place, (k, n) in enumerate(zip(kinds, ndims))]
+  rule = f"{', '.join(each[:len(arg_kinds)])} -> {', '.join(each[len(arg_kinds):])}"
+  return rule, tuple(replicated)
 
 
 def _row_axes(arg_shapes):
@@ -63,9 +78,9 @@ def _wrapped(fn, static: tuple, arg_kinds: str, out_kinds: str, arg_ndims: tuple
   def infer(mesh, arg_shapes, result_shape):
     return _shardings(mesh, out_kinds, result_shape, _row_axes(arg_shapes))
 
+  rule, replicated = _rule(arg_kinds, arg_ndims, out_kinds, out_ndims)
   op.def_partition(partition=partition, infer_sharding_from_operands=infer,
-                   sharding_rule=_rule(arg_kinds, arg_ndims, out_kinds, out_ndims),
-                   need_replication_factors=("c",))
+                   sharding_rule=rule, need_replication_factors=replicated)
   return op
 
 
