@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import cpu_devices
 from fsjax.models import fused_norm, lean, vit
 
 EPS = 1e-6
@@ -189,7 +190,6 @@ def test_pallas_add_norm_needs_lean_norms_and_a_known_impl():
     _vit_of("cuda").init(jax.random.PRNGKey(0), image, context)
 
 
-# Run in a process of its own: the device count is fixed when jax starts.
 _TWO_DEVICES = """
 import jax, jax.numpy as jnp, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
@@ -229,13 +229,4 @@ def test_pallas_add_norm_runs_each_device_on_its_own_rows():
   """Over a two-device data mesh the Pallas op is partitioned by rows (no all-gather of the
   stream); its values and all five gradients match the plain-jax op's, over the mesh and on one
   device, and the stream's gradients stay split by rows."""
-  import os
-  import subprocess
-  import sys
-
-  env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
-             + " --xla_force_host_platform_device_count=2")
-  proc = subprocess.run([sys.executable, "-c", _TWO_DEVICES], env=env, capture_output=True,
-                        text=True, timeout=600)
-  assert proc.returncode == 0, proc.stderr[-3000:]
-  assert "same on two devices" in proc.stdout
+  assert "same on two devices" in cpu_devices.run_on_cpu_devices(_TWO_DEVICES)

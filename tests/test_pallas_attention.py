@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import cpu_devices
 from fsjax.models import pallas_attention, vit
 
 
@@ -65,7 +66,6 @@ def test_tiles_set_the_padded_length_and_bad_inputs_fail_clearly():
     pallas_attention.attention(q, q, q, valid_tokens=9)
 
 
-# Run in a process of its own: the device count is fixed when jax starts.
 _TWO_DEVICES = """
 import jax, jax.numpy as jnp, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
@@ -100,13 +100,4 @@ def test_pallas_attention_runs_each_device_on_its_own_images():
   """Over a two-device data mesh the kernels are partitioned by image (no all-gather of q, k or
   v); the loss and the three gradients match XLA's attention, over the mesh and on one device,
   and the gradients stay split by image."""
-  import os
-  import subprocess
-  import sys
-
-  env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
-             + " --xla_force_host_platform_device_count=2")
-  proc = subprocess.run([sys.executable, "-c", _TWO_DEVICES], env=env, capture_output=True,
-                        text=True, timeout=600)
-  assert proc.returncode == 0, proc.stderr[-3000:]
-  assert "same on two devices" in proc.stdout
+  assert "same on two devices" in cpu_devices.run_on_cpu_devices(_TWO_DEVICES)
