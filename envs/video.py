@@ -10,6 +10,7 @@ principal point is an offset from the image centre measured from pixel edges, so
 (cx, cy) maps to principalpixel (W/2 - 0.5 - cx, H/2 - 0.5 - cy).
 """
 import copy
+import warnings
 from typing import Iterable, Optional, Sequence
 
 import mujoco
@@ -99,8 +100,12 @@ def write_mp4(path: str, frames: Iterable[np.ndarray], fps: float = 15.0,
   """
   import imageio.v2 as imageio
   count = 0
-  with imageio.get_writer(path, fps=fps, codec="libx264", quality=7,
-                          macro_block_size=1) as writer:
+  with warnings.catch_warnings(), imageio.get_writer(
+      path, fps=fps, codec="libx264", quality=7, macro_block_size=1) as writer:
+    # ffmpeg starts by fork and exec, and its child runs no Python: jax's warning that a fork
+    # from its threads may deadlock does not apply
+    warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called",
+                            category=RuntimeWarning)
     for i, frame in enumerate(frames):
       frame = np.asarray(frame)
       if frame.ndim != 3 or frame.shape[-1] != 3 or frame.dtype != np.uint8:

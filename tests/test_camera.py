@@ -228,3 +228,16 @@ def test_primitive_caster_matches_mjx_ray():
   assert (id_mjx >= 0).mean() > 0.9
   np.testing.assert_array_equal(id_ours, id_mjx)
   np.testing.assert_allclose(t_ours, t_mjx, rtol=1e-5)
+
+
+def test_mp4_writer_starts_ffmpeg_without_jaxs_fork_warning(tmp_path):
+  """ffmpeg is forked and exec'd from a process running jax: the writer keeps jax's deadlock
+  warning for forks (armed once a backend is up) out of the output, and writes every frame."""
+  import warnings
+  from envs import video
+  jax.devices()
+  frames = np.full((2, 16, 16, 3), 128, np.uint8)
+  with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    assert video.write_mp4(str(tmp_path / "clip.mp4"), frames, fps=10) == 2
+  assert not [w for w in caught if "os.fork()" in str(w.message)]
