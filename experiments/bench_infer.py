@@ -5,7 +5,11 @@ CPU smoke run:  python -m experiments.bench_infer --config=tiny --calls=20 --tor
 
 Each call is what the closed loop does per frame: one RGB-D image (uint8 RGB + metres depth) and a
 prompt id in, fingertips (2, 3), forces and confidence out, synchronised (the host waits for the
-result) before the next call. Reported: median and p90 over `--calls` calls after warm-up.
+result) before the next call. Reported: median and p90 over `--calls` calls after warm-up, and
+for fsjax the host's part of a call: how long the call takes to return before the result is
+waited for (jax dispatches asynchronously, so on a GPU this is the dispatch alone), and how many
+arrays it passes (each a buffer that the dispatch checks: 619 for ViT-L's params unscanned,
+67 scanned).
 The torch reference runs the original architecture (experiments/torch_reference.py) in eval mode
 under `torch.inference_mode`, with the same decode written in torch.
 """
@@ -45,7 +49,19 @@ def _latencies(call, calls: int, warmup: int) -> np.ndarray:
   return out
 
 
-def fsjax_latencies(config, calls: int, warmup: int, weights: str = "float32") -> np.ndarray:
+def _dispatch_times(call, wait, calls: int) -> np.ndarray:
+  """Seconds for each of `calls` calls to return, each result waited for outside the timing."""
+  out = np.empty(calls)
+  for i in range(calls):
+    start = time.perf_counter()
+    result = call()
+    out[i] = time.perf_counter() - start
+    wait(result)
+  return out
+
+
+def fsjax_latencies(config, calls: int, warmup: int, weights: str = "float32"):
+  """(latencies, dispatch times, arrays passed a call) of batch-1 goal prediction, seconds."""
   import jax
   import jax.numpy as jnp
 
@@ -70,7 +86,10 @@ def fsjax_latencies(config, calls: int, warmup: int, weights: str = "float32") -
 
   batch = bc.random_batch(config, 1, _NUM_PROMPTS)
   args = [jax.device_put(batch[k]) for k in ("rgb", "depth", "prompt_id", "intrinsics")]
-  return _latencies(lambda: jax.block_until_ready(predict(params, *args)), calls, warmup)
+  call = lambda: predict(params, *args)
+  latencies = _latencies(lambda: jax.block_until_ready(call()), calls, warmup)
+  dispatch = _dispatch_times(call, jax.block_until_ready, calls)
+  return latencies, dispatch, len(jax.tree.leaves((params, args)))
 
 
 def torch_latencies(config, bf16: bool, calls: int, warmup: int) -> np.ndarray:
@@ -123,7 +142,8 @@ def main(argv):
     for dtype in _DTYPES.value:
       lat = torch_latencies(base, dtype == "bfloat16", _CALLS.value, _WARMUP.value) * 1e3
       torch_median[dtype] = float(np.median(lat))
-      rows.append([f"torch {dtype}", f"{np.median(lat):.2f}", f"{np.percentile(lat, 90):.2f}", ""])
+      rows.append([f"torch {dtype}", f"{np.median(lat):.2f}", f"{np.percentile(lat, 90):.2f}", "",
+                   "", ""])
       print(rows[-1], flush=True)
   variants = [(d, a, w, n) for d in _DTYPES.value for a in _ATTENTION.value
               for w in _WEIGHTS.value for n in _ADD_NORM.value
@@ -132,17 +152,20 @@ def main(argv):
     config = copy.deepcopy(base)
     config.model.dtype, config.model.attention_impl = dtype, attention
     config.model.scan_blocks, config.model.add_norm_impl = _SCAN.value, add_norm
-    lat = fsjax_latencies(config, _CALLS.value, _WARMUP.value, weights) * 1e3
+    lat, dispatch, arrays = fsjax_latencies(config, _CALLS.value, _WARMUP.value, weights)
+    lat = lat * 1e3
     ref = min(torch_median.values()) if torch_median else None
     label = (f"fsjax {dtype} {attention}, {weights} weights" + (", scan" if _SCAN.value else "")
              + (", add-norm-pallas" if add_norm == "pallas" else ""))
     rows.append([label, f"{np.median(lat):.2f}",
                  f"{np.percentile(lat, 90):.2f}",
-                 f"{np.median(lat) / ref:.2f}" if ref else ""])
+                 f"{np.median(lat) / ref:.2f}" if ref else "",
+                 f"{np.median(dispatch) * 1e3:.3f}", str(arrays)])
     print(rows[-1], flush=True)
   print(f"\nBatch-1 goal prediction (model + decode), config={_CONFIG.value}, "
         f"card={jax.devices()[0].device_kind}, {_CALLS.value} calls")
-  print(bc.markdown_table(["implementation", "median ms", "p90 ms", "/ best torch median"], rows))
+  print(bc.markdown_table(["implementation", "median ms", "p90 ms", "/ best torch median",
+                           "dispatch ms (median)", "arrays passed"], rows))
 
 
 if __name__ == "__main__":
