@@ -23,18 +23,6 @@ from absl import app, flags
 
 from experiments import bench_common as bc
 
-_CONFIG = flags.DEFINE_string("config", "forcesight", "Config name or file.")
-_CALLS = flags.DEFINE_integer("calls", 300, "Timed calls.")
-_WARMUP = flags.DEFINE_integer("warmup", 20, "Untimed calls first.")
-_DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "Compute dtypes.")
-_ATTENTION = flags.DEFINE_list("attention", ["xla"], "fsjax attention implementations.")
-_TORCH = flags.DEFINE_bool("torch", True, "Time the PyTorch reference too.")
-_WEIGHTS = flags.DEFINE_list("weights", ["float32"], "fsjax parameter storage dtypes; 'bfloat16' "
-                             "casts the fp32 weights once (inference only; halves weight reads).")
-_ADD_NORM = flags.DEFINE_list("add_norm_impl", ["xla"], "model.add_norm_impl values (pallas: "
-                              "each residual add and its LayerNorm as one Triton op; ViT-L).")
-_SCAN = flags.DEFINE_bool("scan_blocks", False, "fsjax: nn.scan over the ViT blocks (one block "
-                          "compiled instead of 24).")
 _NUM_PROMPTS = 16
 
 
@@ -133,40 +121,60 @@ def torch_latencies(config, bf16: bool, calls: int, warmup: int) -> np.ndarray:
   return _latencies(call, calls, warmup)
 
 
+def _define_flags():
+  """The command's flags, defined only when it runs: a test imports this module beside others
+  (train.py) that define a `--config` of their own."""
+  flags.DEFINE_string("config", "forcesight", "Config name or file.")
+  flags.DEFINE_integer("calls", 300, "Timed calls.")
+  flags.DEFINE_integer("warmup", 20, "Untimed calls first.")
+  flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "Compute dtypes.")
+  flags.DEFINE_list("attention", ["xla"], "fsjax attention implementations.")
+  flags.DEFINE_bool("torch", True, "Time the PyTorch reference too.")
+  flags.DEFINE_list("weights", ["float32"], "fsjax parameter storage dtypes; 'bfloat16' casts "
+                    "the fp32 weights once (inference only; halves weight reads).")
+  flags.DEFINE_list("add_norm_impl", ["xla"], "model.add_norm_impl values (pallas: each residual "
+                    "add and its LayerNorm as one Triton op; ViT-L).")
+  flags.DEFINE_bool("scan_blocks", False, "fsjax: nn.scan over the ViT blocks (one block "
+                    "compiled instead of 24).")
+
+
 def main(argv):
   del argv
   import jax
-  base = bc.load_config(_CONFIG.value)
+  opts = flags.FLAGS
+  base = bc.load_config(opts.config)
   rows, torch_median = [], {}
-  if _TORCH.value:
-    for dtype in _DTYPES.value:
-      lat = torch_latencies(base, dtype == "bfloat16", _CALLS.value, _WARMUP.value) * 1e3
+  if opts.torch:
+    for dtype in opts.dtypes:
+      lat = torch_latencies(base, dtype == "bfloat16", opts.calls, opts.warmup) * 1e3
       torch_median[dtype] = float(np.median(lat))
       rows.append([f"torch {dtype}", f"{np.median(lat):.2f}", f"{np.percentile(lat, 90):.2f}", "",
                    "", ""])
       print(rows[-1], flush=True)
-  variants = [(d, a, w, n) for d in _DTYPES.value for a in _ATTENTION.value
-              for w in _WEIGHTS.value for n in _ADD_NORM.value
+  variants = [(d, a, w, n) for d in opts.dtypes for a in opts.attention
+              for w in opts.weights for n in opts.add_norm_impl
               if not (d == "float32" and w != "float32")]
   for dtype, attention, weights, add_norm in variants:
     config = copy.deepcopy(base)
     config.model.dtype, config.model.attention_impl = dtype, attention
-    config.model.scan_blocks, config.model.add_norm_impl = _SCAN.value, add_norm
-    lat, dispatch, arrays = fsjax_latencies(config, _CALLS.value, _WARMUP.value, weights)
+    config.model.scan_blocks, config.model.add_norm_impl = opts.scan_blocks, add_norm
+    lat, dispatch, arrays = fsjax_latencies(config, opts.calls, opts.warmup, weights)
     lat = lat * 1e3
     ref = min(torch_median.values()) if torch_median else None
-    label = (f"fsjax {dtype} {attention}, {weights} weights" + (", scan" if _SCAN.value else "")
+    label = (f"fsjax {dtype} {attention}, {weights} weights"
+             + (", scan" if opts.scan_blocks else "")
              + (", add-norm-pallas" if add_norm == "pallas" else ""))
     rows.append([label, f"{np.median(lat):.2f}",
                  f"{np.percentile(lat, 90):.2f}",
                  f"{np.median(lat) / ref:.2f}" if ref else "",
                  f"{np.median(dispatch) * 1e3:.3f}", str(arrays)])
     print(rows[-1], flush=True)
-  print(f"\nBatch-1 goal prediction (model + decode), config={_CONFIG.value}, "
-        f"card={jax.devices()[0].device_kind}, {_CALLS.value} calls")
+  print(f"\nBatch-1 goal prediction (model + decode), config={opts.config}, "
+        f"card={jax.devices()[0].device_kind}, {opts.calls} calls")
   print(bc.markdown_table(["implementation", "median ms", "p90 ms", "/ best torch median",
                            "dispatch ms (median)", "arrays passed"], rows))
 
 
 if __name__ == "__main__":
+  _define_flags()
   app.run(main)
