@@ -121,7 +121,7 @@ def torch_latencies(config, bf16: bool, calls: int, warmup: int) -> np.ndarray:
   return _latencies(call, calls, warmup)
 
 
-def _define_flags():
+def define_flags():
   """The command's flags, defined only when it runs: a test imports this module beside others
   (train.py) that define a `--config` of their own."""
   flags.DEFINE_string("config", "forcesight", "Config name or file.")
@@ -176,5 +176,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  _define_flags()
+  define_flags()
   app.run(main)

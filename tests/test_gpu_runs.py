@@ -24,7 +24,8 @@ RUN = re.compile(r'^\s*"(\d+) (\w+) (?:env (?:\w+=\S* )+)?python3 (?:-m )?(\S+)(
 _PARSE = """
 import importlib, json, sys
 from absl import flags
-importlib.import_module(sys.argv[1])
+module = importlib.import_module(sys.argv[1])
+getattr(module, "define_flags", lambda: None)()  # a script that defines its flags when it runs
 for line in json.loads(sys.argv[2]):
   flags.FLAGS.unparse_flags()
   flags.FLAGS(["run"] + line)
