@@ -26,19 +26,11 @@ from experiments import bench_common as bc
 _NUM_PROMPTS = 16
 
 
-def _latencies(call, calls: int, warmup: int) -> np.ndarray:
+def _latencies(call, calls: int, warmup: int, wait=lambda result: None) -> np.ndarray:
+  """Seconds for each of `calls` calls to return, after `warmup` untimed ones; `wait(result)`
+  runs after each timed call, outside its timing."""
   for _ in range(warmup):
-    call()
-  out = np.empty(calls)
-  for i in range(calls):
-    start = time.perf_counter()
-    call()
-    out[i] = time.perf_counter() - start
-  return out
-
-
-def _dispatch_times(call, wait, calls: int) -> np.ndarray:
-  """Seconds for each of `calls` calls to return, each result waited for outside the timing."""
+    wait(call())
   out = np.empty(calls)
   for i in range(calls):
     start = time.perf_counter()
@@ -76,7 +68,7 @@ def fsjax_latencies(config, calls: int, warmup: int, weights: str = "float32"):
   args = [jax.device_put(batch[k]) for k in ("rgb", "depth", "prompt_id", "intrinsics")]
   call = lambda: predict(params, *args)
   latencies = _latencies(lambda: jax.block_until_ready(call()), calls, warmup)
-  dispatch = _dispatch_times(call, jax.block_until_ready, calls)
+  dispatch = _latencies(call, calls, 0, wait=jax.block_until_ready)
   return latencies, dispatch, len(jax.tree.leaves((params, args)))
 
 

@@ -73,11 +73,10 @@ def _on_platform(kernel, *args):
 def _forward_rows(q, k, v, segments, *, kernels: _Kernels):
   """(out, lse) of the forward kernel over these images."""
   def kernel(q, k, v, segments, interpret):
-    out, lse = pallas_mha.mha(q, k, v, segments, sm_scale=kernels.sm_scale,
-                              block_sizes=kernels.blocks, num_warps=kernels.num_warps,
-                              num_stages=kernels.num_stages, interpret=interpret,
-                              return_residuals=True)
-    return out, lse
+    return pallas_mha.mha(q, k, v, segments, sm_scale=kernels.sm_scale,
+                          block_sizes=kernels.blocks, num_warps=kernels.num_warps,
+                          num_stages=kernels.num_stages, interpret=interpret,
+                          return_residuals=True)
   return _on_platform(kernel, q, k, v, segments)
 
 

@@ -26,7 +26,8 @@ def _rule(arg_kinds, arg_ndims, out_kinds, out_ndims):
 
   def factors(place, kind, ndim):
     if kind == "v" or ndim == 2:
-      replicated.extend([] if "c" in replicated else ["c"])
+      if "c" not in replicated:
+        replicated.append("c")
       return "c" if kind == "v" else "r c"
     names = [f"a{place}_{axis}" for axis in range(1, ndim)]
     replicated.extend(names)
