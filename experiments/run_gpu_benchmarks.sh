@@ -61,7 +61,9 @@
 # (model.unroll_scan: the optimizer over 67 leaves, not 619) with run 36's fastest settings, one
 # compile: run it on the machine that ran 36, whose Pallas row it is held against. Run 41 times
 # both layouts at batch 96 in one process, and run 42 batch-1 goal prediction scanned against
-# unrolled over the stacked params (the scanned call's 71 arrays, the unscanned program).
+# unrolled over the stacked params (the scanned call's 71 arrays, the unscanned program). Run 43
+# is run 36's Pallas row alone (one compile), the unscanned step that run 40 is held against
+# when the two go in separate calls on one warm machine.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -114,6 +116,7 @@ runs=(
   "450 train_unrolled_256 env XLA_PYTHON_CLIENT_PREALLOCATE=true XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 python3 -m experiments.bench_train --batches=256 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --add_norm_impl=pallas --cross_attention=pallas --unroll_scan=true --notorch --steps=5 --warmup=1"
   "560 train_unrolled python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --add_norm_impl=pallas --cross_attention=pallas --unroll_scan=true,false --notorch --steps=5 --warmup=1"
   "330 infer_unrolled python3 -m experiments.bench_infer --dtypes=bfloat16 --attention=xla --unroll_scan=false,true --calls=300 --torch=false --scan_blocks"
+  "450 train_cross_pallas_256_only env XLA_PYTHON_CLIENT_PREALLOCATE=true XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 python3 -m experiments.bench_train --batches=256 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --add_norm_impl=pallas --cross_attention=pallas --notorch --steps=5 --warmup=1"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"
