@@ -16,6 +16,7 @@ import ml_collections
 import orbax.checkpoint as ocp
 
 from fsjax import train_lib
+from fsjax.models import vit
 
 
 def config_to_json(config: ml_collections.ConfigDict) -> Dict[str, Any]:
@@ -123,41 +124,69 @@ def load_checkpoint_config(workdir: str, which: str = "best") -> ml_collections.
 
 
 def load_params(workdir: str, config: ml_collections.ConfigDict, which: str = "best"):
-  """Params of the `which` ('best' or 'latest') checkpoint, restored to `config`'s model shapes.
+  """Params of the `which` ('best' or 'latest') checkpoint, restored to `config`'s model shapes
+  and block layout (`model.scan_blocks`: converted where the checkpoint's differs).
 
   Raises ValueError when the checkpoint's model does not match `config.model`.
   """
   manager, step = _manager_and_step(workdir, which)
-  mismatch = model_config_mismatch(_restore_config(manager, step).model, config.model)
+  saved = _restore_config(manager, step)
+  mismatch = model_config_mismatch(saved.model, config.model)
   if mismatch:
     raise ValueError(f"the checkpoint in {workdir} was trained with a different model: {mismatch}")
-  return _restore_params(manager, step, config), step
+  return _restore_params(manager, step, saved, config), step
 
 
-def _restore_params(manager: ocp.CheckpointManager, step: int, config: ml_collections.ConfigDict):
+def _restore_params(manager: ocp.CheckpointManager, step: int, saved: ml_collections.ConfigDict,
+                    config: ml_collections.ConfigDict):
+  """The state is restored in the layout it was saved in (its block layout and optimizer form,
+  from `saved`), and its params converted to `config`'s block layout."""
+  restore_config = config.copy_and_resolve_references()
+  saved_scan = bool(saved.model.get("scan_blocks", False))
+  with restore_config.unlocked():
+    restore_config.model.scan_blocks, restore_config.model.unroll_scan = saved_scan, False
+    restore_config.train.flat_optimizer = saved.train.get("flat_optimizer", False)
   abstract = jax.eval_shape(
-      lambda: train_lib.create_state(config, train_lib.make_optimizer(config)))
-  return manager.restore(step, args=ocp.args.Composite(
+      lambda: train_lib.create_state(restore_config, train_lib.make_optimizer(restore_config)))
+  params = manager.restore(step, args=ocp.args.Composite(
       state=ocp.args.StandardRestore(abstract))).state.params
+  return convert_block_layout(params, config.model, saved_scan)
+
+
+def convert_block_layout(params, model_config: ml_collections.ConfigDict, from_scan: bool):
+  """ForceSight params with the ViT's blocks in the scanned layout (`from_scan`) or the plain one
+  -> the layout `model_config.scan_blocks` asks for (`vit.stack_block_params` and its inverse)."""
+  to_scan = bool(model_config.get("scan_blocks", False))
+  if to_scan == from_scan:
+    return params
+  depth = vit.parse_variant(model_config.variant)["depth"]
+  convert = vit.stack_block_params if to_scan else vit.unstack_block_params
+  return {**params, "vit": convert(params["vit"], depth)}
 
 
 def load_trained(workdir: str, requested_config=None, data_dir: str = "", which: str = "best"):
   """(config, params, step) of a run's `which` checkpoint, with the config it was trained with.
 
-  A `requested_config` whose model differs is a ValueError; `data_dir` replaces the saved one.
+  A `requested_config` whose model differs beyond how it computes (IMPLEMENTATION_KEYS) and lays
+  out its blocks (LAYOUT_KEYS) is a ValueError; those keys are taken from it, so a run trained
+  with the GPU's kernels and stacked blocks evaluates as `requested_config` says (XLA's kernels
+  on a CPU, say). `data_dir` replaces the saved one.
   """
   manager, step = _manager_and_step(workdir, which)
-  config = _restore_config(manager, step)
+  saved = _restore_config(manager, step)
+  config = saved.copy_and_resolve_references()
   if requested_config is not None:
-    mismatch = model_config_mismatch(config.model, requested_config.model)
+    mismatch = model_config_mismatch(saved.model, requested_config.model)
     if mismatch:
       raise ValueError(f"the checkpoint in {workdir} does not match the requested model: "
                        f"{mismatch}")
+    with config.unlocked():
+      for key in IMPLEMENTATION_KEYS + LAYOUT_KEYS:
+        if key in requested_config.model:
+          config.model[key] = requested_config.model[key]
   if data_dir:
     config.data.data_dir = data_dir
-  # The config is the checkpoint's own, so load_params' check against it would only repeat the
-  # restore above.
-  return config, _restore_params(manager, step, config), step
+  return config, _restore_params(manager, step, saved, config), step
 
 
 # Model keys that pick how the same function of the same params is computed (each one's tests
@@ -167,14 +196,18 @@ def load_trained(workdir: str, requested_config=None, data_dir: str = "", which:
 IMPLEMENTATION_KEYS = ("dtype", "attention_impl", "conv_impl", "remat", "remat_policy",
                        "lean_backward", "pos_grad_matmul", "pad_token_stream",
                        "cross_attention_impl", "residual_barrier", "add_norm_impl", "unroll_scan")
+# Model keys that pick how the same params are laid out: a checkpoint is restored in its own
+# layout and converted (`convert_block_layout`), so a `forcesight_gpu` run (stacked blocks)
+# evaluates with the plain `forcesight` config.
+LAYOUT_KEYS = ("scan_blocks",)
 
 
 def model_config_mismatch(saved: ml_collections.ConfigDict,
                           requested: ml_collections.ConfigDict) -> str:
   """'' when equal, else 'key: saved vs requested' for each differing model key (other than
-  IMPLEMENTATION_KEYS)."""
+  IMPLEMENTATION_KEYS and LAYOUT_KEYS)."""
   a, b = config_to_json(saved), config_to_json(requested)
   diffs = [f"model.{k}: checkpoint {a.get(k)!r} vs requested {b.get(k)!r}"
            for k in sorted(set(a) | set(b))
-           if a.get(k) != b.get(k) and k not in IMPLEMENTATION_KEYS]
+           if a.get(k) != b.get(k) and k not in IMPLEMENTATION_KEYS + LAYOUT_KEYS]
   return "; ".join(diffs)

@@ -275,12 +275,14 @@ def test_forcesight_parameter_count_matches_the_original():
 
 
 def test_gpu_config_is_the_forcesight_model_with_the_fast_settings():
-  """forcesight_gpu changes how the step computes and its batch, nothing else: each of those
-  options keeps the parameters (their own tests), so checkpoints move between the two."""
+  """forcesight_gpu changes how the step computes, the blocks' param layout and its batch,
+  nothing else: each of those options computes the same function of the same params (their own
+  tests), so checkpoints move between the two (test_train: the layouts converted on load)."""
   from fsjax.configs import forcesight_gpu
   fast, paper = forcesight_gpu.get_config().to_dict(), forcesight_config.get_config().to_dict()
   compute = {"dtype": "bfloat16", "attention_impl": "cudnn", "conv_impl": "matmul",
-             "add_norm_impl": "pallas", "cross_attention_impl": "pallas"}
+             "add_norm_impl": "pallas", "cross_attention_impl": "pallas", "scan_blocks": True,
+             "unroll_scan": True}
   assert {k: fast["model"][k] for k in compute} == compute
   assert fast["data"]["batch_size"] == 256
   for key in compute:

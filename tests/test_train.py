@@ -323,9 +323,44 @@ def test_checkpoints_serve_any_implementation_of_their_model():
   assert checkpoints.model_config_mismatch(saved, requested) == ""
   del saved.conv_impl, saved.remat_policy  # a checkpoint saved before the keys existed
   assert checkpoints.model_config_mismatch(saved, requested) == ""
-  requested.decoder_channels, requested.scan_blocks = (8, 4, 2), True
-  mismatch = checkpoints.model_config_mismatch(saved, requested)
-  assert "decoder_channels" in mismatch and "scan_blocks" in mismatch  # another parameter layout
+  requested.scan_blocks = True  # the same params stacked: converted on load (test below)
+  assert checkpoints.model_config_mismatch(saved, requested) == ""
+  requested.decoder_channels = (8, 4, 2)
+  assert "decoder_channels" in checkpoints.model_config_mismatch(saved, requested)
+
+
+@pytest.mark.parametrize("saved_scan", [False, True])
+def test_checkpoints_load_in_either_block_layout(saved_scan, tmp_path):
+  """A checkpoint saved with the blocks stacked (`forcesight_gpu`'s layout) loads into the plain
+  layout and back, through load_params and load_trained; the params are the saved ones."""
+  import jax
+  import numpy as np
+  from fsjax import checkpoints, train_lib
+  from fsjax.configs import tiny
+  from fsjax.models import vit
+  config = tiny.get_config()
+  config.model.scan_blocks = saved_scan
+  state = train_lib.create_state(config, train_lib.make_optimizer(config))
+  writer = checkpoints.Checkpoints(str(tmp_path), config)
+  writer.save_latest(3, state, {"epoch": 0})
+  writer.wait()
+  writer.close()
+  depth = vit.parse_variant(config.model.variant)["depth"]
+  blocks = state.params["vit"]
+  stacked = blocks if saved_scan else vit.stack_block_params(blocks, depth)
+  plain = vit.unstack_block_params(blocks, depth) if saved_scan else blocks
+  for scan, unroll, expected in ((False, False, plain), (True, False, stacked),
+                                 (True, True, stacked)):
+    requested = tiny.get_config()
+    requested.model.scan_blocks, requested.model.unroll_scan = scan, unroll
+    params, step = checkpoints.load_params(str(tmp_path), requested, "latest")
+    assert step == 3
+    jax.tree.map(np.testing.assert_array_equal, params["vit"], expected)
+    jax.tree.map(np.testing.assert_array_equal, params["text_projection"],
+                 state.params["text_projection"])
+    loaded_config, params, _ = checkpoints.load_trained(str(tmp_path), requested, which="latest")
+    assert (loaded_config.model.scan_blocks, loaded_config.model.unroll_scan) == (scan, unroll)
+    jax.tree.map(np.testing.assert_array_equal, params["vit"], expected)
 
 
 def test_flat_optimizer_gives_the_tree_optimizers_updates_and_norms():
