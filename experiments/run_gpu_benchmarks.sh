@@ -63,7 +63,10 @@
 # both layouts at batch 96 in one process, and run 42 batch-1 goal prediction scanned against
 # unrolled over the stacked params (the scanned call's 71 arrays, the unscanned program). Run 43
 # is run 36's Pallas row alone (one compile), the unscanned step that run 40 is held against
-# when the two go in separate calls on one warm machine.
+# when the two go in separate calls on one warm machine. Run 44 is run 40 with command buffers
+# off and traced, so that every kernel joins its roofline: with run 40 (`40,44`), the stacked
+# gradients as one concatenation (jax.lax.unstack) against the 2026-12-25 evening trace of their
+# 24 pads summed (PERF.md).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -117,6 +120,7 @@ runs=(
   "560 train_unrolled python3 -m experiments.bench_train --batches=96 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --add_norm_impl=pallas --cross_attention=pallas --unroll_scan=true,false --notorch --steps=5 --warmup=1"
   "330 infer_unrolled python3 -m experiments.bench_infer --dtypes=bfloat16 --attention=xla --unroll_scan=false,true --calls=300 --torch=false --scan_blocks"
   "450 train_cross_pallas_256_only env XLA_PYTHON_CLIENT_PREALLOCATE=true XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 python3 -m experiments.bench_train --batches=256 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --add_norm_impl=pallas --cross_attention=pallas --notorch --steps=5 --warmup=1"
+  "500 train_unrolled_256_trace env XLA_FLAGS=--xla_gpu_enable_command_buffer= XLA_PYTHON_CLIENT_PREALLOCATE=true XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 python3 -m experiments.bench_train --batches=256 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --add_norm_impl=pallas --cross_attention=pallas --unroll_scan=true --notorch --steps=5 --warmup=1 --profile_batches=256"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"

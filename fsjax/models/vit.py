@@ -307,13 +307,17 @@ class Encoder(nn.Module):
   def _unrolled_over_stacked(self, block, block_kwargs, x, context, context_mask):
     """The blocks one after another in the program, each on its slice of the scanned layout's
     stacked params (which `nn.scan` made at init): the unscanned program's kernels, with a
-    parameter tree of the scanned layout's few leaves. Autodiff turns each slice into a pad, and
-    XLA fuses a leaf's 24 pads into its Adam kernels, which read the blocks' gradients straight
-    from their gemms: a kernel or two a stacked leaf, where the unscanned layout has one a block."""
-    stacked = self.variables["params"]["encoderblock"]
+    parameter tree of the scanned layout's few leaves, so the optimizer takes a kernel or two a
+    stacked leaf, where the unscanned layout has one a block. The slices are one `unstack` a
+    leaf, whose transpose is one `stack` of the blocks' gradients, which XLA fuses into the
+    leaf's Adam kernels. Slicing each block's own (`p[i]`) would transpose to 24 pads summed,
+    a bounds test and an add per block for every element of the gradient: 4.9 ms of a batch-256
+    step on an H200 (experiments/PERF.md, 2026-12-25 evening)."""
+    leaves, treedef = jax.tree.flatten(self.variables["params"]["encoderblock"])
+    by_leaf = [jax.lax.unstack(leaf) for leaf in leaves]
     unbound = block(parent=None, defer_residual=True, **block_kwargs)
     return self._in_sequence(
-        [functools.partial(unbound.apply, {"params": jax.tree.map(lambda p, i=i: p[i], stacked)})
+        [functools.partial(unbound.apply, {"params": treedef.unflatten([b[i] for b in by_leaf])})
          for i in range(self.depth)], x, context, context_mask)
 
   def _in_sequence(self, blocks, x, context, context_mask):
