@@ -42,6 +42,7 @@ class Checkpoints:
 
   def __init__(self, workdir: str, config: ml_collections.ConfigDict, read_only: bool = False):
     root = os.path.abspath(os.path.join(workdir, "checkpoints"))
+    self.workdir, self.config = workdir, config
     self.config_json = config_to_json(config)
 
     def manager(name, **kw):
@@ -52,8 +53,13 @@ class Checkpoints:
 
     self.latest = manager("latest")
     self.best = manager("best", best_fn=lambda m: m["val_loss"], best_mode="min")
-    if not read_only:
-      with open(os.path.join(workdir, "config.json"), "w") as f:
+    self.read_only = read_only
+    if self.latest.latest_step() is None:  # else once restore_latest has accepted the config
+      self._write_config()
+
+  def _write_config(self) -> None:
+    if not self.read_only:
+      with open(os.path.join(self.workdir, "config.json"), "w") as f:
         json.dump(self.config_json, f, indent=2, sort_keys=True)
 
   def _args(self, state, data_position):
@@ -83,13 +89,33 @@ class Checkpoints:
     return True
 
   def restore_latest(self, abstract_state: train_lib.TrainState):
-    """-> (state, data position) of the latest checkpoint, or None when there is none."""
+    """-> (state, data position) of the latest checkpoint, or None when there is none.
+
+    The run resumes with another implementation of its model (IMPLEMENTATION_KEYS) or the other
+    block layout (the params and Adam's moments converted); a different model or optimizer form
+    is a ValueError, before anything is restored."""
     step = self.latest.latest_step()
     if step is None:
       return None
+    saved = _restore_config(self.latest, step)
+    mismatch = model_config_mismatch(saved.model, self.config.model)
+    flat = [bool(c.train.get("flat_optimizer", False)) for c in (saved, self.config)]
+    if flat[0] != flat[1]:
+      mismatch = "; ".join(filter(None, [mismatch, f"train.flat_optimizer: checkpoint {flat[0]} "
+                                                   f"vs requested {flat[1]}"]))
+    if mismatch:
+      raise ValueError(f"{self.workdir} holds a run of a different model or optimizer "
+                       f"({mismatch}); resume it with its own config or train in a new workdir")
+    self._write_config()
+    saved_scan = bool(saved.model.get("scan_blocks", False))
+    layout = abstract_state
+    if saved_scan != bool(self.config.model.get("scan_blocks", False)):
+      layout = _abstract_state_in_layout(self.config, saved_scan, abstract_state)
     restored = self.latest.restore(step, args=ocp.args.Composite(
-        state=ocp.args.StandardRestore(abstract_state), data=ocp.args.JsonRestore()))
-    return restored.state, restored.data
+        state=ocp.args.StandardRestore(layout), data=ocp.args.JsonRestore()))
+    state = _map_params_trees(restored.state,
+                              lambda p: convert_block_layout(p, self.config.model, saved_scan))
+    return state, restored.data
 
   def wait(self) -> None:
     self.latest.wait_until_finished()
@@ -135,6 +161,35 @@ def load_params(workdir: str, config: ml_collections.ConfigDict, which: str = "b
   if mismatch:
     raise ValueError(f"the checkpoint in {workdir} was trained with a different model: {mismatch}")
   return _restore_params(manager, step, saved, config), step
+
+
+def _abstract_state_in_layout(config, scan_blocks: bool, like: train_lib.TrainState):
+  """`config`'s abstract TrainState with the blocks in the `scan_blocks` layout, on the sharding
+  of `like`'s leaves (all replicated: train.py)."""
+  layout_config = config.copy_and_resolve_references()
+  with layout_config.unlocked():
+    layout_config.model.scan_blocks, layout_config.model.unroll_scan = scan_blocks, False
+  abstract = jax.eval_shape(
+      lambda: train_lib.create_state(layout_config, train_lib.make_optimizer(layout_config)))
+  sharding = getattr(jax.tree.leaves(like)[0], "sharding", None)
+  return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding),
+                      abstract)
+
+
+def _map_params_trees(tree, fn):
+  """`fn` on each ForceSight params tree in `tree` (the params, and Adam's moments of the same
+  structure inside the optimizer state's tuples and named tuples)."""
+  if isinstance(tree, train_lib.TrainState):
+    return tree.replace(params=fn(tree.params), opt_state=_map_params_trees(tree.opt_state, fn))
+  if isinstance(tree, dict):
+    if isinstance(tree.get("vit"), dict) and "Transformer" in tree["vit"]:
+      return fn(tree)
+    return {k: _map_params_trees(v, fn) for k, v in tree.items()}
+  if isinstance(tree, tuple) and hasattr(tree, "_fields"):
+    return type(tree)(*(_map_params_trees(v, fn) for v in tree))
+  if isinstance(tree, (tuple, list)):
+    return type(tree)(_map_params_trees(v, fn) for v in tree)
+  return tree
 
 
 def _restore_params(manager: ocp.CheckpointManager, step: int, saved: ml_collections.ConfigDict,

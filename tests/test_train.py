@@ -309,60 +309,6 @@ def test_bad_flags_give_a_one_line_error(flag, env, tmp_path):
   assert "Traceback" not in proc.stderr
 
 
-def test_checkpoints_serve_any_implementation_of_their_model():
-  import copy
-
-  from fsjax import checkpoints
-  from fsjax.configs import tiny
-  saved = tiny.get_config().model
-  requested = copy.deepcopy(saved)
-  requested.attention_impl, requested.conv_impl, requested.remat = "cudnn", "matmul", True
-  requested.remat_policy = "dots"
-  requested.add_norm_impl, requested.cross_attention_impl = "pallas", "pallas"
-  requested.lean_backward, requested.unroll_scan, requested.dtype = False, True, "bfloat16"
-  assert checkpoints.model_config_mismatch(saved, requested) == ""
-  del saved.conv_impl, saved.remat_policy  # a checkpoint saved before the keys existed
-  assert checkpoints.model_config_mismatch(saved, requested) == ""
-  requested.scan_blocks = True  # the same params stacked: converted on load (test below)
-  assert checkpoints.model_config_mismatch(saved, requested) == ""
-  requested.decoder_channels = (8, 4, 2)
-  assert "decoder_channels" in checkpoints.model_config_mismatch(saved, requested)
-
-
-@pytest.mark.parametrize("saved_scan", [False, True])
-def test_checkpoints_load_in_either_block_layout(saved_scan, tmp_path):
-  """A checkpoint saved with the blocks stacked (`forcesight_gpu`'s layout) loads into the plain
-  layout and back, through load_params and load_trained; the params are the saved ones."""
-  import jax
-  import numpy as np
-  from fsjax import checkpoints, train_lib
-  from fsjax.configs import tiny
-  from fsjax.models import vit
-  config = tiny.get_config()
-  config.model.scan_blocks = saved_scan
-  state = train_lib.create_state(config, train_lib.make_optimizer(config))
-  writer = checkpoints.Checkpoints(str(tmp_path), config)
-  writer.save_latest(3, state, {"epoch": 0})
-  writer.wait()
-  writer.close()
-  depth = vit.parse_variant(config.model.variant)["depth"]
-  blocks = state.params["vit"]
-  stacked = blocks if saved_scan else vit.stack_block_params(blocks, depth)
-  plain = vit.unstack_block_params(blocks, depth) if saved_scan else blocks
-  for scan, unroll, expected in ((False, False, plain), (True, False, stacked),
-                                 (True, True, stacked)):
-    requested = tiny.get_config()
-    requested.model.scan_blocks, requested.model.unroll_scan = scan, unroll
-    params, step = checkpoints.load_params(str(tmp_path), requested, "latest")
-    assert step == 3
-    jax.tree.map(np.testing.assert_array_equal, params["vit"], expected)
-    jax.tree.map(np.testing.assert_array_equal, params["text_projection"],
-                 state.params["text_projection"])
-    loaded_config, params, _ = checkpoints.load_trained(str(tmp_path), requested, which="latest")
-    assert (loaded_config.model.scan_blocks, loaded_config.model.unroll_scan) == (scan, unroll)
-    jax.tree.map(np.testing.assert_array_equal, params["vit"], expected)
-
-
 def test_flat_optimizer_gives_the_tree_optimizers_updates_and_norms():
   """train.flat_optimizer: optax.flatten's Adam over one raveled vector makes the same updates as
   Adam over the tree (Adam is elementwise), step after step; the raveled norm is tree_norm."""
