@@ -66,7 +66,10 @@
 # when the two go in separate calls on one warm machine. Run 44 is run 40 with command buffers
 # off and traced, so that every kernel joins its roofline: with run 40 (`40,44`), the stacked
 # gradients as one concatenation (jax.lax.unstack) against the 2026-12-25 evening trace of their
-# 24 pads summed (PERF.md).
+# 24 pads summed (PERF.md). Runs 45 and 46 are the issue's closed-loop sweep with today's code
+# and fastest settings: ViT-S at 112 and at 224, batches 64, 256 and 1024, each profiled by stage
+# with its physics-only rate (the sweep's rows so far are from 2026-12-15 to 12-23 code, and 224
+# at batch 1024 was never run); a call each.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-perf_logs}
@@ -121,6 +124,8 @@ runs=(
   "330 infer_unrolled python3 -m experiments.bench_infer --dtypes=bfloat16 --attention=xla --unroll_scan=false,true --calls=300 --torch=false --scan_blocks"
   "450 train_cross_pallas_256_only env XLA_PYTHON_CLIENT_PREALLOCATE=true XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 python3 -m experiments.bench_train --batches=256 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --add_norm_impl=pallas --cross_attention=pallas --notorch --steps=5 --warmup=1"
   "500 train_unrolled_256_trace env XLA_FLAGS=--xla_gpu_enable_command_buffer= XLA_PYTHON_CLIENT_PREALLOCATE=true XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 python3 -m experiments.bench_train --batches=256 --dtypes=bfloat16 --attention=cudnn --conv_impls=matmul --add_norm_impl=pallas --cross_attention=pallas --unroll_scan=true --notorch --steps=5 --warmup=1 --profile_batches=256"
+  "580 rollout_sweep_112 python3 experiments/bench_rollout.py --image_sizes=112 --batches=64,256,1024 --profile_batches=64,256,1024 --dtype=bfloat16 --conv_impl=matmul --cross_attention_impl=pallas"
+  "580 rollout_sweep_224 python3 experiments/bench_rollout.py --image_sizes=224 --batches=64,256,1024 --profile_batches=64,256,1024 --dtype=bfloat16 --conv_impl=matmul --cross_attention_impl=pallas"
 )
 if [[ "${1:-}" == *,* ]]; then
   IFS=, read -r -a order <<< "$1"
