@@ -119,6 +119,11 @@ def test_cross_attention_matches_a_numpy_reference_with_mask_and_null_kv():
     ref[b] = x[b] + np.einsum("thd,hdo->to", out, p["to_out"]["kernel"])
   np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
   assert not any("bias" in k for k in ("to_q", "to_kv", "to_out") for k in p[k])
+  # The text's keys and values made outside (vit.Encoder with unroll_scan): the same layer.
+  kv = cross_attention.context_keys_values(params, ctx, head_dim)
+  np.testing.assert_array_equal(module.apply({"params": params}, x, ctx, mask, None, kv), got)
+  with pytest.raises(ValueError, match="context_kv must be"):
+    module.apply({"params": params}, x, ctx, mask, None, kv[..., :head_dim])
 
 
 def test_fused_cross_attention_is_the_masked_einsum_attention():

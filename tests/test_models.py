@@ -155,7 +155,9 @@ def test_unrolled_scan_is_the_scanned_model(tiny_model):
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
       np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
     for a, b in zip(jax.tree.leaves(got_grads), jax.tree.leaves(want_grads)):
-      np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+      # fp32 sums in another order (the text's keys and values batched over the blocks): the
+      # error scales with the leaf's gradients, up to 66 here.
+      np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6 * max(1.0, float(np.abs(b).max())))
   stacked = dict(plain_params, vit=vit.stack_block_params(plain_params["vit"], 3))
   for a, b in zip(jax.tree.leaves(models[1].apply({"params": stacked}, *inputs)),
                   jax.tree.leaves(out)):  # and the plain model's, in the other layout

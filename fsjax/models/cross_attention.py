@@ -61,6 +61,18 @@ def attention_core(q, k, v, keep, impl: str = "xla", lean_backward: bool = True)
   return einsum_attention(q, k, v, keep, lean_backward)
 
 
+def context_keys_values(params, context, head_dim: int, dtype: Any = jnp.float32,
+                        lean_backward: bool = True):
+  """[key | value] (B, L, 2 head_dim) of the text, as `CrossAttention` makes them (its
+  `context_norm` and `to_kv`), from its `params`: one block's, or under `jax.vmap` the stacked
+  blocks' all at once (vit.Encoder with `unroll_scan`), which is one batched matmul for the 24
+  blocks where each block's own is a small matmul forward and two backward."""
+  norm = lean.norm_layer(lean_backward)(epsilon=LN_EPS, dtype=dtype)
+  ctx = norm.apply({"params": params["context_norm"]}, context)
+  return nn.Dense(2 * head_dim, use_bias=False, dtype=dtype).apply(
+      {"params": params["to_kv"]}, ctx)
+
+
 class CrossAttention(nn.Module):
   """Residual multi-query cross-attention from image tokens (B, T, D) to text (B, L, C)."""
   num_heads: int
@@ -75,7 +87,10 @@ class CrossAttention(nn.Module):
   defer_residual: bool = False
 
   @nn.compact
-  def __call__(self, x, context, context_mask: Optional[jax.Array] = None, pending=None):
+  def __call__(self, x, context, context_mask: Optional[jax.Array] = None, pending=None,
+               context_kv: Optional[jax.Array] = None):
+    """`context_kv`: this block's `context_keys_values`, made outside (the params of
+    `context_norm` and `to_kv` then go unused here)."""
     b, _, width = x.shape
     if context.ndim != 3 or context.shape[0] != b:
       raise ValueError(f"context must be (B={b}, L, C), got {context.shape}")
@@ -87,11 +102,16 @@ class CrossAttention(nn.Module):
     norm = lean.norm_layer(self.lean_backward)
     x, h = lean.add_norm(norm(epsilon=LN_EPS, dtype=self.dtype, name="norm"), x, pending,
                          self.add_norm_impl, self.residual_barrier)
-    ctx = norm(epsilon=LN_EPS, dtype=self.dtype, name="context_norm")(context)
     q = nn.DenseGeneral((self.num_heads, self.head_dim), use_bias=False, dtype=self.dtype,
                         name="to_q")(h)                                   # (B, T, H, d)
-    kv = nn.Dense(2 * self.head_dim, use_bias=False, dtype=self.dtype, name="to_kv")(ctx)
-    k, v = jnp.split(kv, 2, axis=-1)                                      # (B, L, d) each
+    if context_kv is None:
+      ctx = norm(epsilon=LN_EPS, dtype=self.dtype, name="context_norm")(context)
+      context_kv = nn.Dense(2 * self.head_dim, use_bias=False, dtype=self.dtype,
+                            name="to_kv")(ctx)
+    elif context_kv.shape != context.shape[:2] + (2 * self.head_dim,):
+      raise ValueError(f"context_kv must be (B, L, 2 head_dim) = "
+                       f"{context.shape[:2] + (2 * self.head_dim,)}, got {context_kv.shape}")
+    k, v = jnp.split(context_kv, 2, axis=-1)                              # (B, L, d) each
 
     null_kv = self.param("null_kv", nn.initializers.normal(stddev=1.0), (2, 1, self.head_dim))
     null_k, null_v = (jnp.broadcast_to(n.astype(k.dtype), (b, 1, self.head_dim)) for n in null_kv)

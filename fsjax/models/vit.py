@@ -191,7 +191,9 @@ class Encoder1DBlock(nn.Module):
   defer_residual: bool = False
 
   @nn.compact
-  def __call__(self, x, context=None, context_mask=None, pending=None):
+  def __call__(self, x, context=None, context_mask=None, pending=None, context_kv=None):
+    """`context_kv`: the cross-attention's keys and values of the text, made outside
+    (`cross_attention.context_keys_values`; Encoder with `unroll_scan`)."""
     norm = lean.norm_layer(self.lean_backward)
 
     def add_norm(name, x, pending, uses=1):
@@ -212,7 +214,8 @@ class Encoder1DBlock(nn.Module):
           self.cross_attn_heads, self.cross_attn_head_dim, dtype=self.dtype,
           lean_backward=self.lean_backward, impl=self.cross_attn_impl,
           residual_barrier=self.residual_barrier, add_norm_impl=self.add_norm_impl,
-          defer_residual=True, name="CrossAttention_0")(x, context, context_mask, pending)
+          defer_residual=True, name="CrossAttention_0")(x, context, context_mask, pending,
+                                                        context_kv)
     if self.defer_residual:
       return x, pending
     return lean.residual_add_fn(self.residual_barrier)(x, lean.settle(pending)), None
@@ -312,13 +315,24 @@ class Encoder(nn.Module):
     leaf, whose transpose is one `stack` of the blocks' gradients, which XLA fuses into the
     leaf's Adam kernels. Slicing each block's own (`p[i]`) would transpose to 24 pads summed,
     a bounds test and an add per block for every element of the gradient: 4.9 ms of a batch-256
-    step on an H200 (experiments/PERF.md, 2026-12-25 evening)."""
-    leaves, treedef = jax.tree.flatten(self.variables["params"]["encoderblock"])
+    step on an H200 (experiments/PERF.md, 2026-12-25 evening). The text's keys and values,
+    which depend on no block's input, are made for all blocks at once over the stacked params."""
+    stacked = self.variables["params"]["encoderblock"]
+    leaves, treedef = jax.tree.flatten(stacked)
     by_leaf = [jax.lax.unstack(leaf) for leaf in leaves]
+    context_kv = [None] * self.depth
+    if self.cross_attn_heads and context is not None:  # the text's keys and values, all blocks'
+      context_kv = jax.lax.unstack(jax.vmap(functools.partial(
+          cross_attention.context_keys_values, context=context,
+          head_dim=self.cross_attn_head_dim, dtype=self.dtype,
+          lean_backward=self.lean_backward))(stacked["CrossAttention_0"]))
     unbound = block(parent=None, defer_residual=True, **block_kwargs)
-    return self._in_sequence(
-        [functools.partial(unbound.apply, {"params": treedef.unflatten([b[i] for b in by_leaf])})
-         for i in range(self.depth)], x, context, context_mask)
+
+    def run(i, x, context, context_mask, pending):
+      params = {"params": treedef.unflatten([b[i] for b in by_leaf])}
+      return unbound.apply(params, x, context, context_mask, pending, context_kv[i])
+    return self._in_sequence([functools.partial(run, i) for i in range(self.depth)], x, context,
+                             context_mask)
 
   def _in_sequence(self, blocks, x, context, context_mask):
     """Each of `blocks` ((x, context, mask, pending) -> (x, pending)) in turn: each leaves its
