@@ -113,8 +113,14 @@ class Checkpoints:
       layout = _abstract_state_in_layout(self.config, saved_scan, abstract_state)
     restored = self.latest.restore(step, args=ocp.args.Composite(
         state=ocp.args.StandardRestore(layout), data=ocp.args.JsonRestore()))
-    state = _map_params_trees(restored.state,
-                              lambda p: convert_block_layout(p, self.config.model, saved_scan))
+    state = restored.state
+    if layout is not abstract_state:  # converted: back onto the shardings asked for
+      state = _map_params_trees(state,
+                                lambda p: convert_block_layout(p, self.config.model, saved_scan))
+      shardings = [getattr(x, "sharding", None) for x in jax.tree.leaves(abstract_state)]
+      if all(shardings):
+        state = jax.device_put(state, jax.tree.unflatten(jax.tree.structure(abstract_state),
+                                                         shardings))
     return state, restored.data
 
   def wait(self) -> None:

@@ -73,8 +73,10 @@ def test_a_run_resumes_in_the_other_block_layout_and_refuses_another_model(tmp_p
 
   resumed_config = tiny.get_config()
   resumed_config.model.scan_blocks = resumed_config.model.unroll_scan = True
-  abstract = jax.eval_shape(
-      lambda: train_lib.create_state(resumed_config, train_lib.make_optimizer(resumed_config)))
+  replicated = train_lib.replicated(train_lib.make_mesh())  # as train.py asks for the state
+  abstract = jax.tree.map(
+      lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated), jax.eval_shape(
+          lambda: train_lib.create_state(resumed_config, train_lib.make_optimizer(resumed_config))))
   restored, position = checkpoints.Checkpoints(str(tmp_path), resumed_config).restore_latest(
       abstract)
   assert position == {"batches_consumed": 5}
@@ -85,6 +87,7 @@ def test_a_run_resumes_in_the_other_block_layout_and_refuses_another_model(tmp_p
   jax.tree.map(np.testing.assert_array_equal, restored.opt_state[0].mu, stack(adam.mu))
   jax.tree.map(np.testing.assert_array_equal, restored.opt_state[0].nu, stack(adam.nu))
   assert jax.tree.structure(restored) == jax.tree.structure(abstract)
+  assert all(x.sharding == replicated for x in jax.tree.leaves(restored))
 
   written = (tmp_path / "config.json").read_text()  # the resumed run's, once accepted
   assert json.loads(written)["model"]["unroll_scan"] is True
