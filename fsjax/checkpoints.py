@@ -169,14 +169,19 @@ def load_params(workdir: str, config: ml_collections.ConfigDict, which: str = "b
   return _restore_params(manager, step, saved, config), step
 
 
-def _abstract_state_in_layout(config, scan_blocks: bool, like: train_lib.TrainState):
-  """`config`'s abstract TrainState with the blocks in the `scan_blocks` layout, on the sharding
-  of `like`'s leaves (all replicated: train.py)."""
+def _abstract_state_in_layout(config, scan_blocks: bool, like=None, flat_optimizer=None):
+  """`config`'s abstract TrainState with the blocks in the `scan_blocks` layout (and Adam over
+  one vector if `flat_optimizer`; None: as `config` says), on the sharding of `like`'s leaves
+  (all replicated: train.py)."""
   layout_config = config.copy_and_resolve_references()
   with layout_config.unlocked():
     layout_config.model.scan_blocks, layout_config.model.unroll_scan = scan_blocks, False
+    if flat_optimizer is not None:
+      layout_config.train.flat_optimizer = flat_optimizer
   abstract = jax.eval_shape(
       lambda: train_lib.create_state(layout_config, train_lib.make_optimizer(layout_config)))
+  if like is None:
+    return abstract
   sharding = getattr(jax.tree.leaves(like)[0], "sharding", None)
   return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding),
                       abstract)
@@ -202,13 +207,9 @@ def _restore_params(manager: ocp.CheckpointManager, step: int, saved: ml_collect
                     config: ml_collections.ConfigDict):
   """The state is restored in the layout it was saved in (its block layout and optimizer form,
   from `saved`), and its params converted to `config`'s block layout."""
-  restore_config = config.copy_and_resolve_references()
   saved_scan = bool(saved.model.get("scan_blocks", False))
-  with restore_config.unlocked():
-    restore_config.model.scan_blocks, restore_config.model.unroll_scan = saved_scan, False
-    restore_config.train.flat_optimizer = saved.train.get("flat_optimizer", False)
-  abstract = jax.eval_shape(
-      lambda: train_lib.create_state(restore_config, train_lib.make_optimizer(restore_config)))
+  abstract = _abstract_state_in_layout(
+      config, saved_scan, flat_optimizer=bool(saved.train.get("flat_optimizer", False)))
   params = manager.restore(step, args=ocp.args.Composite(
       state=ocp.args.StandardRestore(abstract))).state.params
   return convert_block_layout(params, config.model, saved_scan)

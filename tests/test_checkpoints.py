@@ -98,3 +98,18 @@ def test_a_run_resumes_in_the_other_block_layout_and_refuses_another_model(tmp_p
     with pytest.raises(ValueError, match=key.replace(".", r"\.")):
       checkpoints.Checkpoints(str(tmp_path), other).restore_latest(abstract)
     assert (tmp_path / "config.json").read_text() == written  # a refused config is not written
+
+
+def test_params_load_from_a_run_with_adam_over_one_vector(tmp_path):
+  """train.flat_optimizer's state is a layout of its own: the params still load into a config
+  without it (the state is restored as it was saved, then its params taken)."""
+  config = tiny.get_config()
+  config.train.flat_optimizer = True
+  state = train_lib.create_state(config, train_lib.make_optimizer(config))
+  writer = checkpoints.Checkpoints(str(tmp_path), config)
+  writer.save_latest(2, state, {"epoch": 0})
+  writer.wait()
+  writer.close()
+  params, step = checkpoints.load_params(str(tmp_path), tiny.get_config(), "latest")
+  assert step == 2
+  jax.tree.map(np.testing.assert_array_equal, params, state.params)
