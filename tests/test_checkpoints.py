@@ -12,6 +12,17 @@ from fsjax.configs import tiny
 from fsjax.models import vit
 
 
+def save_a_checkpoint(workdir, config, step: int, state=None):
+  """`state` (a fresh one from `config` if None) as the latest checkpoint of `workdir`."""
+  if state is None:
+    state = train_lib.create_state(config, train_lib.make_optimizer(config))
+  writer = checkpoints.Checkpoints(str(workdir), config)
+  writer.save_latest(step, state, {"batches_consumed": step})
+  writer.wait()
+  writer.close()
+  return state
+
+
 def test_checkpoints_serve_any_implementation_of_their_model():
   saved = tiny.get_config().model
   requested = copy.deepcopy(saved)
@@ -34,11 +45,7 @@ def test_checkpoints_load_in_either_block_layout(saved_scan, tmp_path):
   layout and back, through load_params and load_trained; the params are the saved ones."""
   config = tiny.get_config()
   config.model.scan_blocks = saved_scan
-  state = train_lib.create_state(config, train_lib.make_optimizer(config))
-  writer = checkpoints.Checkpoints(str(tmp_path), config)
-  writer.save_latest(3, state, {"epoch": 0})
-  writer.wait()
-  writer.close()
+  state = save_a_checkpoint(tmp_path, config, 3)
   depth = vit.parse_variant(config.model.variant)["depth"]
   blocks = state.params["vit"]
   stacked = blocks if saved_scan else vit.stack_block_params(blocks, depth)
@@ -66,10 +73,7 @@ def test_a_run_resumes_in_the_other_block_layout_and_refuses_another_model(tmp_p
   keys = jax.random.split(jax.random.PRNGKey(1), len(leaves))
   state = state.replace(opt_state=treedef.unflatten(  # moments that are not all zeros
       [jax.random.normal(k, x.shape, x.dtype) if x.ndim else x for k, x in zip(keys, leaves)]))
-  writer = checkpoints.Checkpoints(str(tmp_path), config)
-  writer.save_latest(5, state, {"batches_consumed": 5})
-  writer.wait()
-  writer.close()
+  save_a_checkpoint(tmp_path, config, 5, state)
 
   resumed_config = tiny.get_config()
   resumed_config.model.scan_blocks = resumed_config.model.unroll_scan = True
@@ -105,11 +109,7 @@ def test_params_load_from_a_run_with_adam_over_one_vector(tmp_path):
   without it (the state is restored as it was saved, then its params taken)."""
   config = tiny.get_config()
   config.train.flat_optimizer = True
-  state = train_lib.create_state(config, train_lib.make_optimizer(config))
-  writer = checkpoints.Checkpoints(str(tmp_path), config)
-  writer.save_latest(2, state, {"epoch": 0})
-  writer.wait()
-  writer.close()
+  state = save_a_checkpoint(tmp_path, config, 2)
   params, step = checkpoints.load_params(str(tmp_path), tiny.get_config(), "latest")
   assert step == 2
   jax.tree.map(np.testing.assert_array_equal, params, state.params)
