@@ -61,16 +61,22 @@ def attention_core(q, k, v, keep, impl: str = "xla", lean_backward: bool = True)
   return einsum_attention(q, k, v, keep, lean_backward)
 
 
+def _context_layers(head_dim: int, dtype: Any, lean_backward: bool, names=(None, None)):
+  """The text's LayerNorm and its [key | value] projection: one definition for `CrossAttention`
+  (its `context_norm` and `to_kv`, `names`) and `context_keys_values`."""
+  return (lean.norm_layer(lean_backward)(epsilon=LN_EPS, dtype=dtype, name=names[0]),
+          nn.Dense(2 * head_dim, use_bias=False, dtype=dtype, name=names[1]))
+
+
 def context_keys_values(params, context, head_dim: int, dtype: Any = jnp.float32,
                         lean_backward: bool = True):
   """[key | value] (B, L, 2 head_dim) of the text, as `CrossAttention` makes them (its
   `context_norm` and `to_kv`), from its `params`: one block's, or under `jax.vmap` the stacked
   blocks' all at once (vit.Encoder with `unroll_scan`), which is one batched matmul for the 24
   blocks where each block's own is a small matmul forward and two backward."""
-  norm = lean.norm_layer(lean_backward)(epsilon=LN_EPS, dtype=dtype)
+  norm, to_kv = _context_layers(head_dim, dtype, lean_backward)
   ctx = norm.apply({"params": params["context_norm"]}, context)
-  return nn.Dense(2 * head_dim, use_bias=False, dtype=dtype).apply(
-      {"params": params["to_kv"]}, ctx)
+  return to_kv.apply({"params": params["to_kv"]}, ctx)
 
 
 class CrossAttention(nn.Module):
@@ -105,9 +111,9 @@ class CrossAttention(nn.Module):
     q = nn.DenseGeneral((self.num_heads, self.head_dim), use_bias=False, dtype=self.dtype,
                         name="to_q")(h)                                   # (B, T, H, d)
     if context_kv is None:
-      ctx = norm(epsilon=LN_EPS, dtype=self.dtype, name="context_norm")(context)
-      context_kv = nn.Dense(2 * self.head_dim, use_bias=False, dtype=self.dtype,
-                            name="to_kv")(ctx)
+      context_norm, to_kv = _context_layers(self.head_dim, self.dtype, self.lean_backward,
+                                            ("context_norm", "to_kv"))
+      context_kv = to_kv(context_norm(context))
     elif context_kv.shape != context.shape[:2] + (2 * self.head_dim,):
       raise ValueError(f"context_kv must be (B, L, 2 head_dim) = "
                        f"{context.shape[:2] + (2 * self.head_dim,)}, got {context_kv.shape}")
