@@ -189,18 +189,12 @@ def _abstract_state_in_layout(config, scan_blocks: bool, like=None, flat_optimiz
 
 def _map_params_trees(tree, fn):
   """`fn` on each ForceSight params tree in `tree` (the params, and Adam's moments of the same
-  structure inside the optimizer state's tuples and named tuples)."""
-  if isinstance(tree, train_lib.TrainState):
-    return tree.replace(params=fn(tree.params), opt_state=_map_params_trees(tree.opt_state, fn))
-  if isinstance(tree, dict):
-    if isinstance(tree.get("vit"), dict) and "Transformer" in tree["vit"]:
-      return fn(tree)
-    return {k: _map_params_trees(v, fn) for k, v in tree.items()}
-  if isinstance(tree, tuple) and hasattr(tree, "_fields"):
-    return type(tree)(*(_map_params_trees(v, fn) for v in tree))
-  if isinstance(tree, (tuple, list)):
-    return type(tree)(_map_params_trees(v, fn) for v in tree)
-  return tree
+  structure inside the optimizer state)."""
+  def is_params(node):
+    return isinstance(node, dict) and isinstance(node.get("vit"), dict) and (
+        "Transformer" in node["vit"])
+  return jax.tree.map(lambda node: fn(node) if is_params(node) else node, tree,
+                      is_leaf=is_params)
 
 
 def _restore_params(manager: ocp.CheckpointManager, step: int, saved: ml_collections.ConfigDict,
